@@ -1,0 +1,1 @@
+"""Simulator of shielded unicycle swarms: dynamics, scenarios, rollouts (and the RL environments)."""

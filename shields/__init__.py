@@ -1,0 +1,19 @@
+"""Cascaded control-barrier-function shield for unicycle swarms (QP1 -> FL -> QP2).
+
+Import it into any control loop; it needs numpy, scipy and qpsolvers, never the simulator.
+"""
+
+from .barriers import BarrierRows, braking_rows, headway_rows
+from .cascade import CascadedCBFShield
+from .config import ShieldConfig
+from .linearization import feedback_linearize, wrap_angle
+
+__all__ = [
+    "BarrierRows",
+    "CascadedCBFShield",
+    "ShieldConfig",
+    "braking_rows",
+    "feedback_linearize",
+    "headway_rows",
+    "wrap_angle",
+]

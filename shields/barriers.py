@@ -1,0 +1,156 @@
+"""Barrier functions h and the rows of h_dot that are linear in the input, for both robot models.
+
+A constraint row reads  drift + coeff . u + alpha(h) >= 0, where u is the stacked input of the
+swarm. ``drift`` collects every term of h_dot that does not depend on the input (L_f h).
+Pair arrays are ``(M,)``; an obstacle row has ``j == -1``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+_EPS_DISTANCE = 1e-9  # [m] below this two centres count as coincident
+_FALLBACK_NORMAL = np.array([1.0, 0.0])  # separation direction used for coincident centres
+
+
+@dataclass(frozen=True)
+class BarrierRows:
+    """Barrier values and input-affine derivative terms of M pair/obstacle constraints."""
+
+    i: np.ndarray  # (M,) int, first robot of the row
+    j: np.ndarray  # (M,) int, second robot, -1 for an obstacle
+    h: np.ndarray  # (M,) barrier value
+    drift: np.ndarray  # (M,) input-free part of h_dot
+    normal: np.ndarray  # (M, 2) unit vector from j (or the obstacle) to i
+    gain: float  # h_dot contains gain * normal . (p_ddot_i - p_ddot_j)
+
+    def __len__(self) -> int:
+        return self.h.shape[0]
+
+
+def cartesian(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 2) and Cartesian velocities (N, 2) of unicycle states (N, 4) [x, y, v, phi]."""
+    heading = np.stack([np.cos(states[:, 3]), np.sin(states[:, 3])], axis=1)  # (N, 2)
+    return states[:, :2], states[:, 2:3] * heading
+
+
+def candidate_pairs(positions: np.ndarray, radius: float | None, dense_below: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs i < j that may interact: all of them for a small swarm, else those within ``radius``.
+
+    The k-d tree keeps large swarms O(N) in memory and close to O(N log N) in time.
+    """
+    n = positions.shape[0]
+    if n < dense_below or radius is None or not np.isfinite(radius):
+        i, j = np.triu_indices(n, k=1)
+        return i, j
+    pairs = cKDTree(positions).query_pairs(radius, output_type="ndarray")  # (M, 2), i < j
+    return pairs[:, 0], pairs[:, 1]
+
+
+def _relative(dp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (M,) and unit normal (M, 2) of relative positions dp (M, 2); coincident -> fixed normal."""
+    dist = np.hypot(dp[:, 0], dp[:, 1])
+    coincident = dist < _EPS_DISTANCE
+    safe = np.where(coincident, 1.0, dist)
+    normal = np.where(coincident[:, None], _FALLBACK_NORMAL, dp / safe[:, None])
+    return np.maximum(dist, _EPS_DISTANCE), normal
+
+
+def _stack_rows(positions, velocities, i, j, obstacles, safe_distance):
+    """Relative position/velocity and the distance each row must keep, robots then obstacles."""
+    dp = positions[i] - positions[j]  # (P, 2)
+    dv = velocities[i] - velocities[j]  # (P, 2)
+    keep = np.full(i.shape[0], safe_distance)
+    rows_j = j
+    if obstacles is not None and obstacles.shape[0]:
+        n, m = positions.shape[0], obstacles.shape[0]
+        oi = np.repeat(np.arange(n), m)  # (N*M,) every robot against every obstacle
+        oc = np.tile(np.arange(m), n)
+        dp = np.concatenate([dp, positions[oi] - obstacles[oc, :2]])
+        dv = np.concatenate([dv, velocities[oi]])
+        # an obstacle takes its radius plus the robot's own share D_s / 2
+        keep = np.concatenate([keep, obstacles[oc, 2] + safe_distance / 2])
+        i = np.concatenate([i, oi])
+        rows_j = np.concatenate([j, np.full(oi.shape[0], -1)])
+    return i, rows_j, dp, dv, keep
+
+
+def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway) -> BarrierRows:
+    """Headway-time ZCBF (14): h = |dp| - D_s - tau * (approach speed), and its derivative terms.
+
+    With n = dp/|dp| the approach speed is -n.dv, so h = |dp| - D_s + tau n.dv and
+    h_dot = n.dv + tau (|dv|^2 - (n.dv)^2) / |dp| + tau n.(p_ddot_i - p_ddot_j).
+    """
+    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance)
+    dist, normal = _relative(dp)
+    ndv = np.einsum("mk,mk->m", normal, dv)
+    h = dist - keep + headway * ndv
+    drift = ndv + headway * (np.einsum("mk,mk->m", dv, dv) - ndv**2) / dist
+    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=headway)
+
+
+def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max) -> BarrierRows:
+    """Braking-distance CBF (12): h = n.dv + sqrt(2 da_max (|dp| - D_s)), da_max = 2 a_max for a pair.
+
+    Undefined for |dp| < D_s; there the square root is evaluated at a tiny positive margin, so h
+    stays finite and its derivative steep (the paper's point: h^I cannot recover from inside).
+    """
+    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance)
+    dist, normal = _relative(dp)
+    da = np.where(j >= 0, 2 * a_max, a_max)  # an obstacle cannot brake
+    margin = np.maximum(dist - keep, 1e-6)
+    root = np.sqrt(2 * da * margin)
+    ndv = np.einsum("mk,mk->m", normal, dv)
+    h = ndv + np.where(dist - keep >= 0, root, -np.sqrt(2 * da * np.maximum(keep - dist, 0.0)))
+    drift = (np.einsum("mk,mk->m", dv, dv) - ndv**2) / dist + da * ndv / root
+    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=1.0)
+
+
+def barrier_rows(kind, positions, velocities, i, j, obstacles, safe_distance, headway, a_max) -> BarrierRows:
+    """Dispatch to (14) or (12) by ``kind`` ("headway" or "braking")."""
+    if kind == "headway":
+        return headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway)
+    return braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max)
+
+
+def _assemble(rows: BarrierRows, coeff_i: np.ndarray, coeff_j: np.ndarray, n_robots: int, sparse: bool):
+    """Input matrix (M, 2N) from per-row coefficients (M, 2) of robot i and (M, 2) of robot j."""
+    m = len(rows)
+    robot = rows.j >= 0
+    r = np.arange(m)
+    row_idx = np.concatenate([np.repeat(r, 2), np.repeat(r[robot], 2)])
+    col_idx = np.concatenate([(2 * rows.i[:, None] + [0, 1]).ravel(), (2 * rows.j[robot, None] + [0, 1]).ravel()])
+    values = np.concatenate([coeff_i.ravel(), -coeff_j[robot].ravel()])
+    if sparse:
+        from scipy.sparse import csc_matrix
+
+        return csc_matrix((values, (row_idx, col_idx)), shape=(m, 2 * n_robots))
+    out = np.zeros((m, 2 * n_robots))
+    out[row_idx, col_idx] = values
+    return out
+
+
+def double_integrator_matrix(rows: BarrierRows, n_robots: int, sparse: bool = False):
+    """Input coefficients (M, 2N) of the rows for Cartesian accelerations u = [ax_0, ay_0, ax_1, ...]."""
+    coeff = rows.gain * rows.normal  # (M, 2), same vector for i and (negated) for j
+    return _assemble(rows, coeff, coeff, n_robots, sparse)
+
+
+def unicycle_input_map(states: np.ndarray) -> np.ndarray:
+    """B(x) (N, 2, 2) with p_ddot = B [a, omega]: columns v-direction and v * its normal."""
+    c, s, v = np.cos(states[:, 3]), np.sin(states[:, 3]), states[:, 2]
+    return np.stack([np.stack([c, -v * s], axis=1), np.stack([s, v * c], axis=1)], axis=1)
+
+
+def unicycle_matrix(rows: BarrierRows, states: np.ndarray, sparse: bool = False):
+    """Input coefficients (M, 2N) of the rows for unicycle inputs u = [a_0, omega_0, a_1, ...].
+
+    Uses p_ddot = a [cos phi, sin phi] + v omega [-sin phi, cos phi] from (11).
+    """
+    b = unicycle_input_map(states)  # (N, 2, 2)
+    coeff_i = rows.gain * np.einsum("mk,mkl->ml", rows.normal, b[rows.i])
+    coeff_j = rows.gain * np.einsum("mk,mkl->ml", rows.normal, b[np.maximum(rows.j, 0)])
+    return _assemble(rows, coeff_i, coeff_j, states.shape[0], sparse)

@@ -1,0 +1,144 @@
+"""CascadedCBFShield: QP1 (mass point) -> FL (10, 18-19) -> QP2 (unicycle), the paper's Sec. IV."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .barriers import barrier_rows, candidate_pairs, cartesian
+from .config import ShieldConfig
+from .linearization import feedback_linearize
+from .mass_point import mass_point_qp
+from .unicycle import braking_input, unicycle_qp
+
+
+def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.ndim != 2 or array.shape[1] != columns:
+        raise ValueError(f"{name} must have shape (n, {columns}), got {array.shape}")
+    if n_rows is not None and array.shape[0] != n_rows:
+        raise ValueError(f"{name} must have {n_rows} rows (one per robot), got {array.shape[0]}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return array
+
+
+class CascadedCBFShield:
+    """Safety filter for a swarm of unicycles [x, y, v, phi] driven by Cartesian acceleration commands.
+
+    ``filter(states, u_nominal, obstacles)`` returns unicycle inputs ``u`` (N, 2) = [a, omega] that
+    satisfy, for every robot pair and robot-obstacle pair, h_dot + alpha(h) >= 0 with h the
+    configured barrier, and the limits |a| <= a_max, |omega| <= omega_max, |v + a dt| <= v_max.
+    The shield never raises inside the loop once its inputs are valid, and never returns NaN:
+    when a QP fails it walks the ladder documented in ``shields.qp`` and reports it in ``info``.
+    """
+
+    def __init__(self, config: ShieldConfig | None = None) -> None:
+        self.config = config if config is not None else ShieldConfig()
+
+    def interaction_radius(self, states: np.ndarray) -> float:
+        """Distance beyond which a pair row holds for every admissible input, so QP2 cannot need it.
+
+        With S = 2 max|v|, a row is redundant once alpha(h) + drift >= tau (2 a_max + omega_max S);
+        using h >= d - D_s - tau S and drift >= -S (headway barrier) gives the radius below.
+        """
+        cfg = self.config
+        if cfg.barrier != "headway":
+            return float("inf")
+        speed = 2 * float(np.max(np.abs(states[:, 2]), initial=0.0))
+        need = (speed + cfg.headway * (2 * cfg.a_max + cfg.omega_max * speed)) / cfg.alpha
+        need = need ** (1 / cfg.alpha_exponent)
+        return cfg.safe_distance + cfg.headway * speed + need
+
+    def _rows(self, states: np.ndarray, obstacles: np.ndarray | None):
+        cfg = self.config
+        positions, velocities = cartesian(states)
+        radius = self.interaction_radius(states) if states.shape[0] >= cfg.dense_below else None
+        i, j = candidate_pairs(positions, radius, cfg.dense_below)
+        return barrier_rows(
+            cfg.barrier, positions, velocities, i, j, obstacles, cfg.safe_distance, cfg.headway, cfg.a_max
+        )
+
+    def _validate(self, states, command, command_name, obstacles):
+        states = _checked("states", states, 4)
+        if states.shape[0] == 0:
+            raise ValueError("states must hold at least one robot, got an empty swarm")
+        command = _checked(command_name, command, 2, states.shape[0])
+        if obstacles is not None:
+            obstacles = _checked("obstacles", obstacles, 3)
+            if np.any(obstacles[:, 2] < 0):
+                raise ValueError("obstacles radii (column 2) must be >= 0")
+        return states, command, obstacles
+
+    def filter(self, states, u_nominal, obstacles=None) -> tuple[np.ndarray, dict]:
+        """Shield Cartesian acceleration commands u_nominal (N, 2); returns [a, omega] (N, 2) and info.
+
+        states (N, 4) [x, y, v, phi]; obstacles (M, 3) [x, y, r] or None.
+        """
+        states, u_nominal, obstacles = self._validate(states, u_nominal, "u_nominal", obstacles)
+        cfg = self.config
+        n = states.shape[0]
+        t0 = time.perf_counter()
+        rows = self._rows(states, obstacles)
+        t_rows = time.perf_counter()
+        if cfg.mode == "cascaded":
+            qp1 = mass_point_qp(rows, u_nominal, cfg)
+            u_qp1 = u_nominal if qp1.x is None else qp1.x.reshape(n, 2)
+            qp1_status, qp1_slack = qp1.status, qp1.max_slack
+        else:
+            u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
+        t_qp1 = time.perf_counter()
+        u_fl = feedback_linearize(states, u_qp1, cfg)
+        t_fl = time.perf_counter()
+        u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl)
+        t_qp2 = time.perf_counter()
+        u_fl_nominal = u_fl if cfg.mode == "fl_qp2" else feedback_linearize(states, u_nominal, cfg)
+        info = self._info(rows, u, u_fl_nominal, qp1_status, qp1_slack, qp2_status, qp2_slack)
+        info.update(
+            u_nominal=u_nominal,
+            u_qp1=u_qp1,
+            u_fl=u_fl,
+            u_qp2=u,
+            intervention_qp1=np.linalg.norm(u_qp1 - u_nominal, axis=1),
+            solve_time={
+                "rows": t_rows - t0,
+                "qp1": t_qp1 - t_rows,
+                "fl": t_fl - t_qp1,
+                "qp2": t_qp2 - t_fl,
+                "total": t_qp2 - t0,
+            },
+        )
+        return u, info
+
+    def filter_unicycle(self, states, u_reference, obstacles=None) -> tuple[np.ndarray, dict]:
+        """QP2 alone on unicycle commands u_reference (N, 2) [a, omega]: for policies that act in [a, omega]."""
+        states, u_reference, obstacles = self._validate(states, u_reference, "u_reference", obstacles)
+        t0 = time.perf_counter()
+        rows = self._rows(states, obstacles)
+        u, status, slack = self._qp2(rows, states, u_reference)
+        info = self._info(rows, u, u_reference, "skipped", 0.0, status, slack)
+        info.update(u_reference=u_reference, u_qp2=u, solve_time={"total": time.perf_counter() - t0})
+        return u, info
+
+    def _qp2(self, rows, states, u_reference):
+        qp2 = unicycle_qp(rows, states, u_reference, self.config)
+        if qp2.x is None:
+            return braking_input(states, self.config), "failed", qp2.max_slack
+        return qp2.x.reshape(-1, 2), qp2.status, qp2.max_slack
+
+    @staticmethod
+    def _info(rows, u, reference, qp1_status, qp1_slack, qp2_status, qp2_slack) -> dict:
+        return {
+            "min_barrier": float(rows.h.min(initial=np.inf)),
+            "barrier_values": rows.h,
+            "barrier_pairs": np.stack([rows.i, rows.j], axis=1),
+            "qp1_status": qp1_status,
+            "qp2_status": qp2_status,
+            "qp1_slack": qp1_slack,
+            "qp2_slack": qp2_slack,
+            "feasible": qp1_status in ("optimal", "skipped") and qp2_status == "optimal",
+            "fallback": qp1_status in ("relaxed", "failed") or qp2_status in ("relaxed", "failed"),
+            "braking_fallback": qp2_status == "failed",
+            "intervention": np.linalg.norm(u - reference, axis=1),
+        }

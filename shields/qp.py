@@ -1,0 +1,77 @@
+"""QP backend adapter and the fallback ladder shared by both shield layers.
+
+Every layer solves   min_u 1/2 (u - r)^T W (u - r)   s.t.   A u + c >= 0,   lb <= u <= ub
+with W diagonal. The ladder never raises and never returns NaN:
+
+1. ``"optimal"``: the exact QP, solved by the configured backend; a shortcut skips the solver
+   when the (clipped) reference already satisfies every row, which is then the exact optimum.
+2. ``"relaxed"``: the QP with one non-negative slack per row and the cost ``rho * |s|^2``; it is
+   always feasible when lb <= ub and keeps the bounds hard.
+3. ``"failed"``: both solves failed (the backend raised, returned nothing or non-finite values);
+   the caller applies its own last rung (QP1 passes its reference on, QP2 brakes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import qpsolvers
+
+FEASIBILITY_TOL = 1e-6  # accepted row / bound violation of a returned solution
+
+
+@dataclass(frozen=True)
+class QPResult:
+    """Outcome of one rung of the ladder."""
+
+    x: np.ndarray | None  # (n,) solution, None when status == "failed"
+    status: str  # "optimal", "relaxed" or "failed"
+    max_slack: float  # largest row relaxation used [row units], 0 when optimal
+
+
+def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
+    """One call to a qpsolvers backend: the solution, or None when it did not report success."""
+    # an unbounded side is passed as None: not every backend accepts infinite bounds
+    lb = None if np.all(np.isneginf(lb)) else lb
+    ub = None if np.all(np.isposinf(ub)) else ub
+    problem = qpsolvers.Problem(P, q, G, h, lb=lb, ub=ub)
+    try:
+        solution = qpsolvers.solve_problem(problem, solver=solver)
+    except Exception:  # noqa: BLE001 - any backend failure is a rung of the ladder, never a crash
+        return None
+    if solution is None or not solution.found or solution.x is None:
+        return None
+    x = np.asarray(solution.x, dtype=float)
+    if x.shape != q.shape or not np.all(np.isfinite(x)):
+        return None
+    return x
+
+
+def _violation(x, A, c, lb, ub) -> float:
+    rows = -(A @ x + c) if A.shape[0] else np.zeros(1)
+    return float(max(np.max(rows, initial=0.0), np.max(lb - x, initial=0.0), np.max(x - ub, initial=0.0)))
+
+
+def solve_cbf_qp(weights, reference, A, c, lb, ub, solver: str, relax_penalty: float) -> QPResult:
+    """Run the ladder for one QP; shapes: weights, reference, lb, ub (n,), A (m, n), c (m,)."""
+    start = np.clip(reference, lb, ub)  # optimum of the box-only problem, W being diagonal
+    if A.shape[0] == 0 or np.all(A @ start + c >= 0.0):
+        return QPResult(start, "optimal", 0.0)
+    P = np.diag(weights)
+    q = -weights * reference
+    x = backend_solve(P, q, -A, c, lb, ub, solver)
+    if x is not None and _violation(x, A, c, lb, ub) <= FEASIBILITY_TOL * (1 + np.abs(c).max()):
+        return QPResult(np.clip(x, lb, ub), "optimal", 0.0)
+    n, m = reference.shape[0], A.shape[0]
+    P_relaxed = np.diag(np.concatenate([weights, np.full(m, relax_penalty)]))
+    q_relaxed = np.concatenate([q, np.zeros(m)])
+    G_relaxed = np.hstack([-A, -np.eye(m)])  # -A u - s <= c
+    lb_relaxed = np.concatenate([lb, np.zeros(m)])
+    ub_relaxed = np.concatenate([ub, np.full(m, np.inf)])
+    xs = backend_solve(P_relaxed, q_relaxed, G_relaxed, c, lb_relaxed, ub_relaxed, solver)
+    if xs is None:
+        return QPResult(None, "failed", float("inf"))
+    u = np.clip(xs[:n], lb, ub)
+    slack = np.maximum(-(A @ u + c), 0.0)
+    return QPResult(u, "relaxed", float(slack.max(initial=0.0)))
