@@ -48,9 +48,7 @@ def step(states: np.ndarray, inputs: np.ndarray, dt: float, disturbance: np.ndar
     e1, e2 = _kernels(omega * dt)
     move = np.exp(1j * phi) * (v * dt * e1 + a * dt**2 * e2)  # (N,) complex displacement
     new_phi = (phi + omega * dt + np.pi) % (2 * np.pi) - np.pi
-    return np.stack(
-        [x + move.real + drift_xy[:, 0], y + move.imag + drift_xy[:, 1], v + a * dt, new_phi], axis=1
-    )
+    return np.stack([x + move.real + drift_xy[:, 0], y + move.imag + drift_xy[:, 1], v + a * dt, new_phi], axis=1)
 
 
 def derivative(states: np.ndarray, inputs: np.ndarray) -> np.ndarray:

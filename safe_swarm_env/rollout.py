@@ -82,8 +82,12 @@ def rollout(
         u_nom = policy(states)
         if shield == "none":
             u = clip_to_limits(states, feedback_linearize(states, u_nom, config), config)
-            info = {"qp1_status": "skipped", "qp2_status": "skipped", "intervention": np.zeros(len(u)),
-                    "solve_time": {"total": 0.0}}
+            info = {
+                "qp1_status": "skipped",
+                "qp2_status": "skipped",
+                "intervention": np.zeros(len(u)),
+                "solve_time": {"total": 0.0},
+            }
         else:
             u, info = filt.filter(states, u_nom, obstacles)
         w = disturbance(states) if disturbance is not None else None

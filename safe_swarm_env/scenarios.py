@@ -69,7 +69,11 @@ def two_robots(rng: np.random.Generator) -> Scenario:
     goals = np.array([[1.5, 0.0], [-1.5, 0.0]])
     graph = FormationGraph.from_positions(goals, np.zeros((0, 2), dtype=int))
     return Scenario(
-        "two_robots", _rest(starts, np.array([0.0, np.pi])), graph, goals, {0: goals[0], 1: goals[1]},
+        "two_robots",
+        _rest(starts, np.array([0.0, np.pi])),
+        graph,
+        goals,
+        {0: goals[0], 1: goals[1]},
         safe_distance=0.6,
     )
 
@@ -100,7 +104,9 @@ def random_scene(rng: np.random.Generator, n_agents: int = 6, n_obstacles: int =
     parents = np.array([rng.integers(0, k) for k in range(1, n_agents)], dtype=int)
     edges = np.column_stack([parents, np.arange(1, n_agents)]) if n_agents > 1 else np.zeros((0, 2), dtype=int)
     graph = FormationGraph.from_positions(goals, edges)
-    return Scenario("random", _rest(starts, rng.uniform(-np.pi, np.pi, n_agents)), graph, goals, {0: goals[0]}, obstacles)
+    return Scenario(
+        "random", _rest(starts, rng.uniform(-np.pi, np.pi, n_agents)), graph, goals, {0: goals[0]}, obstacles
+    )
 
 
 def _spread(rng, n, side, obstacles, center, min_gap=0.7, tries=10_000) -> np.ndarray:

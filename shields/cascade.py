@@ -10,7 +10,7 @@ from .barriers import barrier_rows, candidate_pairs, cartesian
 from .config import ShieldConfig
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
-from .unicycle import braking_input, unicycle_qp
+from .unicycle import braking_input, clip_to_limits, unicycle_qp
 
 
 def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.ndarray:
@@ -93,7 +93,10 @@ class CascadedCBFShield:
         t_fl = time.perf_counter()
         u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl)
         t_qp2 = time.perf_counter()
+        # intervention is measured against what the unshielded robot would do: FL of the nominal,
+        # saturated by its own actuators, so plain limit clipping does not count as the shield acting
         u_fl_nominal = u_fl if cfg.mode == "fl_qp2" else feedback_linearize(states, u_nominal, cfg)
+        u_fl_nominal = clip_to_limits(states, u_fl_nominal, cfg)
         info = self._info(rows, u, u_fl_nominal, qp1_status, qp1_slack, qp2_status, qp2_slack)
         info.update(
             u_nominal=u_nominal,
@@ -117,7 +120,7 @@ class CascadedCBFShield:
         t0 = time.perf_counter()
         rows = self._rows(states, obstacles)
         u, status, slack = self._qp2(rows, states, u_reference)
-        info = self._info(rows, u, u_reference, "skipped", 0.0, status, slack)
+        info = self._info(rows, u, clip_to_limits(states, u_reference, self.config), "skipped", 0.0, status, slack)
         info.update(u_reference=u_reference, u_qp2=u, solve_time={"total": time.perf_counter() - t0})
         return u, info
 

@@ -22,9 +22,12 @@ def feedback_linearize(states: np.ndarray, accel: np.ndarray, config: ShieldConf
 
     Near-singular robots (|v| < singular_speed) use (18)-(19): turn on the spot towards
     phi* = atan2(ay, ax) (the paper prints atan2(ax, ay); the heading of (ax, ay) is atan2(ay, ax))
-    with omega = k_p (phi* - phi), a = 0 until aligned within ``align_tolerance``, then
-    a = cos(phi) ax + sin(phi) ay (the first row of (10), positive once aligned), so a robot at
-    rest always starts forwards. A zero command leaves a = omega = 0.
+    with omega = k_p (phi* - phi) and, until aligned within ``align_tolerance``, a = 0 (18) for a
+    robot at rest. A robot inside the band that still rolls is brought to rest first,
+    a = -v / T_s (QP2 bounds it by a_max): with a = 0 it would keep its small speed while turning
+    and drift in circles around its goal. Once aligned, a = cos(phi) ax + sin(phi) ay (the first
+    row of (10), positive once aligned), so a robot at rest always starts forwards. A zero command
+    leaves omega = 0 and a = the same first row (zero for a zero command).
     """
     phi, v = states[:, 3], states[:, 2]
     c, s = np.cos(phi), np.sin(phi)
@@ -37,7 +40,7 @@ def feedback_linearize(states: np.ndarray, accel: np.ndarray, config: ShieldConf
     error = wrap_angle(np.arctan2(ay, ax) - phi)
     commanded = np.hypot(ax, ay) > 1e-9
     aligned = np.abs(error) <= config.align_tolerance
-    a_singular = np.where(aligned & commanded, along, 0.0)
+    a_singular = np.where(aligned | ~commanded, along, -v / config.dt)
     omega_singular = np.where(commanded, config.align_gain * error, 0.0)
 
     a = np.where(regular, along, a_singular)

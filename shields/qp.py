@@ -38,7 +38,7 @@ def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
     problem = qpsolvers.Problem(P, q, G, h, lb=lb, ub=ub)
     try:
         solution = qpsolvers.solve_problem(problem, solver=solver)
-    except Exception:  # noqa: BLE001 - any backend failure is a rung of the ladder, never a crash
+    except Exception:  # any backend failure is a rung of the ladder, never a crash
         return None
     if solution is None or not solution.found or solution.x is None:
         return None
