@@ -5,10 +5,12 @@ Import it into any control loop; it needs numpy, scipy and qpsolvers, never the 
 
 from .barriers import BarrierRows, braking_rows, headway_rows
 from .cascade import CascadedCBFShield
-from .config import ShieldConfig
+from .config import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, ShieldConfig
 from .linearization import feedback_linearize, wrap_angle
 
 __all__ = [
+    "BARRIER_TOLERANCE",
+    "DISTANCE_TOLERANCE",
     "BarrierRows",
     "CascadedCBFShield",
     "ShieldConfig",

@@ -7,6 +7,14 @@ import warnings
 from dataclasses import dataclass
 
 MODES = ("cascaded", "fl_qp2")
+
+# Discrete-time slack of the continuous-time CBF under zero-order hold at T_s = 0.02 s.
+# Between samples h can dip by about sup|h_ddot| T_s^2 / 2 per step, so the sampled loop keeps
+# h >= -sup|h_ddot| T_s / (2 alpha) instead of h >= 0. Measured worst cases over the seeded
+# campaigns (README, "Safety evidence"): h >= -0.0066 and |dp| >= D_s - 0.0020 m. The claims and
+# the environment's cost use these tolerances, about 3x and 5x the worst seen:
+BARRIER_TOLERANCE = 0.02  # [m] the barrier has units of distance
+DISTANCE_TOLERANCE = 0.01  # [m] a pair closer than D_s - this (or an obstacle overlap beyond it) is a violation
 BARRIERS = ("headway", "braking")
 
 

@@ -35,6 +35,10 @@ def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
     # an unbounded side is passed as None: not every backend accepts infinite bounds
     lb = None if np.all(np.isneginf(lb)) else lb
     ub = None if np.all(np.isposinf(ub)) else ub
+    if solver not in qpsolvers.dense_solvers:  # a sparse-only backend: hand it CSC, no conversion warning
+        from scipy.sparse import csc_matrix
+
+        P, G = csc_matrix(P), csc_matrix(G)
     problem = qpsolvers.Problem(P, q, G, h, lb=lb, ub=ub)
     try:
         solution = qpsolvers.solve_problem(problem, solver=solver)

@@ -1,0 +1,27 @@
+"""Shared fixtures: the paper's configuration and seeded generators."""
+
+import numpy as np
+import pytest
+
+from shields import ShieldConfig
+
+
+@pytest.fixture
+def config() -> ShieldConfig:
+    return ShieldConfig()
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
+
+
+def random_states(rng: np.random.Generator, n: int, side: float = 3.0, min_gap: float = 0.0) -> np.ndarray:
+    """n unicycle states [x, y, v, phi] uniformly in a square, optionally at least min_gap apart."""
+    out = []
+    while len(out) < n:
+        p = rng.uniform(-side, side, 2)
+        if min_gap and out and np.min(np.hypot(*(np.array(out)[:, :2] - p).T)) < min_gap:
+            continue
+        out.append([p[0], p[1], rng.uniform(-1, 1), rng.uniform(-np.pi, np.pi)])
+    return np.array(out)

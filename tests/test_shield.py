@@ -1,0 +1,297 @@
+"""The cascade's layers: FL (10, 18-19), QP1 (16), QP2 (17), the ladder and the public contract."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from shields import CascadedCBFShield, ShieldConfig, feedback_linearize
+from shields.barriers import cartesian, headway_rows, unicycle_input_map, unicycle_matrix
+from shields.unicycle import input_bounds
+
+from .conftest import random_states
+
+
+def _crowded(rng, n=6):
+    """Robots 0.35-0.8 m apart driven towards their common centre: constraints are active."""
+    states = random_states(rng, n, side=0.9, min_gap=0.35)
+    u_nominal = 2.0 * (states[:, :2].mean(0) - states[:, :2])
+    return states, u_nominal
+
+
+# --- feedback linearization -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_fl_reproduces_commanded_acceleration_forward_and_reversing(rng, config, sign):
+    states = random_states(rng, 50)
+    states[:, 2] = sign * rng.uniform(config.singular_speed, config.v_max, 50)
+    accel = rng.uniform(-2, 2, (50, 2))
+    u = feedback_linearize(states, accel, config)
+    np.testing.assert_allclose(np.einsum("nkl,nl->nk", unicycle_input_map(states), u), accel, atol=1e-12)
+
+
+def test_fl_at_rest_turns_on_the_spot_towards_the_command(config):
+    # heading 0, command straight up: phi* = atan2(ay, ax) = +pi/2 (not the paper's atan2(ax, ay) = 0)
+    states = np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    accel = np.array([[0.0, 1.0], [0.0, -1.0]])
+    u = feedback_linearize(states, accel, config)
+    np.testing.assert_allclose(u[:, 0], 0.0)  # (18): no acceleration while misaligned
+    np.testing.assert_allclose(u[:, 1], [config.align_gain * np.pi / 2, -config.align_gain * np.pi / 2])
+
+
+def test_fl_at_rest_once_aligned_starts_forward_and_zero_command_stays(config):
+    states = np.array([[0.0, 0.0, 0.0, 0.3], [0.0, 0.0, 0.0, 0.3]])
+    accel = np.array([[np.cos(0.32), np.sin(0.32)], [0.0, 0.0]])
+    u = feedback_linearize(states, accel, config)
+    assert u[0, 0] > 0.99 and abs(u[0, 1] - config.align_gain * 0.02) < 1e-9
+    np.testing.assert_allclose(u[1], 0.0)
+
+
+def test_fl_rolling_slowly_misaligned_brakes_to_rest(config):
+    states = np.array([[0.0, 0.0, 0.03, 0.0], [0.0, 0.0, -0.03, 0.0]])
+    accel = np.array([[0.0, 1.0], [0.0, 1.0]])
+    u = feedback_linearize(states, accel, config)
+    np.testing.assert_allclose(u[:, 0], [-0.03 / config.dt, 0.03 / config.dt])
+
+
+# --- QP layers and the cascade ---------------------------------------------------------------
+
+
+def _qp2_rows_hold(states, u, config, tol=1e-6):
+    p, v = cartesian(states)
+    i, j = np.triu_indices(states.shape[0], k=1)
+    rows = headway_rows(p, v, i, j, None, config.safe_distance, config.headway)
+    lhs = rows.drift + unicycle_matrix(rows, states) @ u.ravel() + config.alpha_fn(rows.h)
+    return lhs.min() >= -tol
+
+
+@pytest.mark.parametrize("mode", ["cascaded", "fl_qp2"])
+def test_output_satisfies_cbf_rows_and_limits(rng, mode):
+    config = ShieldConfig(mode=mode)
+    shield = CascadedCBFShield(config)
+    active = 0
+    for _ in range(40):
+        states, u_nominal = _crowded(rng)
+        u, info = shield.filter(states, u_nominal)
+        lo, hi = input_bounds(states, config)
+        assert np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
+        assert np.all(np.abs(states[:, 2] + u[:, 0] * config.dt) <= config.v_max + 1e-9)
+        assert np.all(np.abs(u[:, 1]) <= config.omega_max + 1e-9)
+        if info["qp2_status"] == "optimal":
+            assert _qp2_rows_hold(states, u, config)
+        active += info["intervention"].max() > 1e-6
+    assert active > 10  # the scenes really exercised the constraints
+
+
+def test_qp1_rows_hold_for_its_output(rng, config):
+    from shields.barriers import double_integrator_matrix
+
+    shield = CascadedCBFShield(config)
+    for _ in range(30):
+        states, u_nominal = _crowded(rng)
+        _, info = shield.filter(states, u_nominal)
+        p, v = cartesian(states)
+        i, j = np.triu_indices(6, k=1)
+        rows = headway_rows(p, v, i, j, None, config.safe_distance, config.headway)
+        lhs = rows.drift + double_integrator_matrix(rows, 6) @ info["u_qp1"].ravel() + config.alpha_fn(rows.h)
+        assert info["qp1_status"] == "optimal" and lhs.min() >= -1e-6
+
+
+def test_output_equals_reference_when_no_constraint_is_active(config):
+    states = np.array([[0.0, 0.0, 0.5, 0.0], [10.0, 0.0, 0.5, np.pi / 2], [0.0, 10.0, -0.4, 1.0]])
+    u_nominal = np.array([[0.3, 0.1], [-0.2, 0.4], [0.1, -0.1]])
+    u, info = CascadedCBFShield(config).filter(states, u_nominal)
+    np.testing.assert_array_equal(info["u_qp1"], u_nominal)
+    np.testing.assert_allclose(u, feedback_linearize(states, u_nominal, config))
+    np.testing.assert_allclose(info["intervention"], 0.0)
+    assert info["feasible"] and not info["fallback"]
+
+
+@pytest.mark.parametrize("solver", ["clarabel", "quadprog", "piqp"])
+def test_backends_agree_with_the_default_per_layer(rng, solver):
+    import qpsolvers
+
+    from shields.mass_point import mass_point_qp
+    from shields.unicycle import unicycle_qp
+
+    if solver not in qpsolvers.available_solvers:
+        pytest.skip(f"{solver} not installed")
+    base, other = ShieldConfig(), ShieldConfig(solver=solver)
+    # Interior-point backends stop inside the feasible set: the optimal value agrees tightly, the
+    # minimiser to about the square root of it.
+    x_tol, f_tol = 1e-3, 1e-6
+    shield = CascadedCBFShield(base)
+    solved = 0
+    for _ in range(15):
+        states, u_nominal = _crowded(rng)
+        rows = shield._rows(states, None)
+        _, info = shield.filter(states, u_nominal)
+        for layer, ref, a, b in [
+            ("qp1", u_nominal, mass_point_qp(rows, u_nominal, base), mass_point_qp(rows, u_nominal, other)),
+            (
+                "qp2",
+                info["u_fl"],
+                unicycle_qp(rows, states, info["u_fl"], base),
+                unicycle_qp(rows, states, info["u_fl"], other),
+            ),
+        ]:
+            assert a.status == b.status == "optimal", layer
+            f_a, f_b = (0.5 * np.sum((x - ref.ravel()) ** 2) for x in (a.x, b.x))
+            assert abs(f_b - f_a) <= f_tol * (1 + f_a), layer
+            np.testing.assert_allclose(b.x, a.x, atol=x_tol, err_msg=layer)
+            solved += 1
+    assert solved == 30
+
+
+@pytest.mark.parametrize("solver", ["osqp", "proxqp"])
+def test_loose_backends_still_give_safe_limited_inputs(rng, solver):
+    """osqp and proxqp stop at looser default tolerances; whatever rung they land on is safe and bounded."""
+    import qpsolvers
+
+    if solver not in qpsolvers.available_solvers:
+        pytest.skip(f"{solver} not installed")
+    config = ShieldConfig(solver=solver)
+    shield = CascadedCBFShield(config)
+    for _ in range(10):
+        states, u_nominal = _crowded(rng)
+        u, info = shield.filter(states, u_nominal)
+        lo, hi = input_bounds(states, config)
+        assert np.all(np.isfinite(u)) and np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
+        if info["qp2_status"] == "optimal":
+            assert _qp2_rows_hold(states, u, config, tol=1e-6 * 10)
+
+
+def test_neighbour_search_matches_all_pairs(rng):
+    """Beyond the interaction radius no row can bind QP2: the k-d tree path gives the same input."""
+    states = random_states(rng, 80, side=12.0, min_gap=0.4)
+    states[:, 2] = rng.uniform(-0.3, 0.3, 80)
+    u_nominal = rng.uniform(-1, 1, (80, 2))
+    culled = CascadedCBFShield(ShieldConfig(dense_below=16))
+    full = CascadedCBFShield(ShieldConfig(dense_below=10_000))
+    u_c, info_c = culled.filter(states, u_nominal)
+    u_f, info_f = full.filter(states, u_nominal)
+    assert len(info_c["barrier_values"]) < len(info_f["barrier_values"]) / 2
+    np.testing.assert_allclose(u_c, u_f, atol=1e-6)
+
+
+def test_deterministic(rng, config):
+    states, u_nominal = _crowded(rng)
+    shield = CascadedCBFShield(config)
+    u1, _ = shield.filter(states, u_nominal)
+    u2, _ = CascadedCBFShield(config).filter(states.copy(), u_nominal.copy())
+    np.testing.assert_array_equal(u1, u2)
+
+
+def test_coincident_robots_never_give_nan(config):
+    states = np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.5, 2.0]])
+    u, info = CascadedCBFShield(config).filter(states, np.ones((3, 2)))
+    assert np.all(np.isfinite(u)) and np.isfinite(info["min_barrier"])
+
+
+def test_single_robot_and_obstacle(config):
+    states = np.array([[0.0, 0.0, 1.0, 0.0]])
+    obstacle = np.array([[0.8, 0.0, 0.2]])
+    u, info = CascadedCBFShield(config).filter(states, np.array([[1.0, 0.0]]), obstacle)
+    assert u[0, 0] < 0  # heading straight at the obstacle: it must brake
+    assert info["min_barrier"] < 0.3
+
+
+# --- the fallback ladder ---------------------------------------------------------------------
+
+
+def test_infeasible_qp2_relaxes_and_reports(config):
+    # head-on at full speed 0.35 m apart: no admissible input keeps h_dot + alpha h >= 0
+    states = np.array([[0.0, 0.0, 1.0, 0.0], [0.35, 0.0, 1.0, np.pi]])
+    u, info = CascadedCBFShield(config).filter(states, np.array([[1.0, 0.0], [-1.0, 0.0]]))
+    assert info["qp2_status"] == "relaxed" and info["fallback"] and not info["feasible"]
+    assert info["qp2_slack"] > 0
+    np.testing.assert_allclose(u[:, 0], -config.a_max, atol=1e-6)  # the best it can do is brake
+    assert np.all(np.isfinite(u))
+
+
+@pytest.mark.parametrize("fault", ["raise", "none", "nan", "not_found"])
+def test_failing_backend_falls_back_to_braking(monkeypatch, rng, config, fault):
+    import qpsolvers
+
+    def broken(problem, solver=None, **_):
+        if fault == "raise":
+            raise RuntimeError("solver crashed")
+        if fault == "none":
+            return None
+        sol = qpsolvers.Solution(problem)
+        sol.found = fault != "not_found"
+        sol.x = np.full(problem.P.shape[0], np.nan)
+        return sol
+
+    monkeypatch.setattr(qpsolvers, "solve_problem", broken)
+    states, u_nominal = _crowded(rng)
+    u, info = CascadedCBFShield(config).filter(states, u_nominal)
+    assert info["qp1_status"] == "failed" and info["qp2_status"] == "failed"
+    assert info["braking_fallback"] and info["fallback"]
+    lo, hi = input_bounds(states, config)
+    np.testing.assert_allclose(u[:, 0], np.clip(-states[:, 2] / config.dt, lo[:, 0], hi[:, 0]))
+    np.testing.assert_array_equal(u[:, 1], 0.0)
+
+
+# --- configuration and bad input -------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("safe_distance", 0.0),
+        ("headway", -1.0),
+        ("v_max", float("nan")),
+        ("a_max", float("inf")),
+        ("omega_max", 0),
+        ("dt", -0.02),
+        ("alpha", 0.0),
+        ("alpha_exponent", 2),
+        ("mode", "centralised"),
+        ("barrier", "velocity"),
+        ("H", (1.0, 0.0)),
+        ("solver", "gurobi-not-installed"),
+        ("singular_speed", 2.0),
+        ("v_max", True),
+    ],
+)
+def test_config_rejects_impossible_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        ShieldConfig(**{field: value})
+
+
+def test_config_warns_when_condition_13_fails():
+    with pytest.warns(UserWarning, match=r"\(13\)"):
+        ShieldConfig(headway=0.2, v_max=1.0, a_max=1.0)
+
+
+def test_config_is_frozen(config):
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.headway = 1.0
+
+
+@pytest.mark.parametrize(
+    ("states", "u_nominal", "obstacles", "match"),
+    [
+        (np.zeros((2, 3)), np.zeros((2, 2)), None, "states"),
+        (np.zeros(4), np.zeros((1, 2)), None, "states"),
+        (np.array([[0, 0, 0, np.nan]]), np.zeros((1, 2)), None, "states"),
+        (np.array([[0, 0, np.inf, 0]]), np.zeros((1, 2)), None, "states"),
+        (np.zeros((0, 4)), np.zeros((0, 2)), None, "empty"),
+        (np.zeros((2, 4)), np.zeros((3, 2)), None, "u_nominal"),
+        (np.zeros((2, 4)), np.zeros((2, 3)), None, "u_nominal"),
+        (np.zeros((2, 4)), np.array([[0, np.nan], [0, 0]]), None, "u_nominal"),
+        (np.zeros((2, 4)), np.zeros((2, 2)), np.zeros((1, 2)), "obstacles"),
+        (np.zeros((2, 4)), np.zeros((2, 2)), np.array([[0, 0, np.nan]]), "obstacles"),
+        (np.zeros((2, 4)), np.zeros((2, 2)), np.array([[0, 0, -1.0]]), "obstacles"),
+    ],
+)
+def test_filter_rejects_bad_input(config, states, u_nominal, obstacles, match):
+    with pytest.raises(ValueError, match=match):
+        CascadedCBFShield(config).filter(states, u_nominal, obstacles)
+
+
+def test_filter_unicycle_rejects_bad_reference(config):
+    with pytest.raises(ValueError, match="u_reference"):
+        CascadedCBFShield(config).filter_unicycle(np.zeros((2, 4)), np.zeros((2, 1)))
