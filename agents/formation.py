@@ -54,7 +54,7 @@ class FormationGraph:
 
 @dataclass(frozen=True)
 class PDFormationController:
-    """u_NC = k D (e + e_dot) (15), plus an optional anchor term k_a ((p*_i - p_i) - v_i).
+    """u_NC = k D (e + e_dot) (15), plus an optional anchor term k_a ((p*_i - p_i) - v_i) and damping.
 
     The relative term alone leaves the formation's common motion undamped; anchoring one or more
     robots (``anchors``: index -> target position) makes the whole formation come to rest there.
@@ -67,10 +67,14 @@ class PDFormationController:
     """Robot index -> target position (2,) [m]."""
     anchor_gain: float = 1.0
     """k_a of the anchor term [1/s^2]."""
+    damping: float = 0.0
+    """k_d of an optional absolute damping -k_d v_i on every robot [1/s]; 0 is the paper's (15)."""
 
     def __post_init__(self) -> None:
         if not self.gain > 0 or not self.anchor_gain > 0:
             raise ValueError("gain and anchor_gain must be > 0")
+        if not self.damping >= 0:
+            raise ValueError(f"damping must be >= 0, got {self.damping}")
         for index in self.anchors:
             if not 0 <= int(index) < self.graph.n_agents:
                 raise ValueError(f"anchor index {index} is not an agent of the graph")
@@ -82,7 +86,7 @@ class PDFormationController:
         d = self.graph.incidence
         e = self.graph.error(positions)  # (E, 2)
         e_dot = -d.T @ velocities  # z_ref is constant
-        u = self.gain * d @ (e + e_dot)  # (N, 2)
+        u = self.gain * d @ (e + e_dot) - self.damping * velocities  # (N, 2)
         for index, target in self.anchors.items():
             u[index] += self.anchor_gain * (np.asarray(target) - positions[index] - velocities[index])
         return u

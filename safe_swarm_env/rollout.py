@@ -119,8 +119,18 @@ def rollout(
     )
 
 
-def scenario_policy(scenario: Scenario, gain: float = 1.0, anchor_gain: float = 1.0):
+# Gains of the default PD controller, tuned on billiard/random/line (formation in ~15-30 s):
+PD_GAIN = 2.0  # k of (15)
+PD_ANCHOR_GAIN = 3.0  # k_a of the anchor term
+PD_DAMPING = 0.5  # k_d of the absolute damping; 0 leaves the formation's common motion underdamped
+
+
+def scenario_policy(
+    scenario: Scenario, gain: float = PD_GAIN, anchor_gain: float = PD_ANCHOR_GAIN, damping: float = PD_DAMPING
+):
     """The paper's PD formation controller (15) for a scenario's graph and anchors."""
     from agents.formation import PDFormationController
 
-    return PDFormationController(scenario.graph, gain=gain, anchors=scenario.anchors, anchor_gain=anchor_gain)
+    return PDFormationController(
+        scenario.graph, gain=gain, anchors=scenario.anchors, anchor_gain=anchor_gain, damping=damping
+    )

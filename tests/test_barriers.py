@@ -47,10 +47,9 @@ def test_double_integrator_row_is_the_time_derivative_of_h(rng):
         predicted = rows.drift + double_integrator_matrix(rows, 4) @ acc.ravel()
         eps = 1e-6
 
-        def h_at(t):
-            return headway_rows(p + v * t + 0.5 * acc * t**2, v + acc * t, i, j, None, DS, TAU).h
-
-        np.testing.assert_allclose(predicted, (h_at(eps) - h_at(-eps)) / (2 * eps), rtol=1e-5, atol=1e-5)
+        later = headway_rows(p + v * eps + 0.5 * acc * eps**2, v + acc * eps, i, j, None, DS, TAU).h
+        earlier = headway_rows(p - v * eps + 0.5 * acc * eps**2, v - acc * eps, i, j, None, DS, TAU).h
+        np.testing.assert_allclose(predicted, (later - earlier) / (2 * eps), rtol=1e-5, atol=1e-5)
 
 
 def test_unicycle_input_map_gives_cartesian_acceleration(rng):
