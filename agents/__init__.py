@@ -1,5 +1,6 @@
 """Nominal policies: map what a robot observes to a Cartesian acceleration command."""
 
 from .formation import FormationGraph, PDFormationController, incidence_matrix
+from .policies import POLICIES, PDPolicy, make_policy
 
-__all__ = ["FormationGraph", "PDFormationController", "incidence_matrix"]
+__all__ = ["POLICIES", "FormationGraph", "PDFormationController", "PDPolicy", "incidence_matrix", "make_policy"]

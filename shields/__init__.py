@@ -7,6 +7,7 @@ from .barriers import BarrierRows, braking_rows, headway_rows
 from .cascade import CascadedCBFShield
 from .config import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, ShieldConfig
 from .linearization import feedback_linearize, wrap_angle
+from .wrappers import ShieldedPolicy, ShieldWrapper
 
 __all__ = [
     "BARRIER_TOLERANCE",
@@ -14,6 +15,8 @@ __all__ = [
     "BarrierRows",
     "CascadedCBFShield",
     "ShieldConfig",
+    "ShieldWrapper",
+    "ShieldedPolicy",
     "braking_rows",
     "feedback_linearize",
     "headway_rows",

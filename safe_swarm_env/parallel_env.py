@@ -1,0 +1,566 @@
+"""PettingZoo parallel environment of the shielded unicycle swarm: actions -> shield -> exact dynamics.
+
+Parallel from the start (no AEC conversion); the AEC view in ``aec.py`` wraps this class.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, fields, replace
+from typing import ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from shields import DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig, feedback_linearize, wrap_angle
+from shields.barriers import barrier_rows, candidate_pairs, cartesian
+from shields.unicycle import clip_to_limits
+
+from . import DEFAULT_MAX_STEPS, dynamics
+from .scenarios import SCENARIOS, Scenario, make_scenario
+
+SHIELDS = ("cascaded", "fl_qp2", "none")
+ACTION_TYPES = ("acceleration", "unicycle")
+DISTURBANCES = ("none", "bounded", "lag")
+AGENT_PREFIX = "robot_"
+
+# a command filter maps (states (N, 4), commands (N, 2), obstacles (M, 3) | None) to
+# (inputs (N, 2) [a, omega], info) with at least the info keys of ``_unshielded_info``
+CommandFilter = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], tuple[np.ndarray, dict]]
+
+_SHIELD_FIELDS = frozenset(f.name for f in fields(ShieldConfig)) - {"mode"}
+
+
+@dataclass(frozen=True)
+class EnvOptions:
+    """Options of ``SafeSwarmParallelEnv`` besides ``render_mode`` and the ``ShieldConfig`` overrides."""
+
+    scenario: str = "billiard"
+    """Named scene of SCENARIOS: billiard (Fig. 4), two_robots (Fig. 2), antipodal, random, line, circle."""
+    n_agents: int | None = None
+    """Number of robots for the scenarios that take it (not billiard, two_robots); None = scenario default."""
+    shield: str = "cascaded"
+    """"cascaded" (QP1 -> FL -> QP2), "fl_qp2" (FL -> QP2) or "none" (FL and actuator limits only)."""
+    action_type: str = "acceleration"
+    """"acceleration": Cartesian [a_x, a_y] [m/s^2] shielded by ``shield``; "unicycle": [a, omega] shielded by QP2."""
+    accel_bound: float | None = None
+    """|a_x|, |a_y| <= accel_bound [m/s^2] for acceleration actions; None = the shield's a_max."""
+    disturbance: str = "none"
+    """"none"; "bounded": additive w on x_dot, uniform in +-disturbance_bound; "lag": first-order actuator lag."""
+    disturbance_bound: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.05)
+    """Bound of w = [w_x, w_y (m/s), w_v (m/s^2), w_phi (rad/s)]; a number applies to all four."""
+    lag_time: float = 0.1
+    """Time constant of the actuator lag [s]: applied input follows the command as 1 - exp(-t / lag_time)."""
+    max_steps: int = DEFAULT_MAX_STEPS
+    """Truncation after this many steps (80 s of simulated time at dt = 0.02 s)."""
+    k_robots: int = 4
+    """Nearest robots in each observation (padded with zeros and a 0 flag)."""
+    k_obstacles: int = 3
+    """Nearest obstacles in each observation (padded)."""
+    goal_tolerance: float = 0.05
+    """Formation reached when every edge error and anchor error is at most this [m] ..."""
+    rest_speed: float = 0.05
+    """... and every robot is slower than this [m/s]."""
+    collision_tolerance: float = DISTANCE_TOLERANCE
+    """A pair closer than D_s - tolerance, or a robot deeper than tolerance in an obstacle, costs 1 [m]."""
+    success_bonus: float = 1.0
+    """Reward added on the step the formation is reached."""
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.scenario!r}; choose one of {SCENARIOS}")
+        for name, value, choices in (
+            ("shield", self.shield, SHIELDS),
+            ("action_type", self.action_type, ACTION_TYPES),
+            ("disturbance", self.disturbance, DISTURBANCES),
+        ):
+            if value not in choices:
+                raise ValueError(f"option {name} must be one of {choices}, got {value!r}")
+        if self.n_agents is not None and (not isinstance(self.n_agents, (int, np.integer)) or self.n_agents < 1):
+            raise ValueError(f"option n_agents must be a positive integer or None, got {self.n_agents!r}")
+        for name in ("max_steps", "k_robots", "k_obstacles"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < (name == "max_steps"):
+                raise ValueError(f"option {name} must be an integer >= {int(name == 'max_steps')}, got {value!r}")
+        positive = ["lag_time", "goal_tolerance", "rest_speed"] + ([] if self.accel_bound is None else ["accel_bound"])
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"option {name} must be a finite number > 0, got {value!r}")
+        for name in ("collision_tolerance", "success_bonus"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"option {name} must be a finite number >= 0, got {value!r}")
+        bound = (
+            np.broadcast_to(np.asarray(self.disturbance_bound, dtype=float), (4,))
+            if _is_numeric(self.disturbance_bound)
+            else None
+        )
+        if bound is None or not np.all(np.isfinite(bound)) or np.any(bound < 0):
+            raise ValueError(
+                f"option disturbance_bound must be one or four finite numbers >= 0, got {self.disturbance_bound!r}"
+            )
+        object.__setattr__(self, "disturbance_bound", tuple(float(b) for b in bound))
+
+
+def _is_numeric(value) -> bool:
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return array.ndim == 0 or array.shape == (4,)
+
+
+def parse_options(options: dict) -> tuple[EnvOptions, ShieldConfig]:
+    """Split keyword options into EnvOptions and ShieldConfig overrides; anything else is a ValueError naming it."""
+    env_names = {f.name for f in fields(EnvOptions)}
+    base = options.pop("shield_config", None)
+    if base is not None and not isinstance(base, ShieldConfig):
+        raise ValueError(f"option shield_config must be a ShieldConfig, got {type(base).__name__}")
+    if "mode" in options:
+        raise ValueError("option 'mode' is not accepted: choose the shield with shield='cascaded'|'fl_qp2'|'none'")
+    unknown = [k for k in options if k not in env_names and k not in _SHIELD_FIELDS]
+    if unknown:
+        known = sorted(env_names | _SHIELD_FIELDS | {"shield_config", "render_mode"})
+        hints = {k: difflib.get_close_matches(k, known, n=1) for k in unknown}
+        detail = "; ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
+        raise ValueError(f"unknown option {detail}; known options: {known}")
+    env_options = EnvOptions(**{k: v for k, v in options.items() if k in env_names})
+    overrides = {k: v for k, v in options.items() if k in _SHIELD_FIELDS}
+    config = replace(base if base is not None else ShieldConfig(), **overrides)
+    return env_options, config
+
+
+class SafeSwarmParallelEnv(ParallelEnv):
+    """N unicycle robots reach a formation; every command passes a cascaded CBF shield (paper Sec. IV).
+
+    Build with ``safe_swarm_env.parallel_env(**options)``; options are the fields of ``EnvOptions``
+    (scenario, n_agents, shield, action_type, accel_bound, disturbance, disturbance_bound, lag_time,
+    max_steps, k_robots, k_obstacles, goal_tolerance, rest_speed, collision_tolerance, success_bonus),
+    any ``ShieldConfig`` field except ``mode`` (e.g. ``headway=1.0``, ``dt=0.05``), ``shield_config``
+    (a base ShieldConfig) and ``render_mode``. A misspelt option is a ``ValueError`` naming it.
+    The scenario's own ``safe_distance`` (two_robots: 0.6 m) applies unless ``safe_distance`` is passed.
+
+    **Agents**: ``robot_0 .. robot_{N-1}``, all acting every step; they end together.
+
+    **State** (``state()``, ``state_space``): (N, 4) float64 rows ``[x, y, v, phi]``, agent order,
+    x, y [m], v [m/s] (signed, reversing allowed), phi [rad] in [-pi, pi).
+
+    **Observation** of robot i, float32, world frame, relative quantities are ``other - self``:
+
+    ======================  ==========  ==========================================================
+    slice                   units       content
+    ======================  ==========  ==========================================================
+    0:7     own             m, m/s, -   x, y, v cos phi, v sin phi, v, cos phi, sin phi
+    7:10    anchor          m, -        p*_i - p_i (x, y), 1 if i is anchored else 0 (then 0, 0)
+    10:10+5(N-1) formation  m, m/s, -   per other robot j (index order, j != i): the summed signed
+                                        edge error sum_k D_ik e_k (2), its rate sum_k D_ik e_dot_k
+                                        (2) over edges k joining i and j, and 1 if such an edge
+                                        exists; then u_PD_i = k (sum of the errors and rates) + the
+                                        anchor term reproduces (15)
+    next 5 k_robots         m, m/s, -   k nearest robots by distance: dx, dy, dvx, dvy, 1 (padding 0)
+    next 4 k_obstacles      m, -        k nearest obstacles by centre distance: dx, dy, radius, 1
+    ======================  ==========  ==========================================================
+
+    Size ``7 + 3 + 5 (N - 1) + 5 k_robots + 4 k_obstacles`` (billiard with defaults: 67). Bounds are
+    infinite except cos/sin in [-1, 1] and the 0/1 flags.
+
+    **Action** (float32 Box, per robot): ``action_type="acceleration"``: the nominal Cartesian
+    acceleration ``[a_x, a_y]`` [m/s^2] in ``[-accel_bound, accel_bound]^2`` (default a_max), passed
+    through the shield; ``"unicycle"``: ``[a, omega]`` [m/s^2, rad/s] in ``[-a_max, a_max] x
+    [-omega_max, omega_max]``, shielded by QP2 alone ("cascaded" and "fl_qp2" coincide there; no
+    mass-point layer exists for unicycle commands). With ``shield="none"`` acceleration commands go
+    through feedback linearization (10), (18)-(19) and every command through the actuator box only.
+    Out-of-bounds values are clipped to the action space; any finite float array of shape (2,) is
+    accepted; NaN/inf, a wrong shape, a missing or an unknown agent is a ``ValueError`` naming it.
+
+    **Dynamics**: exact zero-order-hold unicycle step (``dynamics.step``) of length dt; disturbance
+    "bounded" adds w ~ U(-b, b) (N, 4) to x_dot, drawn each step from the env's generator; "lag"
+    applies u_applied += (1 - exp(-dt / lag_time)) (u_shield - u_applied) (the shield does not know).
+
+    **Reward** (shared by all robots, cooperative): ``-dt * Phi`` with the formation error
+    ``Phi = (sum_k |e_k| + sum_a |p*_a - p_a|) / (E + A)`` [m] over the E formation edges and A
+    anchors after the step, plus ``success_bonus`` on the step the formation is reached. Safety is
+    not in the reward: it is the cost (safety-gymnasium convention).
+
+    **Termination**: every edge error and anchor error <= ``goal_tolerance`` (0.05 m) and every
+    ``|v| <= rest_speed`` (0.05 m/s); all robots terminate together. **Truncation**: ``max_steps``.
+
+    **infos[agent]** after each step: ``cost`` (1.0 if the robot is in a violation after the step:
+    a robot closer than D_s - collision_tolerance, or its centre within r + D_s/2 - tolerance of an
+    obstacle), ``min_distance`` (to the nearest robot, m, inf if alone), ``obstacle_clearance``
+    (centre distance - r - D_s/2 to the nearest obstacle, m, inf without obstacles),
+    ``min_barrier`` (smallest barrier h over the shield rows of the robot, at the state the shield
+    filtered), ``shield_intervention`` (|u - unshielded u|), ``shield_fallback`` (the QP ladder
+    relaxed or braked this step), ``shield_status`` (QP2 status), ``nominal_action`` (clipped
+    action, float64), ``applied_action`` ([a, omega] applied). ``reset`` gives the same keys.
+
+    **Randomness**: one ``np.random.Generator`` made by ``reset(seed=...)`` (kept when seed is None)
+    builds the scenario and draws every disturbance. ``reset(options={"states": (N, 4)})`` starts
+    from given states; other reset options are ignored (PettingZoo's API test passes arbitrary ones).
+
+    **Shield hook**: ``command_filter`` is the callable the env applies each step (see
+    ``CommandFilter``); ``shields.ShieldWrapper`` installs a shield there in an env built with
+    ``shield="none"``.
+
+    **Version history**: v0 (initial).
+    """
+
+    metadata: ClassVar[dict] = {
+        "name": "safe_swarm_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 25,
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, render_mode: str | None = None, **options) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        explicit_safe_distance = "safe_distance" in options
+        self.options, config = parse_options(dict(options))
+        opts = self.options
+        # a probe scene fixes N, the obstacle count and any scenario safe distance; reset rebuilds it seeded
+        probe = make_scenario(opts.scenario, np.random.default_rng(0), opts.n_agents)
+        if probe.safe_distance is not None and not explicit_safe_distance:
+            config = replace(config, safe_distance=probe.safe_distance)
+        if opts.shield != "none":
+            config = replace(config, mode=opts.shield)
+        self.shield_config = config
+        self.shield = opts.shield
+        self.action_type = opts.action_type
+        self.dt = config.dt
+        self.n = probe.n_agents
+        self.possible_agents = [f"{AGENT_PREFIX}{k}" for k in range(self.n)]
+        self.agents: list[str] = []
+        self.command_filter: CommandFilter = self._default_filter()
+
+        if opts.action_type == "acceleration":
+            bound = opts.accel_bound if opts.accel_bound is not None else config.a_max
+            low, high = np.array([-bound, -bound]), np.array([bound, bound])
+        else:
+            low, high = np.array([-config.a_max, -config.omega_max]), np.array([config.a_max, config.omega_max])
+        self._action_low, self._action_high = low, high
+        self._action_spaces = {
+            a: spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+            for a in self.possible_agents
+        }
+        self.obs_dim = 10 + 5 * (self.n - 1) + 5 * opts.k_robots + 4 * opts.k_obstacles
+        obs_low, obs_high = self._observation_bounds()
+        self._observation_spaces = {a: spaces.Box(obs_low, obs_high, dtype=np.float32) for a in self.possible_agents}
+        inf = np.inf
+        self.state_space = spaces.Box(
+            np.tile([-inf, -inf, -inf, -np.pi], (self.n, 1)),
+            np.tile([inf, inf, inf, np.pi], (self.n, 1)),
+            dtype=np.float64,
+        )
+        self._lag_keep = math.exp(-self.dt / opts.lag_time)
+        self._bound = np.array(opts.disturbance_bound)
+        self._rng: np.random.Generator | None = None
+        self.scenario: Scenario | None = None
+        self._states = probe.states
+        self._renderer = None
+        self._history: dict[str, list] = {}
+
+    # ------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self._action_spaces[agent]
+
+    def _observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        low, high = np.full(self.obs_dim, -np.inf, np.float32), np.full(self.obs_dim, np.inf, np.float32)
+        low[5:7], high[5:7] = -1, 1  # cos, sin
+        low[9], high[9] = 0, 1
+        flags = [10 + 5 * s + 4 for s in range(self.n - 1)]
+        start = 10 + 5 * (self.n - 1)
+        flags += [start + 5 * s + 4 for s in range(self.options.k_robots)]
+        start += 5 * self.options.k_robots
+        flags += [start + 4 * s + 3 for s in range(self.options.k_obstacles)]
+        low[flags], high[flags] = 0, 1
+        return low, high
+
+    # ------------------------------------------------------------------ filter
+    def _default_filter(self) -> CommandFilter:
+        if self.shield == "none":
+            config = self.shield_config
+            if self.action_type == "acceleration":
+                return lambda s, u, o: _unshielded(
+                    s, clip_to_limits(s, feedback_linearize(s, u, config), config), o, config
+                )
+            return lambda s, u, o: _unshielded(s, clip_to_limits(s, u, config), o, config)
+        shield = CascadedCBFShield(self.shield_config)
+        return shield.filter if self.action_type == "acceleration" else shield.filter_unicycle
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None or self._rng is None:
+            self._rng = np.random.default_rng(seed)
+        scenario = make_scenario(self.options.scenario, self._rng, self.options.n_agents)
+        states = scenario.states.copy()
+        if options and "states" in options:
+            states = np.array(options["states"], dtype=np.float64)
+            if states.shape != (self.n, 4) or not np.all(np.isfinite(states)):
+                raise ValueError(f"reset option states must be a finite ({self.n}, 4) array, got shape {states.shape}")
+        states[:, 3] = wrap_angle(states[:, 3])
+        self.scenario = replace(scenario, states=states.copy())
+        self._states = states
+        self._obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
+        self._prepare_graph(scenario)
+        self._applied = np.zeros((self.n, 2))
+        self.steps = 0
+        self.agents = self.possible_agents[:]
+        rows = self._rows(states)
+        h_agent = _per_agent_min(rows.h, rows.i, rows.j, self.n)
+        obs, dmin, clearance = self._observe(states)
+        cost = self._cost(dmin, clearance)
+        zeros = np.zeros((self.n, 2))
+        infos = self._infos(cost, dmin, clearance, h_agent, np.zeros(self.n), False, "skipped", zeros, zeros)
+        if self.render_mode is not None:
+            self._history = {"positions": [states[:, :2].copy()], "min_barrier": [], "intervention": []}
+        return {a: obs[k] for k, a in enumerate(self.agents)}, infos
+
+    def _prepare_graph(self, scenario: Scenario) -> None:
+        """Index arrays of the formation graph for the vectorized observation and reward."""
+        graph = scenario.graph
+        self._tail, self._head, self._offsets = graph.edges[:, 0], graph.edges[:, 1], graph.offsets
+        self._anchor_idx = np.array(sorted(scenario.anchors), dtype=int)
+        self._anchor_pos = np.array([scenario.anchors[k] for k in self._anchor_idx], dtype=float).reshape(-1, 2)
+        n = self.n
+        self._offdiag = ~np.eye(n, dtype=bool)
+        present = np.zeros((n, n))
+        present[self._head, self._tail] = 1.0
+        present[self._tail, self._head] = 1.0
+        self._edge_present = present[self._offdiag].reshape(n, n - 1, 1)
+        self._anchor_obs = np.zeros((n, 3))
+        self._anchor_obs[self._anchor_idx, 2] = 1.0
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("step() called without a running episode: call reset() first")
+        commands = self._commands(actions)
+        states = self._states
+        u, info = self.command_filter(states, commands, self._obstacles)
+        if self.options.disturbance == "lag":
+            u = self._lag_keep * self._applied + (1.0 - self._lag_keep) * u
+        self._applied = u
+        w = self._rng.uniform(-self._bound, self._bound, (self.n, 4)) if self.options.disturbance == "bounded" else None
+        states = dynamics.step(states, u, self.dt, w)
+        self._states = states
+        self.steps += 1
+
+        h_agent = _per_agent_min(
+            info["barrier_values"], info["barrier_pairs"][:, 0], info["barrier_pairs"][:, 1], self.n
+        )
+        obs, dmin, clearance = self._observe(states)
+        cost = self._cost(dmin, clearance)
+        phi, reached = self._formation(states)
+        reward = -self.dt * phi + (self.options.success_bonus if reached else 0.0)
+        truncated = self.steps >= self.options.max_steps
+        infos = self._infos(
+            cost,
+            dmin,
+            clearance,
+            h_agent,
+            info["intervention"],
+            bool(info["fallback"]),
+            info["qp2_status"],
+            commands,
+            u,
+        )
+        agents = self.agents
+        observations = {a: obs[k] for k, a in enumerate(agents)}
+        rewards = dict.fromkeys(agents, float(reward))
+        terminations = dict.fromkeys(agents, reached)
+        truncations = dict.fromkeys(agents, truncated and not reached)
+        if reached or truncated:
+            self.agents = []
+        if self.render_mode is not None:
+            self._history["positions"].append(states[:, :2].copy())
+            self._history["min_barrier"].append(float(np.min(h_agent)))
+            self._history["intervention"].append(float(np.max(info["intervention"])))
+            if self.render_mode == "human":
+                self.render()
+        return observations, rewards, terminations, truncations, infos
+
+    def _commands(self, actions: dict) -> np.ndarray:
+        """Stack, check and clip the per-agent actions into commands (N, 2) float64."""
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
+        if len(actions) != len(self.agents) or any(a not in actions for a in self.agents):
+            missing = [a for a in self.agents if a not in actions]
+            extra = [a for a in actions if a not in self.agents]
+            raise ValueError(f"actions must cover exactly the live agents; missing {missing}, unknown {extra}")
+        commands = np.empty((self.n, 2))
+        for k, agent in enumerate(self.agents):
+            try:
+                action = np.asarray(actions[agent], dtype=np.float64)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"action of {agent!r} is not a numeric array: {actions[agent]!r}") from err
+            if action.shape != (2,):
+                raise ValueError(f"action of {agent!r} must have shape (2,), got {action.shape}")
+            commands[k] = action
+        if not np.all(np.isfinite(commands)):
+            bad = self.agents[int(np.flatnonzero(~np.isfinite(commands).all(axis=1))[0])]
+            raise ValueError(f"action of {bad!r} contains NaN or inf: {actions[bad]!r}")
+        return np.clip(commands, self._action_low, self._action_high)
+
+    # ------------------------------------------------------------------ measurements
+    def _rows(self, states: np.ndarray):
+        cfg = self.shield_config
+        positions, velocities = cartesian(states)
+        i, j = candidate_pairs(positions, None, cfg.dense_below)
+        return barrier_rows(
+            cfg.barrier, positions, velocities, i, j, self._obstacles, cfg.safe_distance, cfg.headway, cfg.a_max
+        )
+
+    def _observe(self, states: np.ndarray):
+        """Observations (N, obs_dim) float32, nearest-robot distance (N,) and obstacle clearance (N,)."""
+        n, opts = self.n, self.options
+        p = states[:, :2]
+        c, s = np.cos(states[:, 3]), np.sin(states[:, 3])
+        vel = states[:, 2:3] * np.stack([c, s], axis=1)  # (N, 2)
+        own = np.column_stack([p, vel, states[:, 2], c, s])  # (N, 7)
+        anchor = self._anchor_obs.copy()
+        anchor[self._anchor_idx, :2] = self._anchor_pos - p[self._anchor_idx]
+
+        # formation slots: robot h of edge (t, h) sees +e, robot t sees -e (signs of the incidence D)
+        e = self._offsets - (p[self._head] - p[self._tail])  # (E, 2)
+        e_dot = vel[self._tail] - vel[self._head]  # (E, 2)
+        slots = np.zeros((n, n, 4))
+        ee = np.concatenate([e, e_dot], axis=1)  # (E, 4)
+        np.add.at(slots, (self._head, self._tail), ee)
+        np.add.at(slots, (self._tail, self._head), -ee)
+        formation = np.concatenate([slots[self._offdiag].reshape(n, n - 1, 4), self._edge_present], axis=2)
+
+        dp = p[None, :, :] - p[:, None, :]  # (N, N, 2) other - self
+        dist = np.hypot(dp[..., 0], dp[..., 1])
+        np.fill_diagonal(dist, np.inf)
+        dmin = dist.min(axis=1) if n > 1 else np.full(n, np.inf)
+        near = np.zeros((n, opts.k_robots, 5))
+        k = min(opts.k_robots, n - 1)
+        if k:
+            order = np.argsort(dist, axis=1, kind="stable")[:, :k]  # (N, k)
+            rows = np.arange(n)[:, None]
+            near[:, :k, :2] = dp[rows, order]
+            near[:, :k, 2:4] = vel[order] - vel[:, None, :]
+            near[:, :k, 4] = 1.0
+
+        obstacles = np.zeros((n, opts.k_obstacles, 4))
+        clearance = np.full(n, np.inf)
+        if self._obstacles is not None:
+            op = self._obstacles[None, :, :2] - p[:, None, :]  # (N, M, 2)
+            od = np.hypot(op[..., 0], op[..., 1])
+            clearance = (od - self._obstacles[:, 2] - self.shield_config.safe_distance / 2).min(axis=1)
+            k = min(opts.k_obstacles, self._obstacles.shape[0])
+            if k:
+                order = np.argsort(od, axis=1, kind="stable")[:, :k]
+                rows = np.arange(n)[:, None]
+                obstacles[:, :k, :2] = op[rows, order]
+                obstacles[:, :k, 2] = self._obstacles[order, 2]
+                obstacles[:, :k, 3] = 1.0
+        obs = np.concatenate(
+            [own, anchor, formation.reshape(n, -1), near.reshape(n, -1), obstacles.reshape(n, -1)], axis=1
+        ).astype(np.float32)
+        return obs, dmin, clearance
+
+    def _cost(self, dmin: np.ndarray, clearance: np.ndarray) -> np.ndarray:
+        tol = self.options.collision_tolerance
+        return ((dmin < self.shield_config.safe_distance - tol) | (clearance < -tol)).astype(np.float64)
+
+    def _formation(self, states: np.ndarray) -> tuple[float, bool]:
+        """Formation error Phi [m] of the reward and whether the formation is reached, at rest."""
+        p = states[:, :2]
+        edge = np.hypot(*(self._offsets - (p[self._head] - p[self._tail])).T)
+        anchor = np.hypot(*(self._anchor_pos - p[self._anchor_idx]).T)
+        errors = np.concatenate([edge, anchor])
+        phi = float(errors.mean()) if errors.size else 0.0
+        tol = self.options.goal_tolerance
+        reached = bool(errors.max(initial=0.0) <= tol and np.abs(states[:, 2]).max() <= self.options.rest_speed)
+        return phi, reached
+
+    def _infos(self, cost, dmin, clearance, h_agent, intervention, fallback, status, nominal, applied) -> dict:
+        return {
+            a: {
+                "cost": float(cost[k]),
+                "min_distance": float(dmin[k]),
+                "obstacle_clearance": float(clearance[k]),
+                "min_barrier": float(h_agent[k]),
+                "shield_intervention": float(intervention[k]),
+                "shield_fallback": fallback,
+                "shield_status": status,
+                "nominal_action": nominal[k].copy(),
+                "applied_action": applied[k].copy(),
+            }
+            for k, a in enumerate(self.possible_agents)
+        }
+
+    # ------------------------------------------------------------------ API
+    def state(self) -> np.ndarray:
+        """Joint state (N, 4) float64, rows [x, y, v, phi] in agent order (a copy)."""
+        return self._states.copy()
+
+    @property
+    def obstacles(self) -> np.ndarray:
+        """Obstacles (M, 3) [x, y, r] of the current scene."""
+        return self.scenario.obstacles if self.scenario is not None else np.zeros((0, 3))
+
+    @property
+    def history(self) -> dict:
+        """Positions, min barrier and max intervention per step, kept only when rendering."""
+        return self._history
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        if self._renderer is None:
+            from .render import SwarmRenderer
+
+            self._renderer = SwarmRenderer(human=self.render_mode == "human", fps=self.metadata["render_fps"])
+        frame = self._renderer.draw(self)
+        return frame if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def _per_agent_min(h: np.ndarray, i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
+    """Smallest barrier value (N,) over the rows each robot takes part in; inf for a robot in none."""
+    out = np.full(n, np.inf)
+    np.minimum.at(out, i, h)
+    robot = j >= 0
+    np.minimum.at(out, j[robot], h[robot])
+    return out
+
+
+def _unshielded(states, u, obstacles, config: ShieldConfig) -> tuple[np.ndarray, dict]:
+    """The "none" filter's info: the shield's keys with nothing solved, barriers measured for the info."""
+    positions, velocities = cartesian(states)
+    i, j = candidate_pairs(positions, None, config.dense_below)
+    rows = barrier_rows(
+        config.barrier, positions, velocities, i, j, obstacles, config.safe_distance, config.headway, config.a_max
+    )
+    return u, _unshielded_info(rows, states.shape[0])
+
+
+def _unshielded_info(rows, n: int) -> dict:
+    return {
+        "min_barrier": float(rows.h.min(initial=np.inf)),
+        "barrier_values": rows.h,
+        "barrier_pairs": np.stack([rows.i, rows.j], axis=1),
+        "qp1_status": "skipped",
+        "qp2_status": "skipped",
+        "feasible": True,
+        "fallback": False,
+        "braking_fallback": False,
+        "intervention": np.zeros(n),
+    }
+
+
+__all__ = ["ACTION_TYPES", "DISTURBANCES", "SHIELDS", "EnvOptions", "SafeSwarmParallelEnv", "parse_options"]
