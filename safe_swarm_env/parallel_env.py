@@ -287,12 +287,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
     # ------------------------------------------------------------------ filter
     def _default_filter(self) -> CommandFilter:
         if self.shield == "none":
-            config = self.shield_config
-            if self.action_type == "acceleration":
-                return lambda s, u, o: _unshielded(
-                    s, clip_to_limits(s, feedback_linearize(s, u, config), config), o, config
-                )
-            return lambda s, u, o: _unshielded(s, clip_to_limits(s, u, config), o, config)
+            return UnshieldedFilter(self.shield_config, self.n, linearize=self.action_type == "acceleration")
         shield = CascadedCBFShield(self.shield_config)
         return shield.filter if self.action_type == "acceleration" else shield.filter_unicycle
 
@@ -314,9 +309,10 @@ class SafeSwarmParallelEnv(ParallelEnv):
         self._applied = np.zeros((self.n, 2))
         self.steps = 0
         self.agents = self.possible_agents[:]
+        self._live = set(self.agents)
         rows = self._rows(states)
         h_agent = _per_agent_min(rows.h, rows.i, rows.j, self.n)
-        obs, dmin, clearance = self._observe(states)
+        obs, dmin, clearance, _, _ = self._observe(states)
         cost = self._cost(dmin, clearance)
         zeros = np.zeros((self.n, 2))
         infos = self._infos(cost, dmin, clearance, h_agent, np.zeros(self.n), False, "skipped", zeros, zeros)
@@ -325,19 +321,39 @@ class SafeSwarmParallelEnv(ParallelEnv):
         return {a: obs[k] for k, a in enumerate(self.agents)}, infos
 
     def _prepare_graph(self, scenario: Scenario) -> None:
-        """Index arrays of the formation graph for the vectorized observation and reward."""
-        graph = scenario.graph
+        """Index arrays and scatter matrices of the scene, so each step's observation is a few array ops."""
+        graph, n, opts = scenario.graph, self.n, self.options
         self._tail, self._head, self._offsets = graph.edges[:, 0], graph.edges[:, 1], graph.offsets
         self._anchor_idx = np.array(sorted(scenario.anchors), dtype=int)
         self._anchor_pos = np.array([scenario.anchors[k] for k in self._anchor_idx], dtype=float).reshape(-1, 2)
-        n = self.n
-        self._offdiag = ~np.eye(n, dtype=bool)
+        offdiag = ~np.eye(n, dtype=bool)
+        # slot (i, j) of robot i's formation block sums D_ik e_k over the edges k joining i and j:
+        # robot head of edge (tail, head) sees +e, robot tail sees -e; scatter (N (N-1), E) does it
+        slot = np.full((n, n), -1)
+        slot[offdiag] = np.arange(n * (n - 1))
+        scatter = np.zeros((n * (n - 1), graph.edges.shape[0]))
+        edges = np.arange(graph.edges.shape[0])
+        np.add.at(scatter, (slot[self._head, self._tail], edges), 1.0)
+        np.add.at(scatter, (slot[self._tail, self._head], edges), -1.0)
+        self._scatter = scatter
         present = np.zeros((n, n))
-        present[self._head, self._tail] = 1.0
-        present[self._tail, self._head] = 1.0
-        self._edge_present = present[self._offdiag].reshape(n, n - 1, 1)
-        self._anchor_obs = np.zeros((n, 3))
-        self._anchor_obs[self._anchor_idx, 2] = 1.0
+        present[self._head, self._tail] = present[self._tail, self._head] = 1.0
+        block = np.zeros((n, n - 1, 5), dtype=np.float32)
+        block[..., 4] = present[offdiag].reshape(n, n - 1)
+        self._formation_block = block
+        self._anchor_block = np.zeros((n, 3), dtype=np.float32)
+        self._anchor_block[self._anchor_idx, 2] = 1.0
+        self._near_robots = min(opts.k_robots, n - 1)
+        obstacles = scenario.obstacles
+        self._near_obstacles = min(opts.k_obstacles, obstacles.shape[0])
+        self._obstacle_keep = obstacles[:, 2] + self.shield_config.safe_distance / 2  # (M,)
+        self._rows_index = np.arange(n)[:, None]
+        d = self.obs_dim
+        self._slices = {
+            "formation": slice(10, 10 + 5 * (n - 1)),
+            "robots": slice(10 + 5 * (n - 1), 10 + 5 * (n - 1) + 5 * opts.k_robots),
+            "obstacles": slice(d - 4 * opts.k_obstacles, d),
+        }
 
     def step(self, actions: dict):
         if not self.agents:
@@ -356,9 +372,8 @@ class SafeSwarmParallelEnv(ParallelEnv):
         h_agent = _per_agent_min(
             info["barrier_values"], info["barrier_pairs"][:, 0], info["barrier_pairs"][:, 1], self.n
         )
-        obs, dmin, clearance = self._observe(states)
+        obs, dmin, clearance, phi, reached = self._observe(states)
         cost = self._cost(dmin, clearance)
-        phi, reached = self._formation(states)
         reward = -self.dt * phi + (self.options.success_bonus if reached else 0.0)
         truncated = self.steps >= self.options.max_steps
         infos = self._infos(
@@ -391,23 +406,30 @@ class SafeSwarmParallelEnv(ParallelEnv):
         """Stack, check and clip the per-agent actions into commands (N, 2) float64."""
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
-        if len(actions) != len(self.agents) or any(a not in actions for a in self.agents):
+        if actions.keys() != self._live:
             missing = [a for a in self.agents if a not in actions]
-            extra = [a for a in actions if a not in self.agents]
+            extra = [a for a in actions if a not in self._live]
             raise ValueError(f"actions must cover exactly the live agents; missing {missing}, unknown {extra}")
-        commands = np.empty((self.n, 2))
-        for k, agent in enumerate(self.agents):
+        try:  # fast path: one conversion; a failure is diagnosed per agent below
+            commands = np.array([actions[a] for a in self.agents], dtype=np.float64)
+        except (TypeError, ValueError):
+            commands = None
+        if commands is None or commands.shape != (self.n, 2) or not np.isfinite(commands).all():
+            self._diagnose(actions)
+        return np.clip(commands, self._action_low, self._action_high)
+
+    def _diagnose(self, actions: dict) -> None:
+        """Raise the ValueError that names the first agent with a bad action."""
+        for agent in self.agents:
             try:
                 action = np.asarray(actions[agent], dtype=np.float64)
             except (TypeError, ValueError) as err:
                 raise ValueError(f"action of {agent!r} is not a numeric array: {actions[agent]!r}") from err
             if action.shape != (2,):
                 raise ValueError(f"action of {agent!r} must have shape (2,), got {action.shape}")
-            commands[k] = action
-        if not np.all(np.isfinite(commands)):
-            bad = self.agents[int(np.flatnonzero(~np.isfinite(commands).all(axis=1))[0])]
-            raise ValueError(f"action of {bad!r} contains NaN or inf: {actions[bad]!r}")
-        return np.clip(commands, self._action_low, self._action_high)
+            if not np.all(np.isfinite(action)):
+                raise ValueError(f"action of {agent!r} contains NaN or inf: {actions[agent]!r}")
+        raise ValueError("actions could not be stacked into (N, 2)")  # unreachable for valid single actions
 
     # ------------------------------------------------------------------ measurements
     def _rows(self, states: np.ndarray):
@@ -419,69 +441,61 @@ class SafeSwarmParallelEnv(ParallelEnv):
         )
 
     def _observe(self, states: np.ndarray):
-        """Observations (N, obs_dim) float32, nearest-robot distance (N,) and obstacle clearance (N,)."""
-        n, opts = self.n, self.options
-        p = states[:, :2]
+        """Observations (N, obs_dim) float32, nearest-robot distance (N,), obstacle clearance (N,),
+        formation error Phi [m] and whether the formation is reached at rest."""
+        n, sl = self.n, self._slices
+        p, v = states[:, :2], states[:, 2]
         c, s = np.cos(states[:, 3]), np.sin(states[:, 3])
-        vel = states[:, 2:3] * np.stack([c, s], axis=1)  # (N, 2)
-        own = np.column_stack([p, vel, states[:, 2], c, s])  # (N, 7)
-        anchor = self._anchor_obs.copy()
-        anchor[self._anchor_idx, :2] = self._anchor_pos - p[self._anchor_idx]
+        vel = np.empty((n, 2))
+        vel[:, 0], vel[:, 1] = v * c, v * s
+        obs = np.zeros((n, self.obs_dim), dtype=np.float32)
+        obs[:, 0:2], obs[:, 2:4], obs[:, 4], obs[:, 5], obs[:, 6] = p, vel, v, c, s
+        anchor_error = self._anchor_pos - p[self._anchor_idx]  # (A, 2)
+        obs[:, 7:10] = self._anchor_block
+        obs[self._anchor_idx, 7:9] = anchor_error
 
-        # formation slots: robot h of edge (t, h) sees +e, robot t sees -e (signs of the incidence D)
         e = self._offsets - (p[self._head] - p[self._tail])  # (E, 2)
-        e_dot = vel[self._tail] - vel[self._head]  # (E, 2)
-        slots = np.zeros((n, n, 4))
-        ee = np.concatenate([e, e_dot], axis=1)  # (E, 4)
-        np.add.at(slots, (self._head, self._tail), ee)
-        np.add.at(slots, (self._tail, self._head), -ee)
-        formation = np.concatenate([slots[self._offdiag].reshape(n, n - 1, 4), self._edge_present], axis=2)
+        block = self._formation_block.copy()
+        block[..., :2] = (self._scatter @ e).reshape(n, n - 1, 2)
+        block[..., 2:4] = (self._scatter @ (vel[self._tail] - vel[self._head])).reshape(n, n - 1, 2)
+        obs[:, sl["formation"]] = block.reshape(n, -1)
 
         dp = p[None, :, :] - p[:, None, :]  # (N, N, 2) other - self
-        dist = np.hypot(dp[..., 0], dp[..., 1])
-        np.fill_diagonal(dist, np.inf)
-        dmin = dist.min(axis=1) if n > 1 else np.full(n, np.inf)
-        near = np.zeros((n, opts.k_robots, 5))
-        k = min(opts.k_robots, n - 1)
+        dist = np.sqrt(dp[..., 0] ** 2 + dp[..., 1] ** 2)
+        dist.flat[:: n + 1] = np.inf
+        dmin = dist.min(axis=1)
+        k = self._near_robots
         if k:
             order = np.argsort(dist, axis=1, kind="stable")[:, :k]  # (N, k)
-            rows = np.arange(n)[:, None]
-            near[:, :k, :2] = dp[rows, order]
+            near = np.zeros((n, self.options.k_robots, 5))
+            near[:, :k, :2] = dp[self._rows_index, order]
             near[:, :k, 2:4] = vel[order] - vel[:, None, :]
             near[:, :k, 4] = 1.0
+            obs[:, sl["robots"]] = near.reshape(n, -1)
 
-        obstacles = np.zeros((n, opts.k_obstacles, 4))
         clearance = np.full(n, np.inf)
-        if self._obstacles is not None:
+        k = self._near_obstacles
+        if k:
             op = self._obstacles[None, :, :2] - p[:, None, :]  # (N, M, 2)
-            od = np.hypot(op[..., 0], op[..., 1])
-            clearance = (od - self._obstacles[:, 2] - self.shield_config.safe_distance / 2).min(axis=1)
-            k = min(opts.k_obstacles, self._obstacles.shape[0])
-            if k:
-                order = np.argsort(od, axis=1, kind="stable")[:, :k]
-                rows = np.arange(n)[:, None]
-                obstacles[:, :k, :2] = op[rows, order]
-                obstacles[:, :k, 2] = self._obstacles[order, 2]
-                obstacles[:, :k, 3] = 1.0
-        obs = np.concatenate(
-            [own, anchor, formation.reshape(n, -1), near.reshape(n, -1), obstacles.reshape(n, -1)], axis=1
-        ).astype(np.float32)
-        return obs, dmin, clearance
+            od = np.sqrt(op[..., 0] ** 2 + op[..., 1] ** 2)
+            clearance = (od - self._obstacle_keep).min(axis=1)
+            order = np.argsort(od, axis=1, kind="stable")[:, :k]
+            near = np.zeros((n, self.options.k_obstacles, 4))
+            near[:, :k, :2] = op[self._rows_index, order]
+            near[:, :k, 2] = self._obstacles[order, 2]
+            near[:, :k, 3] = 1.0
+            obs[:, sl["obstacles"]] = near.reshape(n, -1)
+
+        errors = np.concatenate([np.sqrt((e**2).sum(axis=1)), np.sqrt((anchor_error**2).sum(axis=1))])
+        phi = float(errors.mean()) if errors.size else 0.0
+        reached = bool(
+            errors.max(initial=0.0) <= self.options.goal_tolerance and np.abs(v).max() <= self.options.rest_speed
+        )
+        return obs, dmin, clearance, phi, reached
 
     def _cost(self, dmin: np.ndarray, clearance: np.ndarray) -> np.ndarray:
         tol = self.options.collision_tolerance
         return ((dmin < self.shield_config.safe_distance - tol) | (clearance < -tol)).astype(np.float64)
-
-    def _formation(self, states: np.ndarray) -> tuple[float, bool]:
-        """Formation error Phi [m] of the reward and whether the formation is reached, at rest."""
-        p = states[:, :2]
-        edge = np.hypot(*(self._offsets - (p[self._head] - p[self._tail])).T)
-        anchor = np.hypot(*(self._anchor_pos - p[self._anchor_idx]).T)
-        errors = np.concatenate([edge, anchor])
-        phi = float(errors.mean()) if errors.size else 0.0
-        tol = self.options.goal_tolerance
-        reached = bool(errors.max(initial=0.0) <= tol and np.abs(states[:, 2]).max() <= self.options.rest_speed)
-        return phi, reached
 
     def _infos(self, cost, dmin, clearance, h_agent, intervention, fallback, status, nominal, applied) -> dict:
         return {
@@ -539,28 +553,43 @@ def _per_agent_min(h: np.ndarray, i: np.ndarray, j: np.ndarray, n: int) -> np.nd
     return out
 
 
-def _unshielded(states, u, obstacles, config: ShieldConfig) -> tuple[np.ndarray, dict]:
-    """The "none" filter's info: the shield's keys with nothing solved, barriers measured for the info."""
-    positions, velocities = cartesian(states)
-    i, j = candidate_pairs(positions, None, config.dense_below)
-    rows = barrier_rows(
-        config.barrier, positions, velocities, i, j, obstacles, config.safe_distance, config.headway, config.a_max
-    )
-    return u, _unshielded_info(rows, states.shape[0])
+class UnshieldedFilter:
+    """The ``shield="none"`` command filter: FL (10), (18)-(19) for acceleration commands, then the
+    actuator box; no safety. Its info has the shield's keys, nothing solved, barriers measured."""
+
+    def __init__(self, config: ShieldConfig, n_agents: int, linearize: bool = True) -> None:
+        self.config, self.linearize = config, linearize
+        self._i, self._j = np.triu_indices(n_agents, k=1)
+        self._n = n_agents
+
+    def __call__(self, states: np.ndarray, commands: np.ndarray, obstacles: np.ndarray | None):
+        cfg = self.config
+        u = feedback_linearize(states, commands, cfg) if self.linearize else commands
+        u = clip_to_limits(states, u, cfg)
+        positions, velocities = cartesian(states)
+        rows = barrier_rows(
+            cfg.barrier, positions, velocities, self._i, self._j, obstacles, cfg.safe_distance, cfg.headway, cfg.a_max
+        )
+        info = {
+            "min_barrier": float(rows.h.min(initial=np.inf)),
+            "barrier_values": rows.h,
+            "barrier_pairs": np.stack([rows.i, rows.j], axis=1),
+            "qp1_status": "skipped",
+            "qp2_status": "skipped",
+            "feasible": True,
+            "fallback": False,
+            "braking_fallback": False,
+            "intervention": np.zeros(self._n),
+        }
+        return u, info
 
 
-def _unshielded_info(rows, n: int) -> dict:
-    return {
-        "min_barrier": float(rows.h.min(initial=np.inf)),
-        "barrier_values": rows.h,
-        "barrier_pairs": np.stack([rows.i, rows.j], axis=1),
-        "qp1_status": "skipped",
-        "qp2_status": "skipped",
-        "feasible": True,
-        "fallback": False,
-        "braking_fallback": False,
-        "intervention": np.zeros(n),
-    }
-
-
-__all__ = ["ACTION_TYPES", "DISTURBANCES", "SHIELDS", "EnvOptions", "SafeSwarmParallelEnv", "parse_options"]
+__all__ = [
+    "ACTION_TYPES",
+    "DISTURBANCES",
+    "SHIELDS",
+    "EnvOptions",
+    "SafeSwarmParallelEnv",
+    "UnshieldedFilter",
+    "parse_options",
+]

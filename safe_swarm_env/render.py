@@ -55,7 +55,7 @@ class SwarmRenderer:
         lo, hi = pts.min(axis=0) - 0.6, pts.max(axis=0) + 0.6
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")
         ax.set_title(f"{sc.name}  shield={env.shield}  N={env.n}", fontsize=10)
         ax.tick_params(labelsize=7)
         for x, y, r in sc.obstacles:
