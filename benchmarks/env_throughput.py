@@ -19,94 +19,100 @@ import numpy as np
 RESULTS = Path(__file__).parent / "results"
 
 
-def _time_env(make, steps: int, repeats: int, seed: int = 0) -> float:
-    """Median steps/s over ``repeats`` runs of ``steps`` steps."""
+class _Timed:
+    """A command filter that adds up the time spent in the one it wraps (the shield call)."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.spent = inner, 0.0
+
+    def __call__(self, states, commands, obstacles):
+        start = time.perf_counter()
+        out = self.inner(states, commands, obstacles)
+        self.spent += time.perf_counter() - start
+        return out
+
+
+def _prepare(make, seed: int):
     env = make()
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
-    agents = env.possible_agents
-    spaces = [env.action_space(a) for a in agents]
+    spaces = [env.action_space(a) for a in env.possible_agents]
     pool = [
-        {a: rng.uniform(s.low, s.high).astype(s.dtype) for a, s in zip(agents, spaces, strict=True)} for _ in range(256)
+        {a: rng.uniform(s.low, s.high).astype(s.dtype) for a, s in zip(env.possible_agents, spaces, strict=True)}
+        for _ in range(256)
     ]
-    rates = []
-    for r in range(repeats):
-        env.reset(seed=seed + r)
-        elapsed = 0.0
-        for k in range(steps):
-            start = time.perf_counter()
-            env.step(pool[k % len(pool)])
-            elapsed += time.perf_counter() - start
-            if not env.agents:
-                env.reset(seed=seed + r + 1000 + k)
-        rates.append(steps / elapsed)
-    env.close()
-    return statistics.median(rates)
+    timer = None
+    if hasattr(env, "command_filter"):
+        timer = env.command_filter = _Timed(env.command_filter)
+    return env, pool, timer
 
 
-def _shield_time(make, steps: int, repeats: int, seed: int = 0) -> float:
-    """Median seconds per step spent inside the env's command filter (the shield call)."""
-    env = make()
-    inner = env.command_filter
-    spent = [0.0]
-
-    def timed(states, commands, obstacles):
+def _one_run(env, pool, timer, steps: int, seed: int) -> tuple[float, float]:
+    """Steps/s of one run and the shield's seconds per step (0 without a shield hook)."""
+    env.reset(seed=seed)
+    if timer is not None:
+        timer.spent = 0.0
+    elapsed = 0.0
+    for k in range(steps):
         start = time.perf_counter()
-        out = inner(states, commands, obstacles)
-        spent[0] += time.perf_counter() - start
-        return out
-
-    env.command_filter = timed
-    rng = np.random.default_rng(seed)
-    runs = []
-    for r in range(repeats):
-        env.reset(seed=seed + r)
-        spent[0] = 0.0
-        for _ in range(steps):
-            env.step({a: rng.uniform(env.action_space(a).low, env.action_space(a).high) for a in env.agents})
-            if not env.agents:
-                env.reset()
-        runs.append(spent[0] / steps)
-    return statistics.median(runs)
+        env.step(pool[k % len(pool)])
+        elapsed += time.perf_counter() - start
+        if not env.agents:  # outside the timer
+            env.reset(seed=seed + 1000 + k)
+    return steps / elapsed, (timer.spent / steps if timer is not None else 0.0)
 
 
 def run(steps: int = 2000, repeats: int = 5) -> list[dict]:
+    """Round-robin over the envs each repeat, so machine noise hits them alike; medians per env."""
     import safe_swarm_env
 
-    rows = []
+    makers = {}
     for shield in ("cascaded", "fl_qp2", "none"):
-
-        def make(shield=shield):
-            return safe_swarm_env.parallel_env(scenario="billiard", shield=shield)
-
-        rate = _time_env(make, steps, repeats)
-        shield_s = _shield_time(make, steps, repeats) if shield != "none" else 0.0
-        rows.append({"env": "safe_swarm billiard", "agents": 6, "shield": shield, "rate": rate, "shield_s": shield_s})
+        makers[("safe_swarm billiard", shield)] = lambda shield=shield: safe_swarm_env.parallel_env(
+            scenario="billiard", shield=shield
+        )
     try:
         from mpe2 import simple_spread_v3
+
+        makers[("MPE2 simple_spread_v3", "-")] = lambda: simple_spread_v3.parallel_env(
+            N=6, continuous_actions=True, max_cycles=10**9
+        )
     except ImportError:
-        simple_spread_v3 = None
-    if simple_spread_v3 is not None:
-
-        def make_mpe():
-            return simple_spread_v3.parallel_env(N=6, continuous_actions=True, max_cycles=10**9)
-
-        rate = _time_env(make_mpe, steps, repeats)
-        rows.append({"env": "MPE2 simple_spread_v3", "agents": 6, "shield": "-", "rate": rate, "shield_s": None})
+        pass
+    prepared = {key: _prepare(make, seed=0) for key, make in makers.items()}
+    results = {key: [] for key in makers}
+    for r in range(repeats):
+        for key, (env, pool, timer) in prepared.items():
+            results[key].append(_one_run(env, pool, timer, steps, seed=r))
+    rows = []
+    for (name, shield), runs in results.items():
+        has_shield = name.startswith("safe_swarm") and shield != "none"
+        rows.append(
+            {
+                "env": name,
+                "agents": 6,
+                "shield": shield,
+                "rate": statistics.median(rate for rate, _ in runs),
+                "shield_s": statistics.median(t for _, t in runs) if has_shield else None,
+            }
+        )
+    for env, _, _ in prepared.values():
+        env.close()
     return rows
 
 
 def table(rows: list[dict]) -> str:
     mpe = next((r["rate"] for r in rows if r["env"].startswith("MPE2")), None)
     lines = [
-        "| env | agents | shield | steps/s (median) | us/step | of which shield call [us] | vs MPE2 |",
-        "|---|---|---|---|---|---|---|",
+        "| env | agents | shield | steps/s (median) | us/step | shield call [us] | rest of the step [us] | vs MPE2 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         shield = "-" if r["shield_s"] is None else f"{1e6 * r['shield_s']:.0f}"
+        overhead = "-" if r["shield_s"] is None else f"{1e6 / r['rate'] - 1e6 * r['shield_s']:.0f}"
         ratio = f"{r['rate'] / mpe:.2f}x" if mpe else "n/a"
         rate = f"{r['rate']:.0f} | {1e6 / r['rate']:.0f}"
-        lines.append(f"| {r['env']} | {r['agents']} | {r['shield']} | {rate} | {shield} | {ratio} |")
+        lines.append(f"| {r['env']} | {r['agents']} | {r['shield']} | {rate} | {shield} | {overhead} | {ratio} |")
     return "\n".join(lines)
 
 

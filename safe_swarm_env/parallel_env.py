@@ -338,15 +338,12 @@ class SafeSwarmParallelEnv(ParallelEnv):
         self._scatter = scatter
         present = np.zeros((n, n))
         present[self._head, self._tail] = present[self._tail, self._head] = 1.0
-        block = np.zeros((n, n - 1, 5), dtype=np.float32)
-        block[..., 4] = present[offdiag].reshape(n, n - 1)
-        self._formation_block = block
-        self._anchor_block = np.zeros((n, 3), dtype=np.float32)
-        self._anchor_block[self._anchor_idx, 2] = 1.0
+        self._offsets4 = np.concatenate([self._offsets, np.zeros_like(self._offsets)], axis=1)  # (E, 4)
         self._near_robots = min(opts.k_robots, n - 1)
         obstacles = scenario.obstacles
         self._near_obstacles = min(opts.k_obstacles, obstacles.shape[0])
         self._obstacle_keep = obstacles[:, 2] + self.shield_config.safe_distance / 2  # (M,)
+        self._no_clearance = np.full(n, np.inf)
         self._rows_index = np.arange(n)[:, None]
         d = self.obs_dim
         self._slices = {
@@ -354,6 +351,12 @@ class SafeSwarmParallelEnv(ParallelEnv):
             "robots": slice(10 + 5 * (n - 1), 10 + 5 * (n - 1) + 5 * opts.k_robots),
             "obstacles": slice(d - 4 * opts.k_obstacles, d),
         }
+        template = np.zeros((n, d), dtype=np.float32)
+        template[self._anchor_idx, 9] = 1.0
+        template[:, self._slices["formation"]].reshape(n, n - 1, 5)[..., 4] = present[offdiag].reshape(n, n - 1)
+        template[:, self._slices["robots"]].reshape(n, opts.k_robots, 5)[:, : self._near_robots, 4] = 1.0
+        template[:, self._slices["obstacles"]].reshape(n, opts.k_obstacles, 4)[:, : self._near_obstacles, 3] = 1.0
+        self._obs_template = template
 
     def step(self, actions: dict):
         if not self.agents:
@@ -443,54 +446,46 @@ class SafeSwarmParallelEnv(ParallelEnv):
     def _observe(self, states: np.ndarray):
         """Observations (N, obs_dim) float32, nearest-robot distance (N,), obstacle clearance (N,),
         formation error Phi [m] and whether the formation is reached at rest."""
-        n, sl = self.n, self._slices
-        p, v = states[:, :2], states[:, 2]
+        n, sl, rows, opts = self.n, self._slices, self._rows_index, self.options
+        v = states[:, 2]
         c, s = np.cos(states[:, 3]), np.sin(states[:, 3])
-        vel = np.empty((n, 2))
-        vel[:, 0], vel[:, 1] = v * c, v * s
-        obs = np.zeros((n, self.obs_dim), dtype=np.float32)
-        obs[:, 0:2], obs[:, 2:4], obs[:, 4], obs[:, 5], obs[:, 6] = p, vel, v, c, s
-        anchor_error = self._anchor_pos - p[self._anchor_idx]  # (A, 2)
-        obs[:, 7:10] = self._anchor_block
+        kin = np.empty((n, 4))  # (N, 4) [x, y, vx, vy]
+        kin[:, :2] = states[:, :2]
+        kin[:, 2] = v * c
+        kin[:, 3] = v * s
+        obs = self._obs_template.copy()  # the 0/1 flags and zero padding are preset at reset
+        obs[:, 0:4], obs[:, 4], obs[:, 5], obs[:, 6] = kin, v, c, s
+        anchor_error = self._anchor_pos - kin[self._anchor_idx, :2]  # (A, 2)
         obs[self._anchor_idx, 7:9] = anchor_error
 
-        e = self._offsets - (p[self._head] - p[self._tail])  # (E, 2)
-        block = self._formation_block.copy()
-        block[..., :2] = (self._scatter @ e).reshape(n, n - 1, 2)
-        block[..., 2:4] = (self._scatter @ (vel[self._tail] - vel[self._head])).reshape(n, n - 1, 2)
-        obs[:, sl["formation"]] = block.reshape(n, -1)
+        # [e, e_dot] of every edge at once: z_ref - (kin_head - kin_tail), z_ref padded with zero rates;
+        # reshape of a column block of obs is a view, so these writes land in obs
+        ee = self._offsets4 - (kin[self._head] - kin[self._tail])  # (E, 4)
+        obs[:, sl["formation"]].reshape(n, n - 1, 5)[..., :4] = (self._scatter @ ee).reshape(n, n - 1, 4)
 
-        dp = p[None, :, :] - p[:, None, :]  # (N, N, 2) other - self
-        dist = np.sqrt(dp[..., 0] ** 2 + dp[..., 1] ** 2)
+        rel = kin[None, :, :] - kin[:, None, :]  # (N, N, 4) other - self
+        dist = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)
         dist.flat[:: n + 1] = np.inf
         dmin = dist.min(axis=1)
         k = self._near_robots
         if k:
             order = np.argsort(dist, axis=1, kind="stable")[:, :k]  # (N, k)
-            near = np.zeros((n, self.options.k_robots, 5))
-            near[:, :k, :2] = dp[self._rows_index, order]
-            near[:, :k, 2:4] = vel[order] - vel[:, None, :]
-            near[:, :k, 4] = 1.0
-            obs[:, sl["robots"]] = near.reshape(n, -1)
+            obs[:, sl["robots"]].reshape(n, opts.k_robots, 5)[:, :k, :4] = rel[rows, order]
 
-        clearance = np.full(n, np.inf)
+        clearance = self._no_clearance
         k = self._near_obstacles
         if k:
-            op = self._obstacles[None, :, :2] - p[:, None, :]  # (N, M, 2)
+            op = self._obstacles[None, :, :2] - kin[:, None, :2]  # (N, M, 2)
             od = np.sqrt(op[..., 0] ** 2 + op[..., 1] ** 2)
             clearance = (od - self._obstacle_keep).min(axis=1)
             order = np.argsort(od, axis=1, kind="stable")[:, :k]
-            near = np.zeros((n, self.options.k_obstacles, 4))
-            near[:, :k, :2] = op[self._rows_index, order]
-            near[:, :k, 2] = self._obstacles[order, 2]
-            near[:, :k, 3] = 1.0
-            obs[:, sl["obstacles"]] = near.reshape(n, -1)
+            block = obs[:, sl["obstacles"]].reshape(n, opts.k_obstacles, 4)
+            block[:, :k, :2] = op[rows, order]
+            block[:, :k, 2] = self._obstacles[order, 2]
 
-        errors = np.concatenate([np.sqrt((e**2).sum(axis=1)), np.sqrt((anchor_error**2).sum(axis=1))])
+        errors = np.concatenate([np.sqrt(ee[:, 0] ** 2 + ee[:, 1] ** 2), np.sqrt((anchor_error**2).sum(axis=1))])
         phi = float(errors.mean()) if errors.size else 0.0
-        reached = bool(
-            errors.max(initial=0.0) <= self.options.goal_tolerance and np.abs(v).max() <= self.options.rest_speed
-        )
+        reached = bool(errors.max(initial=0.0) <= opts.goal_tolerance and np.abs(v).max() <= opts.rest_speed)
         return obs, dmin, clearance, phi, reached
 
     def _cost(self, dmin: np.ndarray, clearance: np.ndarray) -> np.ndarray:
