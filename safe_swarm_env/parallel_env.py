@@ -206,6 +206,11 @@ class SafeSwarmParallelEnv(ParallelEnv):
     ``CommandFilter``); ``shields.ShieldWrapper`` installs a shield there in an env built with
     ``shield="none"``.
 
+    **Rendering**: ``"rgb_array"``: ``render()`` returns a (400, 640, 3) uint8 frame of robots with
+    heading and safety radius D_s/2, obstacles, formation edges, goals, trails and a panel of the
+    minimum barrier and the largest intervention; ``"human"``: the same figure drawn every step
+    (in a window on an interactive matplotlib backend; headless it only draws).
+
     **Version history**: v0 (initial).
     """
 
