@@ -8,6 +8,7 @@ Pair arrays are ``(M,)``; an obstacle row has ``j == -1``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -33,8 +34,11 @@ class BarrierRows:
 
 def cartesian(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions (N, 2) and Cartesian velocities (N, 2) of unicycle states (N, 4) [x, y, v, phi]."""
-    heading = np.stack([np.cos(states[:, 3]), np.sin(states[:, 3])], axis=1)  # (N, 2)
-    return states[:, :2], states[:, 2:3] * heading
+    phi = states[:, 3]
+    velocities = np.empty((states.shape[0], 2))
+    np.multiply(states[:, 2], np.cos(phi), out=velocities[:, 0])
+    np.multiply(states[:, 2], np.sin(phi), out=velocities[:, 1])
+    return states[:, :2], velocities
 
 
 def candidate_pairs(positions: np.ndarray, radius: float | None, dense_below: int) -> tuple[np.ndarray, np.ndarray]:
@@ -44,26 +48,36 @@ def candidate_pairs(positions: np.ndarray, radius: float | None, dense_below: in
     """
     n = positions.shape[0]
     if n < dense_below or radius is None or not np.isfinite(radius):
-        i, j = np.triu_indices(n, k=1)
-        return i, j
+        return _all_pairs(n)
     pairs = cKDTree(positions).query_pairs(radius, output_type="ndarray")  # (M, 2), i < j
     return pairs[:, 0], pairs[:, 1]
+
+
+@lru_cache(maxsize=64)
+def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    i, j = np.triu_indices(n, k=1)
+    i.flags.writeable = False  # shared between calls
+    j.flags.writeable = False
+    return i, j
 
 
 def _relative(dp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distance (M,) and unit normal (M, 2) of relative positions dp (M, 2); coincident -> fixed normal."""
     dist = np.hypot(dp[:, 0], dp[:, 1])
     coincident = dist < _EPS_DISTANCE
-    safe = np.where(coincident, 1.0, dist)
-    normal = np.where(coincident[:, None], _FALLBACK_NORMAL, dp / safe[:, None])
-    return np.maximum(dist, _EPS_DISTANCE), normal
+    if coincident.any():
+        dist = np.where(coincident, _EPS_DISTANCE, dist)
+        normal = dp / dist[:, None]
+        normal[coincident] = _FALLBACK_NORMAL
+        return dist, normal
+    return dist, dp / dist[:, None]
 
 
 def _stack_rows(positions, velocities, i, j, obstacles, safe_distance):
     """Relative position/velocity and the distance each row must keep, robots then obstacles."""
     dp = positions[i] - positions[j]  # (P, 2)
     dv = velocities[i] - velocities[j]  # (P, 2)
-    keep = np.full(i.shape[0], safe_distance)
+    keep = safe_distance  # a scalar while there are only robot pairs
     rows_j = j
     if obstacles is not None and obstacles.shape[0]:
         n, m = positions.shape[0], obstacles.shape[0]
@@ -72,7 +86,7 @@ def _stack_rows(positions, velocities, i, j, obstacles, safe_distance):
         dp = np.concatenate([dp, positions[oi] - obstacles[oc, :2]])
         dv = np.concatenate([dv, velocities[oi]])
         # an obstacle takes its radius plus the robot's own share D_s / 2
-        keep = np.concatenate([keep, obstacles[oc, 2] + safe_distance / 2])
+        keep = np.concatenate([np.full(j.shape[0], safe_distance), obstacles[oc, 2] + safe_distance / 2])
         i = np.concatenate([i, oi])
         rows_j = np.concatenate([j, np.full(oi.shape[0], -1)])
     return i, rows_j, dp, dv, keep
@@ -86,9 +100,9 @@ def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway)
     """
     i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance)
     dist, normal = _relative(dp)
-    ndv = np.einsum("mk,mk->m", normal, dv)
+    ndv = normal[:, 0] * dv[:, 0] + normal[:, 1] * dv[:, 1]
     h = dist - keep + headway * ndv
-    drift = ndv + headway * (np.einsum("mk,mk->m", dv, dv) - ndv**2) / dist
+    drift = ndv + headway * (dv[:, 0] ** 2 + dv[:, 1] ** 2 - ndv**2) / dist
     return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=headway)
 
 
@@ -119,18 +133,19 @@ def barrier_rows(kind, positions, velocities, i, j, obstacles, safe_distance, he
 def _assemble(rows: BarrierRows, coeff_i: np.ndarray, coeff_j: np.ndarray, n_robots: int, sparse: bool):
     """Input matrix (M, 2N) from per-row coefficients (M, 2) of robot i and (M, 2) of robot j."""
     m = len(rows)
-    robot = rows.j >= 0
     r = np.arange(m)
-    row_idx = np.concatenate([np.repeat(r, 2), np.repeat(r[robot], 2)])
-    col_idx = np.concatenate([(2 * rows.i[:, None] + [0, 1]).ravel(), (2 * rows.j[robot, None] + [0, 1]).ravel()])
-    values = np.concatenate([coeff_i.ravel(), -coeff_j[robot].ravel()])
+    robot = rows.j >= 0
     if sparse:
         from scipy.sparse import csc_matrix
 
+        row_idx = np.concatenate([np.repeat(r, 2), np.repeat(r[robot], 2)])
+        col_idx = np.concatenate([(2 * rows.i[:, None] + [0, 1]).ravel(), (2 * rows.j[robot, None] + [0, 1]).ravel()])
+        values = np.concatenate([coeff_i.ravel(), -coeff_j[robot].ravel()])
         return csc_matrix((values, (row_idx, col_idx)), shape=(m, 2 * n_robots))
-    out = np.zeros((m, 2 * n_robots))
-    out[row_idx, col_idx] = values
-    return out
+    out = np.zeros((m, n_robots, 2))
+    out[r, rows.i] = coeff_i
+    out[r[robot], rows.j[robot]] = -coeff_j[robot]  # i != j, so no row writes one robot twice
+    return out.reshape(m, 2 * n_robots)
 
 
 def double_integrator_matrix(rows: BarrierRows, n_robots: int, sparse: bool = False):
@@ -142,15 +157,24 @@ def double_integrator_matrix(rows: BarrierRows, n_robots: int, sparse: bool = Fa
 def unicycle_input_map(states: np.ndarray) -> np.ndarray:
     """B(x) (N, 2, 2) with p_ddot = B [a, omega]: columns v-direction and v * its normal."""
     c, s, v = np.cos(states[:, 3]), np.sin(states[:, 3]), states[:, 2]
-    return np.stack([np.stack([c, -v * s], axis=1), np.stack([s, v * c], axis=1)], axis=1)
+    b = np.empty((states.shape[0], 2, 2))
+    b[:, 0, 0], b[:, 0, 1], b[:, 1, 0], b[:, 1, 1] = c, -v * s, s, v * c
+    return b
 
 
 def unicycle_matrix(rows: BarrierRows, states: np.ndarray, sparse: bool = False):
     """Input coefficients (M, 2N) of the rows for unicycle inputs u = [a_0, omega_0, a_1, ...].
 
-    Uses p_ddot = a [cos phi, sin phi] + v omega [-sin phi, cos phi] from (11).
+    Uses p_ddot = a [cos phi, sin phi] + v omega [-sin phi, cos phi] from (11), so robot k's
+    coefficients in a row with normal n are gain * [n . e_k, v_k n . e_k_perp].
     """
-    b = unicycle_input_map(states)  # (N, 2, 2)
-    coeff_i = rows.gain * np.einsum("mk,mkl->ml", rows.normal, b[rows.i])
-    coeff_j = rows.gain * np.einsum("mk,mkl->ml", rows.normal, b[np.maximum(rows.j, 0)])
-    return _assemble(rows, coeff_i, coeff_j, states.shape[0], sparse)
+    c, s, v = np.cos(states[:, 3]), np.sin(states[:, 3]), states[:, 2]
+    nx, ny = rows.normal[:, 0], rows.normal[:, 1]
+
+    def coefficients(k: np.ndarray) -> np.ndarray:
+        out = np.empty((k.shape[0], 2))
+        out[:, 0] = rows.gain * (nx * c[k] + ny * s[k])
+        out[:, 1] = rows.gain * v[k] * (ny * c[k] - nx * s[k])
+        return out
+
+    return _assemble(rows, coefficients(rows.i), coefficients(np.maximum(rows.j, 0)), states.shape[0], sparse)

@@ -10,7 +10,7 @@ from .barriers import barrier_rows, candidate_pairs, cartesian
 from .config import ShieldConfig
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
-from .unicycle import braking_input, clip_to_limits, unicycle_qp
+from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
 def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.ndarray:
@@ -81,6 +81,7 @@ class CascadedCBFShield:
         n = states.shape[0]
         t0 = time.perf_counter()
         rows = self._rows(states, obstacles)
+        bounds = input_bounds(states, cfg)
         t_rows = time.perf_counter()
         if cfg.mode == "cascaded":
             qp1 = mass_point_qp(rows, u_nominal, cfg)
@@ -91,19 +92,20 @@ class CascadedCBFShield:
         t_qp1 = time.perf_counter()
         u_fl = feedback_linearize(states, u_qp1, cfg)
         t_fl = time.perf_counter()
-        u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl)
+        u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, bounds)
         t_qp2 = time.perf_counter()
         # intervention is measured against what the unshielded robot would do: FL of the nominal,
         # saturated by its own actuators, so plain limit clipping does not count as the shield acting
-        u_fl_nominal = u_fl if cfg.mode == "fl_qp2" else feedback_linearize(states, u_nominal, cfg)
-        u_fl_nominal = clip_to_limits(states, u_fl_nominal, cfg)
-        info = self._info(rows, u, u_fl_nominal, qp1_status, qp1_slack, qp2_status, qp2_slack)
+        same = u_qp1 is u_nominal or np.array_equal(u_qp1, u_nominal)
+        u_fl_nominal = u_fl if same else feedback_linearize(states, u_nominal, cfg)
+        u_unshielded = clip_to_limits(states, u_fl_nominal, cfg, bounds)
+        info = self._info(rows, u, u_unshielded, qp1_status, qp1_slack, qp2_status, qp2_slack)
         info.update(
             u_nominal=u_nominal,
             u_qp1=u_qp1,
             u_fl=u_fl,
             u_qp2=u,
-            intervention_qp1=np.linalg.norm(u_qp1 - u_nominal, axis=1),
+            intervention_qp1=np.hypot(*(u_qp1 - u_nominal).T),
             solve_time={
                 "rows": t_rows - t0,
                 "qp1": t_qp1 - t_rows,
@@ -119,15 +121,17 @@ class CascadedCBFShield:
         states, u_reference, obstacles = self._validate(states, u_reference, "u_reference", obstacles)
         t0 = time.perf_counter()
         rows = self._rows(states, obstacles)
-        u, status, slack = self._qp2(rows, states, u_reference)
-        info = self._info(rows, u, clip_to_limits(states, u_reference, self.config), "skipped", 0.0, status, slack)
+        bounds = input_bounds(states, self.config)
+        u, status, slack = self._qp2(rows, states, u_reference, bounds)
+        unshielded = clip_to_limits(states, u_reference, self.config, bounds)
+        info = self._info(rows, u, unshielded, "skipped", 0.0, status, slack)
         info.update(u_reference=u_reference, u_qp2=u, solve_time={"total": time.perf_counter() - t0})
         return u, info
 
-    def _qp2(self, rows, states, u_reference):
-        qp2 = unicycle_qp(rows, states, u_reference, self.config)
+    def _qp2(self, rows, states, u_reference, bounds):
+        qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds)
         if qp2.x is None:
-            return braking_input(states, self.config), "failed", qp2.max_slack
+            return braking_input(states, self.config, bounds), "failed", qp2.max_slack
         return qp2.x.reshape(-1, 2), qp2.status, qp2.max_slack
 
     @staticmethod
@@ -135,7 +139,7 @@ class CascadedCBFShield:
         return {
             "min_barrier": float(rows.h.min(initial=np.inf)),
             "barrier_values": rows.h,
-            "barrier_pairs": np.stack([rows.i, rows.j], axis=1),
+            "barrier_pairs": np.column_stack((rows.i, rows.j)),
             "qp1_status": qp1_status,
             "qp2_status": qp2_status,
             "qp1_slack": qp1_slack,
@@ -143,5 +147,5 @@ class CascadedCBFShield:
             "feasible": qp1_status in ("optimal", "skipped") and qp2_status == "optimal",
             "fallback": qp1_status in ("relaxed", "failed") or qp2_status in ("relaxed", "failed"),
             "braking_fallback": qp2_status == "failed",
-            "intervention": np.linalg.norm(u - reference, axis=1),
+            "intervention": np.hypot(*(u - reference).T),
         }

@@ -32,17 +32,16 @@ def feedback_linearize(states: np.ndarray, accel: np.ndarray, config: ShieldConf
     phi, v = states[:, 3], states[:, 2]
     c, s = np.cos(phi), np.sin(phi)
     ax, ay = accel[:, 0], accel[:, 1]
-    along = c * ax + s * ay  # (N,) longitudinal part
-    across = -s * ax + c * ay  # (N,) lateral part
-    regular = np.abs(v) >= config.singular_speed
-    omega_regular = across / np.where(regular, v, 1.0)
-
-    error = wrap_angle(np.arctan2(ay, ax) - phi)
-    commanded = np.hypot(ax, ay) > 1e-9
-    aligned = np.abs(error) <= config.align_tolerance
-    a_singular = np.where(aligned | ~commanded, along, -v / config.dt)
-    omega_singular = np.where(commanded, config.align_gain * error, 0.0)
-
-    a = np.where(regular, along, a_singular)
-    omega = np.where(regular, omega_regular, omega_singular)
-    return np.stack([a, omega], axis=1)
+    out = np.empty((states.shape[0], 2))  # [a, omega]
+    out[:, 0] = c * ax + s * ay  # the first row of (10), defined for every v
+    singular = np.abs(v) < config.singular_speed
+    regular = ~singular
+    out[regular, 1] = (c[regular] * ay[regular] - s[regular] * ax[regular]) / v[regular]
+    if singular.any():
+        sax, say, sv = ax[singular], ay[singular], v[singular]
+        error = wrap_angle(np.arctan2(say, sax) - phi[singular])
+        commanded = np.hypot(sax, say) > 1e-9
+        aligned = np.abs(error) <= config.align_tolerance
+        out[singular, 0] = np.where(aligned | ~commanded, out[singular, 0], -sv / config.dt)
+        out[singular, 1] = np.where(commanded, config.align_gain * error, 0.0)
+    return out

@@ -30,8 +30,26 @@ class QPResult:
     max_slack: float  # largest row relaxation used [row units], 0 when optimal
 
 
+def _daqp_solve(P, q, G, h, lb, ub) -> np.ndarray | None:
+    """daqp's native call, as qpsolvers makes it, without its per-call problem checks (~2x faster here)."""
+    import daqp
+
+    m = h.shape[0]
+    upper = np.concatenate((np.minimum(ub, 1e30), h))  # daqp's infinity is 1e30
+    lower = np.concatenate((np.maximum(lb, -1e30), np.full(m, -1e30)))
+    x, _, exitflag, _ = daqp.solve(P, q, G, upper, lower, np.zeros(q.shape[0] + m, dtype=np.intc))
+    return x if exitflag > 0 else None
+
+
 def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
     """One call to a qpsolvers backend: the solution, or None when it did not report success."""
+    if solver == "daqp":
+        try:
+            x = _daqp_solve(P, q, G, h, lb, ub)
+        except Exception:  # any backend failure is a rung of the ladder, never a crash
+            return None
+        ok = isinstance(x, np.ndarray) and x.shape == q.shape and np.isfinite(x).all()
+        return x if ok else None
     # an unbounded side is passed as None: not every backend accepts infinite bounds
     lb = None if np.all(np.isneginf(lb)) else lb
     ub = None if np.all(np.isposinf(ub)) else ub
@@ -53,8 +71,9 @@ def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
 
 
 def _violation(x, A, c, lb, ub) -> float:
-    rows = -(A @ x + c) if A.shape[0] else np.zeros(1)
-    return float(max(np.max(rows, initial=0.0), np.max(lb - x, initial=0.0), np.max(x - ub, initial=0.0)))
+    """Largest row or bound violation of x (0 when feasible)."""
+    worst_row = -(A @ x + c).min() if A.shape[0] else 0.0
+    return max(0.0, float(worst_row), float((lb - x).max()), float((x - ub).max()))
 
 
 def solve_cbf_qp(weights, reference, A, c, lb, ub, solver: str, relax_penalty: float) -> QPResult:
@@ -62,7 +81,7 @@ def solve_cbf_qp(weights, reference, A, c, lb, ub, solver: str, relax_penalty: f
     start = np.clip(reference, lb, ub)  # optimum of the box-only problem, W being diagonal
     if A.shape[0] == 0 or np.all(A @ start + c >= 0.0):
         return QPResult(start, "optimal", 0.0)
-    P = np.diag(weights)
+    P = np.diag(weights)  # small; a dense active-set solve needs it dense anyway
     q = -weights * reference
     x = backend_solve(P, q, -A, c, lb, ub, solver)
     if x is not None and _violation(x, A, c, lb, ub) <= FEASIBILITY_TOL * (1 + np.abs(c).max()):

@@ -21,28 +21,35 @@ def input_bounds(states: np.ndarray, config: ShieldConfig) -> tuple[np.ndarray, 
     a_hi = np.maximum(a_hi, -config.a_max)
     a_lo = np.minimum(a_lo, config.a_max)
     a_lo, a_hi = np.minimum(a_lo, a_hi), np.maximum(a_lo, a_hi)
-    w = np.full_like(v, config.omega_max)
-    return np.stack([a_lo, -w], axis=1), np.stack([a_hi, w], axis=1)
+    lo, hi = np.empty((v.shape[0], 2)), np.empty((v.shape[0], 2))
+    lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1] = a_lo, -config.omega_max, a_hi, config.omega_max
+    return lo, hi
 
 
-def braking_input(states: np.ndarray, config: ShieldConfig) -> np.ndarray:
+def braking_input(states: np.ndarray, config: ShieldConfig, bounds=None) -> np.ndarray:
     """Last rung of the ladder: brake as hard as the limits allow towards v = 0, no turning (N, 2)."""
-    lo, hi = input_bounds(states, config)
+    lo, hi = bounds if bounds is not None else input_bounds(states, config)
     a = np.clip(-states[:, 2] / config.dt, lo[:, 0], hi[:, 0])
-    return np.stack([a, np.zeros_like(a)], axis=1)
+    return np.column_stack([a, np.zeros_like(a)])
 
 
-def unicycle_qp(rows: BarrierRows, states: np.ndarray, u_reference: np.ndarray, config: ShieldConfig) -> QPResult:
-    """min sum_i (u_i - u_FL_i)^T H (u_i - u_FL_i)  s.t. the CBF rows with dynamics (11) and the box."""
+def unicycle_qp(
+    rows: BarrierRows, states: np.ndarray, u_reference: np.ndarray, config: ShieldConfig, bounds=None
+) -> QPResult:
+    """min sum_i (u_i - u_FL_i)^T H (u_i - u_FL_i)  s.t. the CBF rows with dynamics (11) and the box.
+
+    ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already.
+    """
     n = states.shape[0]
     A = unicycle_matrix(rows, states)
     c = rows.drift + config.alpha_fn(rows.h)
-    lo, hi = input_bounds(states, config)
-    weights = np.tile(np.asarray(config.H, dtype=float), n)
+    lo, hi = bounds if bounds is not None else input_bounds(states, config)
+    weights = np.empty(2 * n)
+    weights[0::2], weights[1::2] = config.H
     return solve_cbf_qp(weights, u_reference.ravel(), A, c, lo.ravel(), hi.ravel(), config.solver, config.relax_penalty)
 
 
-def clip_to_limits(states: np.ndarray, u: np.ndarray, config: ShieldConfig) -> np.ndarray:
+def clip_to_limits(states: np.ndarray, u: np.ndarray, config: ShieldConfig, bounds=None) -> np.ndarray:
     """Unicycle inputs (N, 2) clipped to the box of ``input_bounds``: the actuators' limits, no safety."""
-    lo, hi = input_bounds(states, config)
+    lo, hi = bounds if bounds is not None else input_bounds(states, config)
     return np.clip(u, lo, hi)

@@ -211,10 +211,13 @@ def test_infeasible_qp2_relaxes_and_reports(config):
 
 
 @pytest.mark.parametrize("fault", ["raise", "none", "nan", "not_found"])
-def test_failing_backend_falls_back_to_braking(monkeypatch, rng, config, fault):
+@pytest.mark.parametrize("solver", ["daqp", "quadprog"])
+def test_failing_backend_falls_back_to_braking(monkeypatch, rng, solver, fault):
+    """daqp is called natively, the others through qpsolvers: both paths are broken here."""
+    import daqp
     import qpsolvers
 
-    def broken(problem, solver=None, **_):
+    def broken_qpsolvers(problem, solver=None, **_):
         if fault == "raise":
             raise RuntimeError("solver crashed")
         if fault == "none":
@@ -224,7 +227,17 @@ def test_failing_backend_falls_back_to_braking(monkeypatch, rng, config, fault):
         sol.x = np.full(problem.P.shape[0], np.nan)
         return sol
 
-    monkeypatch.setattr(qpsolvers, "solve_problem", broken)
+    def broken_daqp(H, f, *args, **kwargs):
+        if fault == "raise":
+            raise RuntimeError("solver crashed")
+        x = None if fault == "none" else np.full(f.shape[0], np.nan)
+        return x, 0.0, (-1 if fault == "not_found" else 1), {}
+
+    if solver not in qpsolvers.available_solvers:
+        pytest.skip(f"{solver} not installed")
+    monkeypatch.setattr(qpsolvers, "solve_problem", broken_qpsolvers)
+    monkeypatch.setattr(daqp, "solve", broken_daqp)
+    config = ShieldConfig(solver=solver)
     states, u_nominal = _crowded(rng)
     u, info = CascadedCBFShield(config).filter(states, u_nominal)
     assert info["qp1_status"] == "failed" and info["qp2_status"] == "failed"
