@@ -69,12 +69,16 @@ class PDFormationController:
     """k_a of the anchor term [1/s^2]."""
     damping: float = 0.0
     """k_d of an optional absolute damping -k_d v_i on every robot [1/s]; 0 is the paper's (15)."""
+    max_accel: float | None = None
+    """Saturation of each robot's command norm [m/s^2]; None leaves (15) unbounded."""
 
     def __post_init__(self) -> None:
         if not self.gain > 0 or not self.anchor_gain > 0:
             raise ValueError("gain and anchor_gain must be > 0")
         if not self.damping >= 0:
             raise ValueError(f"damping must be >= 0, got {self.damping}")
+        if self.max_accel is not None and not self.max_accel > 0:
+            raise ValueError(f"max_accel must be > 0 or None, got {self.max_accel}")
         for index in self.anchors:
             if not 0 <= int(index) < self.graph.n_agents:
                 raise ValueError(f"anchor index {index} is not an agent of the graph")
@@ -89,4 +93,7 @@ class PDFormationController:
         u = self.gain * d @ (e + e_dot) - self.damping * velocities  # (N, 2)
         for index, target in self.anchors.items():
             u[index] += self.anchor_gain * (np.asarray(target) - positions[index] - velocities[index])
+        if self.max_accel is not None:  # scale, not clip, so the direction is kept
+            norm = np.hypot(u[:, 0], u[:, 1])
+            u *= np.minimum(1.0, self.max_accel / np.maximum(norm, 1e-12))[:, None]
         return u

@@ -130,43 +130,47 @@ def barrier_rows(kind, positions, velocities, i, j, obstacles, safe_distance, he
     return braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max)
 
 
-def _assemble(rows: BarrierRows, coeff_i: np.ndarray, coeff_j: np.ndarray, n_robots: int, sparse: bool):
-    """Input matrix (M, 2N) from per-row coefficients (M, 2) of robot i and (M, 2) of robot j."""
-    m = len(rows)
-    r = np.arange(m)
-    robot = rows.j >= 0
-    if sparse:
-        from scipy.sparse import csc_matrix
+@dataclass(frozen=True)
+class PairConstraints:
+    """M rows  c + a . u_i + b . u_j >= 0  on inputs u (N, 2); j = -1 means the row has no second robot."""
 
-        row_idx = np.concatenate([np.repeat(r, 2), np.repeat(r[robot], 2)])
-        col_idx = np.concatenate([(2 * rows.i[:, None] + [0, 1]).ravel(), (2 * rows.j[robot, None] + [0, 1]).ravel()])
-        values = np.concatenate([coeff_i.ravel(), -coeff_j[robot].ravel()])
-        return csc_matrix((values, (row_idx, col_idx)), shape=(m, 2 * n_robots))
-    out = np.zeros((m, n_robots, 2))
-    out[r, rows.i] = coeff_i
-    out[r[robot], rows.j[robot]] = -coeff_j[robot]  # i != j, so no row writes one robot twice
-    return out.reshape(m, 2 * n_robots)
+    i: np.ndarray  # (M,) int
+    j: np.ndarray  # (M,) int, -1 for an obstacle row
+    a: np.ndarray  # (M, 2) coefficients of u_i
+    b: np.ndarray  # (M, 2) coefficients of u_j (ignored where j == -1)
+    c: np.ndarray  # (M,) input-free part, drift + alpha(h)
+
+    def residual(self, u: np.ndarray) -> np.ndarray:
+        """Row values (M,) at inputs u (N, 2); a row holds where it is >= 0."""
+        out = self.c + self.a[:, 0] * u[self.i, 0] + self.a[:, 1] * u[self.i, 1]
+        robot = self.j >= 0
+        jr = self.j[robot]
+        out[robot] += self.b[robot, 0] * u[jr, 0] + self.b[robot, 1] * u[jr, 1]
+        return out
+
+    def dense(self, rows: np.ndarray, robots: np.ndarray, n_robots: int) -> np.ndarray:
+        """The chosen rows as a dense matrix over the chosen robots' inputs, (len(rows), 2 len(robots))."""
+        position = np.full(n_robots, -1)
+        position[robots] = np.arange(robots.shape[0])
+        i, j = self.i[rows], self.j[rows]
+        out = np.zeros((rows.shape[0], robots.shape[0], 2))
+        r = np.arange(rows.shape[0])
+        out[r, position[i]] = self.a[rows]
+        robot = j >= 0
+        out[r[robot], position[j[robot]]] = self.b[rows][robot]  # i != j: no cell written twice
+        return out.reshape(rows.shape[0], 2 * robots.shape[0])
 
 
-def double_integrator_matrix(rows: BarrierRows, n_robots: int, sparse: bool = False):
-    """Input coefficients (M, 2N) of the rows for Cartesian accelerations u = [ax_0, ay_0, ax_1, ...]."""
-    coeff = rows.gain * rows.normal  # (M, 2), same vector for i and (negated) for j
-    return _assemble(rows, coeff, coeff, n_robots, sparse)
+def double_integrator_constraints(rows: BarrierRows, alpha_values: np.ndarray) -> PairConstraints:
+    """Rows of QP1: drift + alpha(h) + gain n . (u_i - u_j) >= 0 on Cartesian accelerations."""
+    coeff = rows.gain * rows.normal
+    return PairConstraints(rows.i, rows.j, coeff, -coeff, rows.drift + alpha_values)
 
 
-def unicycle_input_map(states: np.ndarray) -> np.ndarray:
-    """B(x) (N, 2, 2) with p_ddot = B [a, omega]: columns v-direction and v * its normal."""
-    c, s, v = np.cos(states[:, 3]), np.sin(states[:, 3]), states[:, 2]
-    b = np.empty((states.shape[0], 2, 2))
-    b[:, 0, 0], b[:, 0, 1], b[:, 1, 0], b[:, 1, 1] = c, -v * s, s, v * c
-    return b
+def unicycle_constraints(rows: BarrierRows, states: np.ndarray, alpha_values: np.ndarray) -> PairConstraints:
+    """Rows of QP2 on unicycle inputs [a, omega], via p_ddot = a e + v omega e_perp of (11).
 
-
-def unicycle_matrix(rows: BarrierRows, states: np.ndarray, sparse: bool = False):
-    """Input coefficients (M, 2N) of the rows for unicycle inputs u = [a_0, omega_0, a_1, ...].
-
-    Uses p_ddot = a [cos phi, sin phi] + v omega [-sin phi, cos phi] from (11), so robot k's
-    coefficients in a row with normal n are gain * [n . e_k, v_k n . e_k_perp].
+    Robot k's coefficients in a row with normal n are gain * [n . e_k, v_k n . e_k_perp].
     """
     c, s, v = np.cos(states[:, 3]), np.sin(states[:, 3]), states[:, 2]
     nx, ny = rows.normal[:, 0], rows.normal[:, 1]
@@ -177,4 +181,26 @@ def unicycle_matrix(rows: BarrierRows, states: np.ndarray, sparse: bool = False)
         out[:, 1] = rows.gain * v[k] * (ny * c[k] - nx * s[k])
         return out
 
-    return _assemble(rows, coefficients(rows.i), coefficients(np.maximum(rows.j, 0)), states.shape[0], sparse)
+    return PairConstraints(
+        rows.i, rows.j, coefficients(rows.i), -coefficients(np.maximum(rows.j, 0)), rows.drift + alpha_values
+    )
+
+
+def double_integrator_matrix(rows: BarrierRows, n_robots: int) -> np.ndarray:
+    """Input coefficients (M, 2N) of the rows for Cartesian accelerations u = [ax_0, ay_0, ax_1, ...]."""
+    cons = double_integrator_constraints(rows, np.zeros(len(rows)))
+    return cons.dense(np.arange(len(rows)), np.arange(n_robots), n_robots)
+
+
+def unicycle_input_map(states: np.ndarray) -> np.ndarray:
+    """B(x) (N, 2, 2) with p_ddot = B [a, omega]: columns v-direction and v * its normal."""
+    c, s, v = np.cos(states[:, 3]), np.sin(states[:, 3]), states[:, 2]
+    b = np.empty((states.shape[0], 2, 2))
+    b[:, 0, 0], b[:, 0, 1], b[:, 1, 0], b[:, 1, 1] = c, -v * s, s, v * c
+    return b
+
+
+def unicycle_matrix(rows: BarrierRows, states: np.ndarray) -> np.ndarray:
+    """Input coefficients (M, 2N) of the rows for unicycle inputs u = [a_0, omega_0, a_1, ...]."""
+    n = states.shape[0]
+    return unicycle_constraints(rows, states, np.zeros(len(rows))).dense(np.arange(len(rows)), np.arange(n), n)

@@ -78,14 +78,13 @@ class CascadedCBFShield:
         """
         states, u_nominal, obstacles = self._validate(states, u_nominal, "u_nominal", obstacles)
         cfg = self.config
-        n = states.shape[0]
         t0 = time.perf_counter()
         rows = self._rows(states, obstacles)
         bounds = input_bounds(states, cfg)
         t_rows = time.perf_counter()
         if cfg.mode == "cascaded":
             qp1 = mass_point_qp(rows, u_nominal, cfg)
-            u_qp1 = u_nominal if qp1.x is None else qp1.x.reshape(n, 2)
+            u_qp1 = u_nominal if qp1.x is None else qp1.x
             qp1_status, qp1_slack = qp1.status, qp1.max_slack
         else:
             u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
@@ -132,7 +131,7 @@ class CascadedCBFShield:
         qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds)
         if qp2.x is None:
             return braking_input(states, self.config, bounds), "failed", qp2.max_slack
-        return qp2.x.reshape(-1, 2), qp2.status, qp2.max_slack
+        return qp2.x, qp2.status, qp2.max_slack
 
     @staticmethod
     def _info(rows, u, reference, qp1_status, qp1_slack, qp2_status, qp2_slack) -> dict:

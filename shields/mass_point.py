@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .barriers import BarrierRows, double_integrator_matrix
+from .barriers import BarrierRows, double_integrator_constraints
 from .config import ShieldConfig
 from .qp import QPResult, solve_cbf_qp
 
@@ -12,11 +12,9 @@ from .qp import QPResult, solve_cbf_qp
 def mass_point_qp(rows: BarrierRows, u_nominal: np.ndarray, config: ShieldConfig) -> QPResult:
     """min sum_i |u_i - u_NC_i|^2  s.t.  h_dot_ij + alpha(h_ij) >= 0 for every row (16).
 
-    ``u_nominal`` is (N, 2); the result's ``x`` is the stacked (2N,) acceleration, or None when the
+    ``u_nominal`` is (N, 2); the result's ``x`` is the (N, 2) acceleration, or None when the
     ladder failed (the caller then passes ``u_nominal`` on: QP2 still enforces safety).
     """
-    n = u_nominal.shape[0]
-    A = double_integrator_matrix(rows, n)
-    c = rows.drift + config.alpha_fn(rows.h)
-    free = np.full(2 * n, np.inf)
-    return solve_cbf_qp(np.ones(2 * n), u_nominal.ravel(), A, c, -free, free, config.solver, config.relax_penalty)
+    cons = double_integrator_constraints(rows, config.alpha_fn(rows.h))
+    free = np.full(u_nominal.shape, np.inf)
+    return solve_cbf_qp(np.ones(u_nominal.shape), u_nominal, cons, -free, free, config.solver, config.relax_penalty)

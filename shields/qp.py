@@ -1,7 +1,16 @@
-"""QP backend adapter and the fallback ladder shared by both shield layers.
+"""QP backend adapter, constraint generation and the fallback ladder shared by both shield layers.
 
-Every layer solves   min_u 1/2 (u - r)^T W (u - r)   s.t.   A u + c >= 0,   lb <= u <= ub
-with W diagonal. The ladder never raises and never returns NaN:
+Every layer solves, over the swarm's inputs u (N, 2),
+    min_u 1/2 sum_k (u_k - r_k)^T W_k (u_k - r_k)
+    s.t.  c_m + a_m . u_{i_m} + b_m . u_{j_m} >= 0   for every pair row m,   lb <= u <= ub
+with W diagonal. Rows are kept in this pair form (``PairConstraints``), never as a dense
+M x 2N matrix: only the rows that bind are put into the backend's QP. Starting from the rows the
+clipped reference violates (every row for a small swarm), the QP is solved, all rows are checked,
+the violated ones are added and the QP is solved again, until nothing is violated. The last
+solution is then optimal for the full problem: it is optimal for a relaxation of it and feasible.
+Robots that appear in no added row keep their clipped reference, which is their optimum.
+
+The ladder never raises and never returns NaN:
 
 1. ``"optimal"``: the exact QP, solved by the configured backend; a shortcut skips the solver
    when the (clipped) reference already satisfies every row, which is then the exact optimum.
@@ -18,14 +27,17 @@ from dataclasses import dataclass
 import numpy as np
 import qpsolvers
 
+from .barriers import PairConstraints
+
 FEASIBILITY_TOL = 1e-6  # accepted row / bound violation of a returned solution
+_MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row at once
 
 
 @dataclass(frozen=True)
 class QPResult:
     """Outcome of one rung of the ladder."""
 
-    x: np.ndarray | None  # (n,) solution, None when status == "failed"
+    x: np.ndarray | None  # (N, 2) solution, None when status == "failed"
     status: str  # "optimal", "relaxed" or "failed"
     max_slack: float  # largest row relaxation used [row units], 0 when optimal
 
@@ -76,25 +88,70 @@ def _violation(x, A, c, lb, ub) -> float:
     return max(0.0, float(worst_row), float((lb - x).max()), float((x - ub).max()))
 
 
-def solve_cbf_qp(weights, reference, A, c, lb, ub, solver: str, relax_penalty: float) -> QPResult:
-    """Run the ladder for one QP; shapes: weights, reference, lb, ub (n,), A (m, n), c (m,)."""
+def _robots_of(cons: PairConstraints, rows: np.ndarray) -> np.ndarray:
+    j = cons.j[rows]
+    return np.unique(np.concatenate((cons.i[rows], j[j >= 0])))
+
+
+def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_penalty):
+    """Solve the QP restricted to ``rows`` (exact, or with slacks when relax_penalty is given)."""
+    robots = _robots_of(cons, rows)
+    A = cons.dense(rows, robots, reference.shape[0])
+    c = cons.c[rows]
+    w, r = weights[robots].ravel(), reference[robots].ravel()
+    lo, hi = lb[robots].ravel(), ub[robots].ravel()
+    n, m = w.shape[0], rows.shape[0]
+    if relax_penalty is None:
+        x = backend_solve(np.diag(w), -w * r, -A, c, lo, hi, solver)
+        if x is None or _violation(x, A, c, lo, hi) > FEASIBILITY_TOL * (1 + np.abs(c).max()):
+            return None
+    else:  # one slack s >= 0 per row: -A u - s <= c, cost rho |s|^2
+        P = np.diag(np.concatenate((w, np.full(m, relax_penalty))))
+        q = np.concatenate((-w * r, np.zeros(m)))
+        G = np.hstack((-A, -np.eye(m)))
+        xs = backend_solve(
+            P, q, G, c, np.concatenate((lo, np.zeros(m))), np.concatenate((hi, np.full(m, np.inf))), solver
+        )
+        if xs is None:
+            return None
+        x = xs[:n]
+    u = start.copy()
+    u[robots] = np.clip(x, lo, hi).reshape(-1, 2)
+    return u
+
+
+def solve_cbf_qp(
+    weights, reference, cons: PairConstraints, lb, ub, solver: str, relax_penalty: float, all_rows_below: int = 64
+) -> QPResult:
+    """Run the ladder for one QP; weights, reference, lb, ub (N, 2); returns x (N, 2) or None.
+
+    A problem with fewer than ``all_rows_below`` rows starts from every row (one solve, usually);
+    a larger one from the violated rows only.
+    """
     start = np.clip(reference, lb, ub)  # optimum of the box-only problem, W being diagonal
-    if A.shape[0] == 0 or np.all(A @ start + c >= 0.0):
+    m = cons.c.shape[0]
+    if m == 0:
         return QPResult(start, "optimal", 0.0)
-    P = np.diag(weights)  # small; a dense active-set solve needs it dense anyway
-    q = -weights * reference
-    x = backend_solve(P, q, -A, c, lb, ub, solver)
-    if x is not None and _violation(x, A, c, lb, ub) <= FEASIBILITY_TOL * (1 + np.abs(c).max()):
-        return QPResult(np.clip(x, lb, ub), "optimal", 0.0)
-    n, m = reference.shape[0], A.shape[0]
-    P_relaxed = np.diag(np.concatenate([weights, np.full(m, relax_penalty)]))
-    q_relaxed = np.concatenate([q, np.zeros(m)])
-    G_relaxed = np.hstack([-A, -np.eye(m)])  # -A u - s <= c
-    lb_relaxed = np.concatenate([lb, np.zeros(m)])
-    ub_relaxed = np.concatenate([ub, np.full(m, np.inf)])
-    xs = backend_solve(P_relaxed, q_relaxed, G_relaxed, c, lb_relaxed, ub_relaxed, solver)
-    if xs is None:
-        return QPResult(None, "failed", float("inf"))
-    u = np.clip(xs[:n], lb, ub)
-    slack = np.maximum(-(A @ u + c), 0.0)
-    return QPResult(u, "relaxed", float(slack.max(initial=0.0)))
+    tol = FEASIBILITY_TOL * (1 + np.abs(cons.c).max())
+    residual = cons.residual(start)
+    if residual.min() >= 0.0:
+        return QPResult(start, "optimal", 0.0)
+    for penalty in (None, relax_penalty):
+        active = np.ones(m, dtype=bool) if m < all_rows_below else residual < 0.0
+        u = start
+        for _ in range(_MAX_ROUNDS):
+            u = _solve_rows(cons, np.flatnonzero(active), weights, reference, lb, ub, start, solver, penalty)
+            if u is None:
+                break  # the restricted QP already fails: so does the full one
+            missed = (cons.residual(u) < -tol) & ~active
+            if not missed.any():
+                break
+            active |= missed
+        else:  # constraint generation did not settle: solve with every row
+            u = _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, penalty)
+        if u is None:
+            continue
+        if penalty is None:
+            return QPResult(u, "optimal", 0.0)
+        return QPResult(u, "relaxed", float(max(0.0, -cons.residual(u).min())))
+    return QPResult(None, "failed", float("inf"))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .barriers import BarrierRows, unicycle_matrix
+from .barriers import BarrierRows, unicycle_constraints
 from .config import ShieldConfig
 from .qp import QPResult, solve_cbf_qp
 
@@ -40,13 +40,10 @@ def unicycle_qp(
 
     ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already.
     """
-    n = states.shape[0]
-    A = unicycle_matrix(rows, states)
-    c = rows.drift + config.alpha_fn(rows.h)
+    cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
-    weights = np.empty(2 * n)
-    weights[0::2], weights[1::2] = config.H
-    return solve_cbf_qp(weights, u_reference.ravel(), A, c, lo.ravel(), hi.ravel(), config.solver, config.relax_penalty)
+    weights = np.broadcast_to(np.asarray(config.H, dtype=float), u_reference.shape)
+    return solve_cbf_qp(weights, u_reference, cons, lo, hi, config.solver, config.relax_penalty)
 
 
 def clip_to_limits(states: np.ndarray, u: np.ndarray, config: ShieldConfig, bounds=None) -> np.ndarray:

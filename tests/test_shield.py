@@ -137,7 +137,7 @@ def test_backends_agree_with_the_default_per_layer(rng, solver):
             ),
         ]:
             assert a.status == b.status == "optimal", layer
-            f_a, f_b = (0.5 * np.sum((x - ref.ravel()) ** 2) for x in (a.x, b.x))
+            f_a, f_b = (0.5 * np.sum((x - ref) ** 2) for x in (a.x, b.x))
             assert abs(f_b - f_a) <= f_tol * (1 + f_a), layer
             np.testing.assert_allclose(b.x, a.x, atol=x_tol, err_msg=layer)
             solved += 1
