@@ -83,7 +83,9 @@ def antipodal(rng: np.random.Generator, n_agents: int = 8, radius: float | None 
     if n_agents < 2:
         raise ValueError(f"antipodal needs n_agents >= 2, got {n_agents}")
     radius = radius if radius is not None else max(2.0, 0.12 * n_agents)
-    angles = 2 * np.pi * np.arange(n_agents) / n_agents + rng.uniform(-0.05, 0.05, n_agents)
+    # perturbation: up to 10% of the spacing (and at most 0.05 rad), so neighbours never start overlapping
+    jitter = min(0.05, 0.1 * 2 * np.pi / n_agents)
+    angles = 2 * np.pi * np.arange(n_agents) / n_agents + rng.uniform(-jitter, jitter, n_agents)
     starts = radius * np.column_stack([np.cos(angles), np.sin(angles)])
     goals = -starts
     graph = FormationGraph.from_positions(goals, np.zeros((0, 2), dtype=int))
@@ -109,10 +111,10 @@ def random_scene(rng: np.random.Generator, n_agents: int = 6, n_obstacles: int =
     )
 
 
-def _spread(rng, n, side, obstacles, center, min_gap=0.7, tries=10_000) -> np.ndarray:
-    """n points in a square of ``side``/2 around ``center``, min_gap apart and clear of obstacles."""
+def _spread(rng, n, side, obstacles, center, min_gap=0.7, tries=20_000) -> np.ndarray:
+    """n points in a square around ``center`` (at least side/2 wide, at most ~25% filled), min_gap apart."""
     points: list[np.ndarray] = []
-    half = side / 4 + 0.5
+    half = max(side / 4 + 0.5, 0.5 * min_gap * np.sqrt(4 * n / 0.25) / 2)
     for _ in range(tries):
         p = np.asarray(center) + rng.uniform(-half, half, 2)
         if obstacles.shape[0] and np.any(np.hypot(*(obstacles[:, :2] - p).T) < obstacles[:, 2] + min_gap):
