@@ -160,6 +160,22 @@ class PairConstraints:
         out[r[robot], position[j[robot]]] = self.b[rows][robot]  # i != j: no cell written twice
         return out.reshape(rows.shape[0], 2 * robots.shape[0])
 
+    def sparse(self, rows: np.ndarray, robots: np.ndarray, n_robots: int):
+        """``dense`` as a scipy CSC matrix: at most 4 non-zeros per row, for large swarms."""
+        from scipy.sparse import csc_matrix
+
+        position = np.full(n_robots, -1)
+        position[robots] = np.arange(robots.shape[0])
+        i, j = self.i[rows], self.j[rows]
+        robot = j >= 0
+        r = np.arange(rows.shape[0])
+        row_idx = np.concatenate((np.repeat(r, 2), np.repeat(r[robot], 2)))
+        col_idx = np.concatenate(
+            ((2 * position[i, None] + [0, 1]).ravel(), (2 * position[j[robot], None] + [0, 1]).ravel())
+        )
+        values = np.concatenate((self.a[rows].ravel(), self.b[rows][robot].ravel()))
+        return csc_matrix((values, (row_idx, col_idx)), shape=(rows.shape[0], 2 * robots.shape[0]))
+
 
 def double_integrator_constraints(rows: BarrierRows, alpha_values: np.ndarray) -> PairConstraints:
     """Rows of QP1: drift + alpha(h) + gain n . (u_i - u_j) >= 0 on Cartesian accelerations."""

@@ -48,8 +48,9 @@ class ShieldConfig:
     """Exponent p of alpha(h) = c h^p; a positive odd integer (Remark 1)."""
     H: tuple[float, float] = (1.0, 1.0)
     """Diagonal weight of QP2's cost on the [a, omega] deviation (17) [-]."""
-    solver: str = "daqp"
-    """Any installed qpsolvers backend by name. daqp is the default by measurement (see README)."""
+    solver: str = "auto"
+    """"auto" (daqp for small QPs, clarabel with sparse matrices for large ones, by measurement; see
+    README "Speed") or any installed qpsolvers backend by name."""
     singular_speed: float = 0.05
     """Below this |v| [m/s] feedback linearization (10) is singular and (18)-(19) take over."""
     align_gain: float = 5.0
@@ -99,7 +100,7 @@ class ShieldConfig:
             raise ValueError(f"ShieldConfig.solver must be a qpsolvers backend name, got {self.solver!r}")
         import qpsolvers  # local: keeps config importable cheaply
 
-        if self.solver not in qpsolvers.available_solvers:
+        if self.solver != "auto" and self.solver not in qpsolvers.available_solvers:
             raise ValueError(
                 f"ShieldConfig.solver {self.solver!r} is not an installed qpsolvers backend; "
                 f"installed: {sorted(qpsolvers.available_solvers)}"

@@ -30,6 +30,9 @@ import qpsolvers
 from .barriers import PairConstraints
 
 FEASIBILITY_TOL = 1e-6  # accepted row / bound violation of a returned solution
+# solver="auto": a restricted QP with more rows x variables than this goes to clarabel with CSC
+# matrices, smaller ones to daqp dense (measured crossover: ~40 robots, ~800 rows; README, "Speed")
+AUTO_SPARSE_ABOVE = 60_000
 _MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row at once
 
 
@@ -66,9 +69,9 @@ def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
     lb = None if np.all(np.isneginf(lb)) else lb
     ub = None if np.all(np.isposinf(ub)) else ub
     if solver not in qpsolvers.dense_solvers:  # a sparse-only backend: hand it CSC, no conversion warning
-        from scipy.sparse import csc_matrix
+        from scipy.sparse import csc_matrix, issparse
 
-        P, G = csc_matrix(P), csc_matrix(G)
+        P, G = (M if issparse(M) else csc_matrix(M) for M in (P, G))
     problem = qpsolvers.Problem(P, q, G, h, lb=lb, ub=ub)
     try:
         solution = qpsolvers.solve_problem(problem, solver=solver)
@@ -93,30 +96,52 @@ def _robots_of(cons: PairConstraints, rows: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate((cons.i[rows], j[j >= 0])))
 
 
-def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_penalty):
-    """Solve the QP restricted to ``rows`` (exact, or with slacks when relax_penalty is given)."""
-    robots = _robots_of(cons, rows)
-    A = cons.dense(rows, robots, reference.shape[0])
-    c = cons.c[rows]
-    w, r = weights[robots].ravel(), reference[robots].ravel()
-    lo, hi = lb[robots].ravel(), ub[robots].ravel()
-    n, m = w.shape[0], rows.shape[0]
+def choose_solver(solver: str, n_rows: int, n_vars: int) -> str:
+    """The backend for one restricted QP: ``solver`` itself, or by size when it is "auto"."""
+    if solver != "auto":
+        return solver
+    return "clarabel" if n_rows * n_vars > AUTO_SPARSE_ABOVE else "daqp"
+
+
+def _solve_matrix(A, c, w, r, lo, hi, solver: str, relax_penalty: float | None) -> np.ndarray | None:
+    """Solve min 1/2 (x - r)^T diag(w) (x - r) s.t. A x + c >= 0, lo <= x <= hi; flat x or None.
+
+    With ``relax_penalty`` each row gets a slack s >= 0 (A x + c + s >= 0) costing rho |s|^2.
+    """
+    from scipy import sparse
+
+    use_sparse = sparse.issparse(A)
+    n, m = w.shape[0], c.shape[0]
     if relax_penalty is None:
-        x = backend_solve(np.diag(w), -w * r, -A, c, lo, hi, solver)
+        P = sparse.diags(w, format="csc") if use_sparse else np.diag(w)
+        x = backend_solve(P, -w * r, -A, c, lo, hi, solver)
         if x is None or _violation(x, A, c, lo, hi) > FEASIBILITY_TOL * (1 + np.abs(c).max()):
             return None
-    else:  # one slack s >= 0 per row: -A u - s <= c, cost rho |s|^2
-        P = np.diag(np.concatenate((w, np.full(m, relax_penalty))))
-        q = np.concatenate((-w * r, np.zeros(m)))
+        return np.clip(x, lo, hi)
+    diag = np.concatenate((w, np.full(m, relax_penalty)))
+    q = np.concatenate((-w * r, np.zeros(m)))
+    if use_sparse:
+        P = sparse.diags(diag, format="csc")
+        G = sparse.hstack((-A, -sparse.identity(m)), format="csc")
+    else:
+        P = np.diag(diag)
         G = np.hstack((-A, -np.eye(m)))
-        xs = backend_solve(
-            P, q, G, c, np.concatenate((lo, np.zeros(m))), np.concatenate((hi, np.full(m, np.inf))), solver
-        )
-        if xs is None:
-            return None
-        x = xs[:n]
+    xs = backend_solve(P, q, G, c, np.concatenate((lo, np.zeros(m))), np.concatenate((hi, np.full(m, np.inf))), solver)
+    return None if xs is None else np.clip(xs[:n], lo, hi)
+
+
+def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_penalty):
+    """Solve the QP restricted to ``rows`` and the robots in them; the others keep ``start``."""
+    robots = _robots_of(cons, rows)
+    w, r = weights[robots].ravel(), reference[robots].ravel()
+    solver = choose_solver(solver, rows.shape[0], w.shape[0])
+    build = cons.dense if solver in qpsolvers.dense_solvers else cons.sparse
+    A = build(rows, robots, reference.shape[0])
+    x = _solve_matrix(A, cons.c[rows], w, r, lb[robots].ravel(), ub[robots].ravel(), solver, relax_penalty)
+    if x is None:
+        return None
     u = start.copy()
-    u[robots] = np.clip(x, lo, hi).reshape(-1, 2)
+    u[robots] = x.reshape(-1, 2)
     return u
 
 
@@ -125,19 +150,30 @@ def solve_cbf_qp(
 ) -> QPResult:
     """Run the ladder for one QP; weights, reference, lb, ub (N, 2); returns x (N, 2) or None.
 
-    A problem with fewer than ``all_rows_below`` rows starts from every row (one solve, usually);
-    a larger one from the violated rows only.
+    A problem with fewer than ``all_rows_below`` rows is solved with every row as one dense QP;
+    a larger one by constraint generation from the violated rows.
     """
     start = np.clip(reference, lb, ub)  # optimum of the box-only problem, W being diagonal
-    m = cons.c.shape[0]
+    m, n = cons.c.shape[0], reference.shape[0]
     if m == 0:
         return QPResult(start, "optimal", 0.0)
-    tol = FEASIBILITY_TOL * (1 + np.abs(cons.c).max())
+    if m < all_rows_below:
+        A = cons.dense(np.arange(m), np.arange(n), n)  # (m, 2N)
+        if (A @ start.ravel() + cons.c).min() >= 0.0:
+            return QPResult(start, "optimal", 0.0)
+        solver = choose_solver(solver, m, 2 * n)
+        w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
+        for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed")):
+            x = _solve_matrix(A, cons.c, w, r, lo, hi, solver, penalty)
+            if x is not None:
+                return QPResult(x.reshape(n, 2), status, float(max(0.0, -(A @ x + cons.c).min())))
+        return QPResult(None, "failed", float("inf"))
     residual = cons.residual(start)
     if residual.min() >= 0.0:
         return QPResult(start, "optimal", 0.0)
-    for penalty in (None, relax_penalty):
-        active = np.ones(m, dtype=bool) if m < all_rows_below else residual < 0.0
+    tol = FEASIBILITY_TOL * (1 + np.abs(cons.c).max())
+    for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed")):
+        active = residual < 0.0
         u = start
         for _ in range(_MAX_ROUNDS):
             u = _solve_rows(cons, np.flatnonzero(active), weights, reference, lb, ub, start, solver, penalty)
@@ -149,9 +185,7 @@ def solve_cbf_qp(
             active |= missed
         else:  # constraint generation did not settle: solve with every row
             u = _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, penalty)
-        if u is None:
-            continue
-        if penalty is None:
-            return QPResult(u, "optimal", 0.0)
-        return QPResult(u, "relaxed", float(max(0.0, -cons.residual(u).min())))
+        if u is not None:
+            slack = 0.0 if penalty is None else float(max(0.0, -cons.residual(u).min()))
+            return QPResult(u, status, slack)
     return QPResult(None, "failed", float("inf"))

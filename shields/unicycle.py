@@ -42,7 +42,8 @@ def unicycle_qp(
     """
     cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
-    weights = np.broadcast_to(np.asarray(config.H, dtype=float), u_reference.shape)
+    weights = np.empty(u_reference.shape)
+    weights[:, 0], weights[:, 1] = config.H
     return solve_cbf_qp(weights, u_reference, cons, lo, hi, config.solver, config.relax_penalty)
 
 
