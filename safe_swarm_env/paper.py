@@ -152,8 +152,9 @@ def swap_markdown(rows) -> str:
         "|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
+        time_to_goal = f"{r.mean_time_to_goal:.1f}" if np.isfinite(r.mean_time_to_goal) else "- (none home)"
         lines.append(
-            f"| {r.n_agents} | {r.shield} | {r.episodes} | {r.home_fraction:.0%} | {r.mean_time_to_goal:.1f} | "
+            f"| {r.n_agents} | {r.shield} | {r.episodes} | {r.home_fraction:.0%} | {time_to_goal} | "
             f"{r.min_distance:.3f} | {r.median_filter_time_us:.0f} |"
         )
     return "\n".join(lines)
