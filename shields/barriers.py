@@ -41,15 +41,26 @@ def cartesian(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return states[:, :2], velocities
 
 
-def candidate_pairs(positions: np.ndarray, radius: float | None, dense_below: int) -> tuple[np.ndarray, np.ndarray]:
+def candidate_pairs(
+    positions: np.ndarray, radius: float | None, dense_below: int, n_swarms: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs i < j that may interact: all of them for a small swarm, else those within ``radius``.
 
+    ``positions`` (B * N, 2) may stack ``n_swarms`` swarms of N robots; pairs never cross swarms.
     The k-d tree keeps large swarms O(N) in memory and close to O(N log N) in time.
     """
-    n = positions.shape[0]
+    n = positions.shape[0] // n_swarms
     if n < dense_below or radius is None or not np.isfinite(radius):
-        return _all_pairs(n)
-    pairs = cKDTree(positions).query_pairs(radius, output_type="ndarray")  # (M, 2), i < j
+        i, j = _all_pairs(n)
+        if n_swarms == 1:
+            return i, j
+        offset = (n * np.arange(n_swarms))[:, None]
+        return (i + offset).ravel(), (j + offset).ravel()
+    points = positions
+    if n_swarms > 1:  # a third coordinate puts each swarm out of the others' reach
+        swarm = np.repeat(np.arange(n_swarms), n) * (2 * radius + 1.0)
+        points = np.column_stack((positions, swarm))
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")  # (M, 2), i < j
     return pairs[:, 0], pairs[:, 1]
 
 
@@ -73,16 +84,21 @@ def _relative(dp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dist, dp / dist[:, None]
 
 
-def _stack_rows(positions, velocities, i, j, obstacles, safe_distance):
-    """Relative position/velocity and the distance each row must keep, robots then obstacles."""
+def _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs=None):
+    """Relative position/velocity and the distance each row must keep, robots then obstacles.
+
+    ``obstacle_pairs`` = (robot index, obstacle index) arrays; default every robot x every obstacle.
+    """
     dp = positions[i] - positions[j]  # (P, 2)
     dv = velocities[i] - velocities[j]  # (P, 2)
     keep = safe_distance  # a scalar while there are only robot pairs
     rows_j = j
     if obstacles is not None and obstacles.shape[0]:
-        n, m = positions.shape[0], obstacles.shape[0]
-        oi = np.repeat(np.arange(n), m)  # (N*M,) every robot against every obstacle
-        oc = np.tile(np.arange(m), n)
+        if obstacle_pairs is None:
+            n, m = positions.shape[0], obstacles.shape[0]
+            oi, oc = np.repeat(np.arange(n), m), np.tile(np.arange(m), n)  # (N*M,)
+        else:
+            oi, oc = obstacle_pairs
         dp = np.concatenate([dp, positions[oi] - obstacles[oc, :2]])
         dv = np.concatenate([dv, velocities[oi]])
         # an obstacle takes its radius plus the robot's own share D_s / 2
@@ -92,13 +108,13 @@ def _stack_rows(positions, velocities, i, j, obstacles, safe_distance):
     return i, rows_j, dp, dv, keep
 
 
-def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway) -> BarrierRows:
+def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway, obstacle_pairs=None) -> BarrierRows:
     """Headway-time ZCBF (14): h = |dp| - D_s - tau * (approach speed), and its derivative terms.
 
     With n = dp/|dp| the approach speed is -n.dv, so h = |dp| - D_s + tau n.dv and
     h_dot = n.dv + tau (|dv|^2 - (n.dv)^2) / |dp| + tau n.(p_ddot_i - p_ddot_j).
     """
-    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance)
+    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs)
     dist, normal = _relative(dp)
     ndv = normal[:, 0] * dv[:, 0] + normal[:, 1] * dv[:, 1]
     h = dist - keep + headway * ndv
@@ -106,13 +122,13 @@ def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway)
     return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=headway)
 
 
-def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max) -> BarrierRows:
+def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, obstacle_pairs=None) -> BarrierRows:
     """Braking-distance CBF (12): h = n.dv + sqrt(2 da_max (|dp| - D_s)), da_max = 2 a_max for a pair.
 
     Undefined for |dp| < D_s; there the square root is evaluated at a tiny positive margin, so h
     stays finite and its derivative steep (the paper's point: h^I cannot recover from inside).
     """
-    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance)
+    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs)
     dist, normal = _relative(dp)
     da = np.where(j >= 0, 2 * a_max, a_max)  # an obstacle cannot brake
     margin = np.maximum(dist - keep, 1e-6)
@@ -123,11 +139,13 @@ def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max) -
     return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=1.0)
 
 
-def barrier_rows(kind, positions, velocities, i, j, obstacles, safe_distance, headway, a_max) -> BarrierRows:
+def barrier_rows(
+    kind, positions, velocities, i, j, obstacles, safe_distance, headway, a_max, obstacle_pairs=None
+) -> BarrierRows:
     """Dispatch to (14) or (12) by ``kind`` ("headway" or "braking")."""
     if kind == "headway":
-        return headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway)
-    return braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max)
+        return headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway, obstacle_pairs)
+    return braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, obstacle_pairs)
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,13 @@ import time
 
 import numpy as np
 
-from .barriers import barrier_rows, candidate_pairs, cartesian
+from .barriers import (
+    barrier_rows,
+    candidate_pairs,
+    cartesian,
+    double_integrator_constraints,
+    unicycle_constraints,
+)
 from .config import ShieldConfig
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
@@ -51,13 +57,23 @@ class CascadedCBFShield:
         need = need ** (1 / cfg.alpha_exponent)
         return cfg.safe_distance + cfg.headway * speed + need
 
-    def _rows(self, states: np.ndarray, obstacles: np.ndarray | None):
+    def _rows(self, states: np.ndarray, obstacles: np.ndarray | None, n_swarms: int = 1, obstacle_pairs=None):
         cfg = self.config
         positions, velocities = cartesian(states)
-        radius = self.interaction_radius(states) if states.shape[0] >= cfg.dense_below else None
-        i, j = candidate_pairs(positions, radius, cfg.dense_below)
+        dense = states.shape[0] // n_swarms < cfg.dense_below
+        radius = None if dense else self.interaction_radius(states)
+        i, j = candidate_pairs(positions, radius, cfg.dense_below, n_swarms)
         return barrier_rows(
-            cfg.barrier, positions, velocities, i, j, obstacles, cfg.safe_distance, cfg.headway, cfg.a_max
+            cfg.barrier,
+            positions,
+            velocities,
+            i,
+            j,
+            obstacles,
+            cfg.safe_distance,
+            cfg.headway,
+            cfg.a_max,
+            obstacle_pairs,
         )
 
     def _validate(self, states, command, command_name, obstacles):
@@ -77,9 +93,72 @@ class CascadedCBFShield:
         states (N, 4) [x, y, v, phi]; obstacles (M, 3) [x, y, r] or None.
         """
         states, u_nominal, obstacles = self._validate(states, u_nominal, "u_nominal", obstacles)
-        cfg = self.config
         t0 = time.perf_counter()
         rows = self._rows(states, obstacles)
+        return self._cascade(states, u_nominal, rows, t0)
+
+    def filter_batch(self, states, u_nominal, obstacles=None) -> tuple[np.ndarray, dict]:
+        """Shield B independent swarms in one call: states (B, N, 4), u_nominal (B, N, 2) -> u (B, N, 2).
+
+        obstacles: None, (M, 3) shared by every swarm, or (B, M, 3) one set per swarm. The swarms are
+        one block-diagonal problem (pairs never cross swarms), so only the rows that bind reach a QP
+        backend. Each swarm's answer equals its own ``filter`` call within solver tolerance.
+        info: per swarm "min_barrier" (B,), "intervention" (B, N), "fallback" (B,) (a row of the
+        swarm needed slack or braking), "braking_fallback" (B,); the combined "qp1_status",
+        "qp2_status" and "solve_time" of the single call.
+        """
+        states = np.asarray(states, dtype=float)
+        u_nominal = np.asarray(u_nominal, dtype=float)
+        if states.ndim != 3 or states.shape[2] != 4 or states.shape[0] == 0 or states.shape[1] == 0:
+            raise ValueError(f"states must have shape (B, N, 4) with B, N >= 1, got {states.shape}")
+        if u_nominal.shape != (*states.shape[:2], 2):
+            raise ValueError(f"u_nominal must have shape {(*states.shape[:2], 2)}, got {u_nominal.shape}")
+        n_swarms, n = states.shape[:2]
+        flat_obstacles, obstacle_pairs = None, None
+        if obstacles is not None:
+            obstacles = np.asarray(obstacles, dtype=float)
+            if obstacles.ndim == 3:
+                if obstacles.shape[0] != n_swarms or obstacles.shape[2] != 3:
+                    raise ValueError(f"obstacles must have shape (M, 3) or ({n_swarms}, M, 3), got {obstacles.shape}")
+                m = obstacles.shape[1]
+                robot = np.repeat(np.arange(n_swarms * n), m)  # each robot against its own swarm's set
+                obstacle_pairs = (robot, (robot // n) * m + np.tile(np.arange(m), n_swarms * n))
+                obstacles = obstacles.reshape(-1, 3)
+            flat_obstacles = obstacles
+        states_flat, u_flat, flat_obstacles = self._validate(
+            states.reshape(-1, 4), u_nominal.reshape(-1, 2), "u_nominal", flat_obstacles
+        )
+        t0 = time.perf_counter()
+        rows = self._rows(states_flat, flat_obstacles, n_swarms, obstacle_pairs)
+        u, info = self._cascade(states_flat, u_flat, rows, t0)
+        swarm_of_row = rows.i // n
+        min_barrier = np.full(n_swarms, np.inf)
+        np.minimum.at(min_barrier, swarm_of_row, rows.h)
+        needed_slack = np.zeros(n_swarms, dtype=bool)  # which swarms the relaxed rung actually relaxed
+        alpha_h = self.config.alpha_fn(rows.h)
+        if info["qp1_status"] == "relaxed":
+            residual = double_integrator_constraints(rows, alpha_h).residual(info["u_qp1"])
+            np.logical_or.at(needed_slack, swarm_of_row, residual < -1e-6)
+        if info["qp2_status"] == "relaxed":
+            residual = unicycle_constraints(rows, states_flat, alpha_h).residual(u)
+            np.logical_or.at(needed_slack, swarm_of_row, residual < -1e-6)
+        braking = np.full(n_swarms, info["qp2_status"] == "failed")
+        batch_info = dict(info)
+        batch_info.update(
+            min_barrier=min_barrier,
+            intervention=info["intervention"].reshape(n_swarms, n),
+            fallback=needed_slack | braking | (info["qp1_status"] == "failed"),
+            braking_fallback=braking,
+            barrier_swarm=swarm_of_row,
+        )
+        for key in ("u_nominal", "u_qp1", "u_fl", "u_qp2"):
+            batch_info[key] = info[key].reshape(n_swarms, n, 2)
+        batch_info["intervention_qp1"] = info["intervention_qp1"].reshape(n_swarms, n)
+        return u.reshape(n_swarms, n, 2), batch_info
+
+    def _cascade(self, states, u_nominal, rows, t0) -> tuple[np.ndarray, dict]:
+        """The layers on validated arrays and their rows: QP1 -> FL -> QP2, timed."""
+        cfg = self.config
         bounds = input_bounds(states, cfg)
         t_rows = time.perf_counter()
         if cfg.mode == "cascaded":

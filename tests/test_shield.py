@@ -308,3 +308,44 @@ def test_filter_rejects_bad_input(config, states, u_nominal, obstacles, match):
 def test_filter_unicycle_rejects_bad_reference(config):
     with pytest.raises(ValueError, match="u_reference"):
         CascadedCBFShield(config).filter_unicycle(np.zeros((2, 4)), np.zeros((2, 1)))
+
+
+# --- batched swarms --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["cascaded", "fl_qp2"])
+@pytest.mark.parametrize("obstacle_layout", ["none", "shared", "per_swarm"])
+def test_filter_batch_equals_one_filter_per_swarm(rng, mode, obstacle_layout):
+    shield = CascadedCBFShield(ShieldConfig(mode=mode))
+    batch = [_crowded(rng) for _ in range(7)]
+    states = np.stack([s for s, _ in batch])
+    u_nominal = np.stack([u for _, u in batch])
+    obstacles = {
+        "none": None,
+        "shared": np.array([[0.0, 0.0, 0.1]]),
+        "per_swarm": rng.uniform([-1, -1, 0.05], [1, 1, 0.2], (7, 2, 3)),
+    }[obstacle_layout]
+    u, info = shield.filter_batch(states, u_nominal, obstacles)
+    assert u.shape == (7, 6, 2) and info["intervention"].shape == (7, 6)
+    solved = 0
+    for b in range(7):
+        own = None if obstacles is None else (obstacles if obstacles.ndim == 2 else obstacles[b])
+        u_b, info_b = shield.filter(states[b], u_nominal[b], own)
+        assert info["min_barrier"][b] == pytest.approx(info_b["min_barrier"])
+        if info_b["feasible"] and not info["fallback"][b]:
+            # constraint generation admits rows violated by under FEASIBILITY_TOL (1e-6 relative)
+            np.testing.assert_allclose(u[b], u_b, atol=2e-5)
+            solved += 1
+    assert solved >= 3
+
+
+def test_filter_batch_rejects_bad_shapes(config):
+    shield = CascadedCBFShield(config)
+    with pytest.raises(ValueError, match="states"):
+        shield.filter_batch(np.zeros((2, 4)), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="u_nominal"):
+        shield.filter_batch(np.zeros((2, 3, 4)), np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match="obstacles"):
+        shield.filter_batch(np.zeros((2, 3, 4)), np.zeros((2, 3, 2)), np.zeros((3, 1, 3)))
+    with pytest.raises(ValueError, match="states"):
+        shield.filter_batch(np.full((1, 2, 4), np.nan), np.zeros((1, 2, 2)))
