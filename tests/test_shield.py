@@ -322,7 +322,7 @@ def test_filter_batch_equals_one_filter_per_swarm(rng, mode, obstacle_layout):
     u_nominal = np.stack([u for _, u in batch])
     obstacles = {
         "none": None,
-        "shared": np.array([[0.0, 0.0, 0.1]]),
+        "shared": np.array([[1.3, 0.0, 0.2]]),
         "per_swarm": rng.uniform([-1, -1, 0.05], [1, 1, 0.2], (7, 2, 3)),
     }[obstacle_layout]
     u, info = shield.filter_batch(states, u_nominal, obstacles)
