@@ -20,6 +20,7 @@ from shields.barriers import barrier_rows, candidate_pairs, cartesian
 from shields.unicycle import clip_to_limits
 
 from . import DEFAULT_MAX_STEPS, dynamics
+from .observations import ObservationLayout, observe, per_agent_min, scene_arrays, violation_cost
 from .scenarios import SCENARIOS, Scenario, make_scenario
 
 SHIELDS = ("cascaded", "fl_qp2", "none")
@@ -253,7 +254,8 @@ class SafeSwarmParallelEnv(ParallelEnv):
             a: spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
             for a in self.possible_agents
         }
-        self.obs_dim = 10 + 5 * (self.n - 1) + 5 * opts.k_robots + 4 * opts.k_obstacles
+        self._layout = ObservationLayout(self.n, opts.k_robots, opts.k_obstacles)
+        self.obs_dim = self._layout.obs_dim
         obs_low, obs_high = self._observation_bounds()
         self._observation_spaces = {a: spaces.Box(obs_low, obs_high, dtype=np.float32) for a in self.possible_agents}
         inf = np.inf
@@ -278,16 +280,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
         return self._action_spaces[agent]
 
     def _observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        low, high = np.full(self.obs_dim, -np.inf, np.float32), np.full(self.obs_dim, np.inf, np.float32)
-        low[5:7], high[5:7] = -1, 1  # cos, sin
-        low[9], high[9] = 0, 1
-        flags = [10 + 5 * s + 4 for s in range(self.n - 1)]
-        start = 10 + 5 * (self.n - 1)
-        flags += [start + 5 * s + 4 for s in range(self.options.k_robots)]
-        start += 5 * self.options.k_robots
-        flags += [start + 4 * s + 3 for s in range(self.options.k_obstacles)]
-        low[flags], high[flags] = 0, 1
-        return low, high
+        return self._layout.bounds()
 
     # ------------------------------------------------------------------ filter
     def _default_filter(self) -> CommandFilter:
@@ -316,7 +309,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
         self.agents = self.possible_agents[:]
         self._live = set(self.agents)
         rows = self._rows(states)
-        h_agent = _per_agent_min(rows.h, rows.i, rows.j, self.n)
+        h_agent = per_agent_min(rows.h, rows.i, rows.j, self.n)
         obs, dmin, clearance, _, _ = self._observe(states)
         cost = self._cost(dmin, clearance)
         zeros = np.zeros((self.n, 2))
@@ -327,41 +320,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
 
     def _prepare_graph(self, scenario: Scenario) -> None:
         """Index arrays and scatter matrices of the scene, so each step's observation is a few array ops."""
-        graph, n, opts = scenario.graph, self.n, self.options
-        self._tail, self._head, self._offsets = graph.edges[:, 0], graph.edges[:, 1], graph.offsets
-        self._anchor_idx = np.array(sorted(scenario.anchors), dtype=int)
-        self._anchor_pos = np.array([scenario.anchors[k] for k in self._anchor_idx], dtype=float).reshape(-1, 2)
-        offdiag = ~np.eye(n, dtype=bool)
-        # slot (i, j) of robot i's formation block sums D_ik e_k over the edges k joining i and j:
-        # robot head of edge (tail, head) sees +e, robot tail sees -e; scatter (N (N-1), E) does it
-        slot = np.full((n, n), -1)
-        slot[offdiag] = np.arange(n * (n - 1))
-        scatter = np.zeros((n * (n - 1), graph.edges.shape[0]))
-        edges = np.arange(graph.edges.shape[0])
-        np.add.at(scatter, (slot[self._head, self._tail], edges), 1.0)
-        np.add.at(scatter, (slot[self._tail, self._head], edges), -1.0)
-        self._scatter = scatter
-        present = np.zeros((n, n))
-        present[self._head, self._tail] = present[self._tail, self._head] = 1.0
-        self._offsets4 = np.concatenate([self._offsets, np.zeros_like(self._offsets)], axis=1)  # (E, 4)
-        self._near_robots = min(opts.k_robots, n - 1)
-        obstacles = scenario.obstacles
-        self._near_obstacles = min(opts.k_obstacles, obstacles.shape[0])
-        self._obstacle_keep = obstacles[:, 2] + self.shield_config.safe_distance / 2  # (M,)
-        self._no_clearance = np.full(n, np.inf)
-        self._rows_index = np.arange(n)[:, None]
-        d = self.obs_dim
-        self._slices = {
-            "formation": slice(10, 10 + 5 * (n - 1)),
-            "robots": slice(10 + 5 * (n - 1), 10 + 5 * (n - 1) + 5 * opts.k_robots),
-            "obstacles": slice(d - 4 * opts.k_obstacles, d),
-        }
-        template = np.zeros((n, d), dtype=np.float32)
-        template[self._anchor_idx, 9] = 1.0
-        template[:, self._slices["formation"]].reshape(n, n - 1, 5)[..., 4] = present[offdiag].reshape(n, n - 1)
-        template[:, self._slices["robots"]].reshape(n, opts.k_robots, 5)[:, : self._near_robots, 4] = 1.0
-        template[:, self._slices["obstacles"]].reshape(n, opts.k_obstacles, 4)[:, : self._near_obstacles, 3] = 1.0
-        self._obs_template = template
+        self._scene = scene_arrays(scenario, self._layout, self.shield_config.safe_distance)
 
     def step(self, actions: dict):
         if not self.agents:
@@ -377,7 +336,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
         self._states = states
         self.steps += 1
 
-        h_agent = _per_agent_min(
+        h_agent = per_agent_min(
             info["barrier_values"], info["barrier_pairs"][:, 0], info["barrier_pairs"][:, 1], self.n
         )
         obs, dmin, clearance, phi, reached = self._observe(states)
@@ -451,51 +410,18 @@ class SafeSwarmParallelEnv(ParallelEnv):
     def _observe(self, states: np.ndarray):
         """Observations (N, obs_dim) float32, nearest-robot distance (N,), obstacle clearance (N,),
         formation error Phi [m] and whether the formation is reached at rest."""
-        n, sl, rows, opts = self.n, self._slices, self._rows_index, self.options
-        v = states[:, 2]
-        c, s = np.cos(states[:, 3]), np.sin(states[:, 3])
-        kin = np.empty((n, 4))  # (N, 4) [x, y, vx, vy]
-        kin[:, :2] = states[:, :2]
-        kin[:, 2] = v * c
-        kin[:, 3] = v * s
-        obs = self._obs_template.copy()  # the 0/1 flags and zero padding are preset at reset
-        obs[:, 0:4], obs[:, 4], obs[:, 5], obs[:, 6] = kin, v, c, s
-        anchor_error = self._anchor_pos - kin[self._anchor_idx, :2]  # (A, 2)
-        obs[self._anchor_idx, 7:9] = anchor_error
-
-        # [e, e_dot] of every edge at once: z_ref - (kin_head - kin_tail), z_ref padded with zero rates;
-        # reshape of a column block of obs is a view, so these writes land in obs
-        ee = self._offsets4 - (kin[self._head] - kin[self._tail])  # (E, 4)
-        obs[:, sl["formation"]].reshape(n, n - 1, 5)[..., :4] = (self._scatter @ ee).reshape(n, n - 1, 4)
-
-        rel = kin[None, :, :] - kin[:, None, :]  # (N, N, 4) other - self
-        dist = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)
-        dist.flat[:: n + 1] = np.inf
-        dmin = dist.min(axis=1)
-        k = self._near_robots
-        if k:
-            order = np.argsort(dist, axis=1, kind="stable")[:, :k]  # (N, k)
-            obs[:, sl["robots"]].reshape(n, opts.k_robots, 5)[:, :k, :4] = rel[rows, order]
-
-        clearance = self._no_clearance
-        k = self._near_obstacles
-        if k:
-            op = self._obstacles[None, :, :2] - kin[:, None, :2]  # (N, M, 2)
-            od = np.sqrt(op[..., 0] ** 2 + op[..., 1] ** 2)
-            clearance = (od - self._obstacle_keep).min(axis=1)
-            order = np.argsort(od, axis=1, kind="stable")[:, :k]
-            block = obs[:, sl["obstacles"]].reshape(n, opts.k_obstacles, 4)
-            block[:, :k, :2] = op[rows, order]
-            block[:, :k, 2] = self._obstacles[order, 2]
-
-        errors = np.concatenate([np.sqrt(ee[:, 0] ** 2 + ee[:, 1] ** 2), np.sqrt((anchor_error**2).sum(axis=1))])
-        phi = float(errors.mean()) if errors.size else 0.0
-        reached = bool(errors.max(initial=0.0) <= opts.goal_tolerance and np.abs(v).max() <= opts.rest_speed)
-        return obs, dmin, clearance, phi, reached
+        opts = self.options
+        seen = observe(states[None], self._scene, self._layout, opts.goal_tolerance, opts.rest_speed)
+        return (
+            seen.obs[0],
+            seen.min_distance[0],
+            seen.clearance[0],
+            float(seen.formation_error[0]),
+            bool(seen.reached[0]),
+        )
 
     def _cost(self, dmin: np.ndarray, clearance: np.ndarray) -> np.ndarray:
-        tol = self.options.collision_tolerance
-        return ((dmin < self.shield_config.safe_distance - tol) | (clearance < -tol)).astype(np.float64)
+        return violation_cost(dmin, clearance, self.shield_config.safe_distance, self.options.collision_tolerance)
 
     def _infos(self, cost, dmin, clearance, h_agent, intervention, fallback, status, nominal, applied) -> dict:
         return {
@@ -542,15 +468,6 @@ class SafeSwarmParallelEnv(ParallelEnv):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-def _per_agent_min(h: np.ndarray, i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
-    """Smallest barrier value (N,) over the rows each robot takes part in; inf for a robot in none."""
-    out = np.full(n, np.inf)
-    np.minimum.at(out, i, h)
-    robot = j >= 0
-    np.minimum.at(out, j[robot], h[robot])
-    return out
 
 
 class UnshieldedFilter:
