@@ -1,6 +1,7 @@
 """Simulator of shielded unicycle swarms: dynamics, scenarios, rollouts and the RL environments.
 
-``parallel_env(**options)`` is the PettingZoo parallel env, ``env(**options)`` its AEC view, and
+``parallel_env(**options)`` is the PettingZoo parallel env, ``env(**options)`` its AEC view,
+``vector_env(num_envs, **options)`` B swarms as one stable-baselines3 VecEnv, and
 ``import safe_swarm_env`` registers the centralized Gymnasium view as ``"SafeSwarm-v0"``.
 """
 
@@ -16,6 +17,14 @@ def parallel_env(render_mode: str | None = None, **options) -> SafeSwarmParallel
     return SafeSwarmParallelEnv(render_mode=render_mode, **options)
 
 
+def vector_env(num_envs: int = 1, **options):
+    """B = ``num_envs`` shielded swarms as one stable-baselines3 VecEnv, one entry per robot
+    (``vector.SwarmVecEnv``; needs the ``train`` extra for stable-baselines3)."""
+    from .vector import vector_env as make
+
+    return make(num_envs, **options)
+
+
 def _register() -> None:
     """The one place SafeSwarm-v0 is registered."""
     import gymnasium
@@ -28,4 +37,4 @@ def _register() -> None:
 
 _register()
 
-__all__ = ["DEFAULT_MAX_STEPS", "GYM_ID", "SafeSwarmParallelEnv", "env", "parallel_env", "raw_env"]
+__all__ = ["DEFAULT_MAX_STEPS", "GYM_ID", "SafeSwarmParallelEnv", "env", "parallel_env", "raw_env", "vector_env"]

@@ -83,6 +83,10 @@ class SceneArrays:
                 )
             target[b] = source[0]
 
+    def take(self, swarms: np.ndarray) -> SceneArrays:
+        """The scenes of the given swarm indices, as a new batch."""
+        return SceneArrays(**{name: getattr(self, name)[swarms] for name in self.__dataclass_fields__})
+
     @staticmethod
     def stack(scenes: list[SceneArrays]) -> SceneArrays:
         """One batch of single scenes (each B = 1)."""
