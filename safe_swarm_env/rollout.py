@@ -16,7 +16,7 @@ from shields.unicycle import clip_to_limits
 from . import dynamics
 from .scenarios import Scenario
 
-SHIELD_MODES = ("cascaded", "fl_qp2", "none")
+SHIELD_MODES = ("cascaded", "fl_qp2", "decentralized", "none")
 
 
 @dataclass(frozen=True)

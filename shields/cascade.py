@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from .barriers import (
+    PairConstraints,
     barrier_rows,
     candidate_pairs,
     cartesian,
@@ -14,8 +15,10 @@ from .barriers import (
     unicycle_constraints,
 )
 from .config import ShieldConfig
+from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
+from .qp import solve_cbf_qp
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
@@ -62,6 +65,8 @@ class CascadedCBFShield:
         positions, velocities = cartesian(states)
         dense = states.shape[0] // n_swarms < cfg.dense_below
         radius = None if dense else self.interaction_radius(states)
+        if radius is not None and cfg.mode == "decentralized":
+            radius = min(radius, cfg.communication_radius)
         i, j = candidate_pairs(positions, radius, cfg.dense_below, n_swarms)
         return barrier_rows(
             cfg.barrier,
@@ -160,6 +165,8 @@ class CascadedCBFShield:
         """The layers on validated arrays and their rows: QP1 -> FL -> QP2, timed."""
         cfg = self.config
         bounds = input_bounds(states, cfg)
+        if cfg.mode == "decentralized":
+            return self._decentralized(states, u_nominal, rows, bounds, t0)
         t_rows = time.perf_counter()
         if cfg.mode == "cascaded":
             qp1 = mass_point_qp(rows, u_nominal, cfg)
@@ -193,6 +200,86 @@ class CascadedCBFShield:
             },
         )
         return u, info
+
+    def _decentralized(self, states, u_nominal, rows, bounds, t0) -> tuple[np.ndarray, dict]:
+        """Mode "decentralized": per-robot QP1 and QP2 on each robot's share (``shields.decentralized``)."""
+        cfg = self.config
+        n = states.shape[0]
+        robot = rows.j >= 0
+        gap = np.hypot(*(states[rows.i, :2] - states[np.maximum(rows.j, 0), :2]).T)
+        seen = robot & (gap <= cfg.communication_radius)
+        alpha_h = cfg.alpha_fn(rows.h)
+        t_rows = time.perf_counter()
+        G, c, mask = shares(double_integrator_constraints(rows, alpha_h), n, seen)
+        u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask)
+        t_qp1 = time.perf_counter()
+        u_fl = feedback_linearize(states, u_qp1, cfg)
+        t_fl = time.perf_counter()
+        lo, hi = bounds
+        cons2 = unicycle_constraints(rows, states, alpha_h)
+        G, c, mask = shares(cons2, n, seen, capability_split(cons2, lo, hi))
+        scale = np.sqrt(np.asarray(cfg.H, dtype=float))  # y = sqrt(H) u turns H into the identity
+        box = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # y_a >= .., -y_a >= .., ...
+        box_c = np.column_stack((-scale[0] * lo[:, 0], scale[0] * hi[:, 0], -scale[1] * lo[:, 1], scale[1] * hi[:, 1]))
+        G = np.concatenate((G / scale, np.broadcast_to(box, (n, 4, 2))), axis=1)
+        c = np.concatenate((c, box_c), axis=1)
+        mask = np.concatenate((mask, np.ones((n, 4), dtype=bool)), axis=1)
+        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask)
+        u = np.clip(y / scale, lo, hi)
+        qp2_status = "optimal"
+        if not ok2.all():
+            u, qp2_status = self._second_round(cons2, seen, ~ok2, u, u_fl, states, bounds)
+        t_qp2 = time.perf_counter()
+        u_unshielded = clip_to_limits(states, feedback_linearize(states, u_nominal, cfg), cfg, bounds)
+        qp1_status = "optimal" if ok1.all() else "relaxed"
+        info = self._info(rows, u, u_unshielded, qp1_status, 0.0, qp2_status, 0.0)
+        info.update(
+            u_nominal=u_nominal,
+            u_qp1=u_qp1,
+            u_fl=u_fl,
+            u_qp2=u,
+            intervention_qp1=np.hypot(*(u_qp1 - u_nominal).T),
+            infeasible_robots=~ok2,
+            solve_time={
+                "rows": t_rows - t0,
+                "qp1": t_qp1 - t_rows,
+                "fl": t_fl - t_qp1,
+                "qp2": t_qp2 - t_fl,
+                "total": t_qp2 - t0,
+            },
+        )
+        return u, info
+
+    def _second_round(self, cons, seen, stuck, u, u_fl, states, bounds):
+        """Robots whose share QP2 is infeasible re-solve with their neighbours' first-round inputs.
+
+        A row between a stuck robot i and a settled robot j becomes i's alone with c + b . u_j (j's
+        planned input, which met j's share); rows between two stuck robots stay joint. All of it is
+        one call of the centralized ladder over the stuck robots (relaxed with the box hard, then
+        braking), so a pair is safe whenever that QP is feasible.
+        """
+        cfg = self.config
+        robot = cons.j >= 0
+        jr = np.maximum(cons.j, 0)
+        touches = (stuck[cons.i] | (robot & stuck[jr])) & (seen | ~robot)
+        flip = robot & ~stuck[cons.i] & stuck[jr]  # put the stuck robot first
+        i = np.where(flip, jr, cons.i)
+        j = np.where(flip, cons.i, cons.j)
+        a = np.where(flip[:, None], cons.b, cons.a)
+        b = np.where(flip[:, None], cons.a, cons.b)
+        settled_partner = robot & ~stuck[np.maximum(j, 0)]
+        c = cons.c + np.where(settled_partner, np.einsum("mk,mk->m", b, u[np.maximum(j, 0)]), 0.0)
+        j = np.where(settled_partner, -1, j)
+        local = PairConstraints(i[touches], j[touches], a[touches], b[touches], c[touches])
+        lo, hi = bounds
+        weights = np.broadcast_to(np.asarray(cfg.H, dtype=float), u.shape)
+        result = solve_cbf_qp(weights, u_fl, local, lo, hi, cfg.solver, cfg.relax_penalty)
+        u = u.copy()
+        if result.x is None:
+            u[stuck] = braking_input(states[stuck], cfg, (lo[stuck], hi[stuck]))
+            return u, "failed"
+        u[stuck] = result.x[stuck]
+        return u, "optimal" if result.status == "optimal" else "relaxed"
 
     def filter_unicycle(self, states, u_reference, obstacles=None) -> tuple[np.ndarray, dict]:
         """QP2 alone on unicycle commands u_reference (N, 2) [a, omega]: for policies that act in [a, omega]."""

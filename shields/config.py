@@ -6,7 +6,7 @@ import math
 import warnings
 from dataclasses import dataclass
 
-MODES = ("cascaded", "fl_qp2")
+MODES = ("cascaded", "fl_qp2", "decentralized")
 
 # Discrete-time slack of the continuous-time CBF under zero-order hold at T_s = 0.02 s.
 # Between samples h can dip by about sup|h_ddot| T_s^2 / 2 per step, so the sampled loop keeps
@@ -39,7 +39,10 @@ class ShieldConfig:
     dt: float = 0.02
     """Sample period T_s of the zero-order-hold control loop [s]."""
     mode: str = "cascaded"
-    """"cascaded" (QP1 -> FL -> QP2, the paper's controller) or "fl_qp2" (FL of the nominal, then QP2)."""
+    """"cascaded" (QP1 -> FL -> QP2, the paper's controller), "fl_qp2" (FL of the nominal, then QP2), or
+    "decentralized" (the cascade with one QP1 and QP2 per robot, each taking half of every pair row)."""
+    communication_radius: float = 5.0
+    """Decentralized mode: a robot sees the robots within this distance [m] (and every obstacle)."""
     barrier: str = "headway"
     """"headway" = h^II (14), the paper's ZCBF; "braking" = h^I (12), for comparison."""
     alpha: float = 1.0
@@ -75,6 +78,7 @@ class ShieldConfig:
             "align_gain": self.align_gain,
             "align_tolerance": self.align_tolerance,
             "relax_penalty": self.relax_penalty,
+            "communication_radius": self.communication_radius,
         }
         for name, value in positive.items():
             if not isinstance(value, (int, float)) or isinstance(value, bool):

@@ -1,0 +1,96 @@
+"""Decentralized mode: the batched planar QP solver, share of responsibility, and the closed loop."""
+
+import numpy as np
+import pytest
+import qpsolvers
+
+from shields import DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig
+from shields.barriers import cartesian, headway_rows, unicycle_constraints
+from shields.decentralized import capability_split, shares, solve_planar_qps
+from shields.unicycle import input_bounds
+
+from .conftest import random_states
+
+
+def test_planar_solver_matches_a_qp_backend(rng):
+    checked = infeasible = 0
+    for _ in range(100):
+        n, k = 6, 7
+        ref = rng.normal(size=(n, 2))
+        G = rng.normal(size=(n, k, 2))
+        c = rng.normal(size=(n, k)) + 1.0
+        mask = rng.random((n, k)) < 0.8
+        y, feasible = solve_planar_qps(ref, G, c, mask)
+        for r in range(n):
+            rows = mask[r]
+            if not rows.any():
+                np.testing.assert_array_equal(y[r], ref[r])
+                continue
+            x = qpsolvers.solve_qp(np.eye(2), -ref[r], -G[r][rows], c[r][rows], solver="daqp")
+            if x is None:
+                assert not feasible[r]
+                infeasible += 1
+                continue
+            assert feasible[r]
+            np.testing.assert_allclose(y[r], x, atol=1e-8)
+            checked += 1
+    assert checked > 200 and infeasible > 20
+
+
+def test_shares_add_up_to_the_pair_rows(rng):
+    """Any inputs meeting both robots' shares meet the joint pair row: the safety of the split."""
+    config = ShieldConfig()
+    states = random_states(rng, 5, side=0.8)
+    p, v = cartesian(states)
+    i, j = np.triu_indices(5, k=1)
+    rows = headway_rows(p, v, i, j, np.array([[2.0, 2.0, 0.3]]), config.safe_distance, config.headway)
+    cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+    lo, hi = input_bounds(states, config)
+    split = capability_split(cons, lo, hi)
+    G, c, mask = shares(cons, 5, None, split)
+    for _ in range(200):
+        u = rng.uniform(lo, hi)
+        own = np.einsum("nkd,nd->nk", G, u) + c
+        share_ok = np.all((own >= 0) | ~mask, axis=1)  # (N,) robot meets every share it holds
+        joint = cons.residual(u)
+        pair_ok = share_ok[cons.i] & np.where(cons.j >= 0, share_ok[np.maximum(cons.j, 0)], True)
+        assert np.all(joint[pair_ok] >= -1e-12)
+
+
+def test_capability_split_keeps_a_lone_row_feasible():
+    # robot 0 at rest, side-on to robot 1: it cannot act on the row, so robot 1 takes the deficit
+    states = np.array([[0.0, 0.0, 0.0, np.pi / 2], [0.5, 0.0, -0.3, 0.0]])  # robot 1 reverses towards 0
+    config = ShieldConfig()
+    p, v = cartesian(states)
+    rows = headway_rows(p, v, np.array([0]), np.array([1]), None, config.safe_distance, config.headway)
+    cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+    lo, hi = input_bounds(states, config)
+    assert cons.c[0] < 0
+    split = capability_split(cons, lo, hi)
+    assert split[0] == pytest.approx(0.0)
+    u, info = CascadedCBFShield(ShieldConfig(mode="decentralized")).filter(states, np.zeros((2, 2)))
+    assert info["qp2_status"] == "optimal"
+    assert cons.residual(u)[0] >= -1e-9
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_decentralized_keeps_sparse_scenes_safe(seed):
+    from safe_swarm_env.rollout import rollout, scenario_policy
+    from safe_swarm_env.scenarios import make_scenario
+
+    scenario = make_scenario("random", np.random.default_rng(seed), n_agents=8)
+    config = ShieldConfig()
+    traj = rollout(scenario, scenario_policy(scenario), config, "decentralized", steps=600)
+    assert traj.min_distance.min() >= config.safe_distance - DISTANCE_TOLERANCE
+    assert traj.min_clearance.min() >= -DISTANCE_TOLERANCE
+    assert np.all(np.isfinite(traj.states))
+
+
+def test_communication_radius_hides_far_robots():
+    states = np.array([[0.0, 0.0, 0.5, 0.0], [1.2, 0.0, 0.5, np.pi]])  # head-on, 1.2 m apart
+    push = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    blind = CascadedCBFShield(ShieldConfig(mode="decentralized", communication_radius=1.0))
+    seeing = CascadedCBFShield(ShieldConfig(mode="decentralized", communication_radius=2.0))
+    u_blind, _ = blind.filter(states, push)
+    u_seeing, _ = seeing.filter(states, push)
+    assert u_blind[0, 0] > 0.5 and u_seeing[0, 0] < 0  # only the robot that sees the other brakes
