@@ -101,6 +101,9 @@ def run(steps: int = 2000, repeats: int = 5) -> list[dict]:
     return rows
 
 
+TARGET = 2.0  # issue 5: the shielded env >= 2x MPE2's steps/s
+
+
 def table(rows: list[dict]) -> str:
     mpe = next((r["rate"] for r in rows if r["env"].startswith("MPE2")), None)
     lines = [
@@ -113,6 +116,11 @@ def table(rows: list[dict]) -> str:
         ratio = f"{r['rate'] / mpe:.2f}x" if mpe else "n/a"
         rate = f"{r['rate']:.0f} | {1e6 / r['rate']:.0f}"
         lines.append(f"| {r['env']} | {r['agents']} | {r['shield']} | {rate} | {shield} | {overhead} | {ratio} |")
+    lines += [
+        "",
+        f"Target (issue 5): the shielded env >= {TARGET:.0f}x MPE2's steps/s. Uniform random actions, "
+        "parallel API, one env per process step, repeats round-robin; MPE2 with continuous actions, 6 agents.",
+    ]
     return "\n".join(lines)
 
 

@@ -1,21 +1,28 @@
-"""One entry point: ``python -m benchmarks.run [--quick]`` times the shield, the QP backends and profiles N = 6.
+"""One entry point: ``python -m benchmarks.run [--quick] [--only SUITE ...]`` writes every table.
 
-Writes Markdown tables to benchmarks/results/ (shield_speed.md, solvers.md, profile.md) and prints
-them; progress goes to stderr.
+Suites, each a Markdown file in benchmarks/results/: shield_speed (one filter call per layer),
+solvers (every qpsolvers backend on QP1/QP2), profile (N = 6 under cProfile), robotarium (vs the
+Robotarium unicycle barrier certificate, N = 6, 20, 100), scale (N = 10 ... 1000 at 1 robot / m^2),
+env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6). Then
+summary.md: the issue's targets beside the measured ratios. Tables go to stdout, progress to stderr.
+Reference tools are optional (``pip install robotarium-python-simulator mpe2`` and ``vmas``);
+a missing one is skipped and said so in its table.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
-from . import profile_shield, shield_speed, solvers
-from .common import SIZES, machine_summary, progress, sample_pool
+from . import env_throughput, profile_shield, robotarium, scale, shield_speed, solvers, vmas_compare
+from .common import SIZES, machine_summary, markdown_table, progress, sample_pool
 
 RESULTS = Path(__file__).parent / "results"
 POOL_SIZE = {6: 40, 20: 40, 100: 12}
 QUICK_POOL_SIZE = {6: 10, 20: 10, 100: 3}
+SUITES = ("shield_speed", "solvers", "profile", "robotarium", "scale", "env_throughput", "vmas")
 
 
 def write(name: str, title: str, body: str, quick: bool) -> None:
@@ -40,18 +47,109 @@ def write(name: str, title: str, body: str, quick: bool) -> None:
     progress(f"wrote {path}")
 
 
+def summary(found: dict) -> str:
+    """The issue's targets beside this run's ratios (only the suites that ran)."""
+    rows = []
+    for r in found.get("robotarium", []):
+        up = r.robotarium / r.ours["cascaded"]
+        target = robotarium.TARGETS[r.n]
+        rows.append(
+            [
+                f"shield call vs Robotarium, N = {r.n}",
+                f">= {target:.0f}x",
+                f"{up:.1f}x ({r.robotarium * 1e3:,.2f} ms vs {r.ours['cascaded'] * 1e3:,.3f} ms)",
+                "yes" if up >= target else "**no**",
+            ]
+        )
+    by_n = {r.n: r for r in found.get("scale", [])}
+    if 100 in by_n and 1000 in by_n:
+        t100, t1000 = by_n[100].times["call"][0], by_n[1000].times["call"][0]
+        growth = t1000 / t100
+        rows.append(
+            [
+                "growth t(N = 1000) / t(N = 100)",
+                f"<= {scale.GROWTH_TARGET:.0f}",
+                f"{growth:.1f} ({t100 * 1e3:,.1f} ms -> {t1000 * 1e3:,.1f} ms)",
+                "yes" if growth <= scale.GROWTH_TARGET else "**no**",
+            ]
+        )
+    env_rows = found.get("env_throughput", [])
+    mpe = next((r["rate"] for r in env_rows if r["env"].startswith("MPE2")), None)
+    ours = next((r for r in env_rows if r["env"].startswith("safe_swarm") and r["shield"] == "cascaded"), None)
+    if mpe and ours:
+        ratio = ours["rate"] / mpe
+        rows.append(
+            [
+                "shielded env (cascaded, 6 robots) vs MPE2 simple_spread (6)",
+                f">= {env_throughput.TARGET:.0f}x",
+                f"{ratio:.2f}x ({ours['rate']:,.0f} vs {mpe:,.0f} steps/s)",
+                "yes" if ratio >= env_throughput.TARGET else "**no**",
+            ]
+        )
+    contenders = {c.name: c for c in found.get("vmas", [])}
+    vmas = next((c for name, c in contenders.items() if name.startswith("VMAS")), None)
+    mine = contenders.get("safe_swarm vector_env, cascaded")
+    if vmas and mine:
+        ratio = mine.rate / vmas.rate
+        rows.append(
+            [
+                "vector_env cascaded 256 x 6 vs VMAS navigation 256 x 6",
+                ">= 1x",
+                f"{ratio:.2f}x ({mine.rate:,.0f} vs {vmas.rate:,.0f} swarm-steps/s)",
+                "yes" if ratio >= 1.0 else "**no**",
+            ]
+        )
+    if not rows:
+        return "No comparison suite ran."
+    return "\n".join(
+        [
+            markdown_table(["comparison", "target", "measured (medians, same run)", "met"], rows),
+            "",
+            f"os.cpu_count() = {os.cpu_count()}. Details in the other files of benchmarks/results/.",
+        ]
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer states and repeats (a smoke run, noisy numbers)")
+    parser.add_argument("--only", nargs="+", choices=SUITES, default=list(SUITES), help="run only these suites")
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    sizes = QUICK_POOL_SIZE if args.quick else POOL_SIZE
-    pools = {n: sample_pool(n, sizes[n], args.quick) for n in SIZES}
-    speed = shield_speed.run(pools, args.quick)
-    write("shield_speed.md", "Shield speed: one filter call", shield_speed.table(speed, pools), args.quick)
-    backends = solvers.run(pools, args.quick)
-    write("solvers.md", "QP backends on the shield's QP1 and QP2", solvers.table(backends), args.quick)
-    write("profile.md", "Profile: cascaded filter at N = 6", profile_shield.run(pools[6], args.quick), args.quick)
+    quick, only = args.quick, set(args.only)
+    found: dict = {}
+    progress(f"os.cpu_count() = {os.cpu_count()}; suites: {', '.join(s for s in SUITES if s in only)}")
+    pools = {}
+    if only & {"shield_speed", "solvers", "profile", "robotarium"}:
+        sizes = QUICK_POOL_SIZE if quick else POOL_SIZE
+        pools = {n: sample_pool(n, sizes[n], quick) for n in SIZES}
+    if "shield_speed" in only:
+        speed = shield_speed.run(pools, quick)
+        write("shield_speed.md", "Shield speed: one filter call", shield_speed.table(speed, pools), quick)
+    if "solvers" in only:
+        backends = solvers.run(pools, quick)
+        write("solvers.md", "QP backends on the shield's QP1 and QP2", solvers.table(backends), quick)
+    if "profile" in only:
+        write("profile.md", "Profile: cascaded filter at N = 6", profile_shield.run(pools[6], quick), quick)
+    if "robotarium" in only:
+        found["robotarium"] = robotarium.run(pools, quick)
+        title = "Shield call vs the Robotarium unicycle barrier certificate"
+        write("robotarium.md", title, robotarium.table(found["robotarium"]), quick)
+    if "scale" in only:
+        found["scale"] = scale.run(quick)
+        title = "Scale: N = 10 ... 1000 robots at 1 robot / m^2, per layer"
+        write("scale.md", title, scale.table(found["scale"]), quick)
+    if "env_throughput" in only:
+        progress("env_throughput: shielded billiard vs MPE2 simple_spread")
+        found["env_throughput"] = env_throughput.run(*((300, 2) if quick else (2000, 5)))
+        title = "Env throughput: shielded billiard vs MPE2 simple_spread"
+        write("env_throughput.md", title, env_throughput.table(found["env_throughput"]), quick)
+    if "vmas" in only:
+        found["vmas"] = vmas_compare.run(quick)
+        title = "Batched swarms: vector_env vs VMAS navigation, 256 x 6"
+        write("vmas.md", title, vmas_compare.table(found["vmas"]), quick)
+    if found:
+        write("summary.md", "Targets of issue 5 and this run's ratios", summary(found), quick)
     progress(f"done in {time.perf_counter() - start:.0f} s")
 
 
