@@ -25,6 +25,8 @@ infeasible re-solve in a second round against their neighbours' first-round inpu
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 _TOL = 1e-9  # row violation accepted in the enumeration
@@ -41,19 +43,31 @@ def solve_planar_qps(reference, G, c, mask, rounds: int = 8):
     active = mask & (value < 0)
     y = reference.copy()
     feasible = np.ones(n, dtype=bool)
+    todo = np.flatnonzero(active.any(axis=1))
     for _ in range(rounds):
-        todo = np.flatnonzero(active.any(axis=1))
         if todo.size == 0:
             break
-        y_sub, feas_sub = _enumerate(reference[todo], G[todo], c[todo], active[todo])
-        y[todo], feasible[todo] = y_sub, feas_sub
-        value = np.einsum("nkd,nd->nk", G, y) + c
-        missed = mask & (value < -_TOL) & ~active
-        if not missed.any():
-            break
-        active |= missed
-    else:  # did not settle: every row at once
-        y, feasible = _enumerate(reference, G, c, mask)
+        y[todo], feasible[todo] = _enumerate_bucketed(reference[todo], G[todo], c[todo], active[todo])
+        value = np.einsum("nkd,nd->nk", G[todo], y[todo]) + c[todo]
+        missed = mask[todo] & (value < -_TOL) & ~active[todo]
+        active[todo] |= missed
+        todo = todo[missed.any(axis=1)]  # only robots whose row set grew are solved again
+    else:
+        if todo.size:  # did not settle: every row at once for those robots
+            y[todo], feasible[todo] = _enumerate_bucketed(reference[todo], G[todo], c[todo], mask[todo])
+    return y, feasible
+
+
+def _enumerate_bucketed(reference, G, c, active):
+    """``_enumerate`` on groups of robots with similar active-row counts (padding costs k^3)."""
+    counts = active.sum(axis=1)
+    y = np.empty_like(reference)
+    feasible = np.empty(reference.shape[0], dtype=bool)
+    edges = [0, 2, 4, 8, 16, 32, np.inf]
+    for low, high in itertools.pairwise(edges):
+        group = np.flatnonzero((counts > low) & (counts <= high)) if low else np.flatnonzero(counts <= high)
+        if group.size:
+            y[group], feasible[group] = _enumerate(reference[group], G[group], c[group], active[group])
     return y, feasible
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .barriers import BarrierRows, unicycle_constraints
+from .barriers import BarrierRows, PairConstraints, unicycle_constraints
 from .config import ShieldConfig
 from .qp import QPResult, solve_cbf_qp
 
@@ -33,6 +33,24 @@ def braking_input(states: np.ndarray, config: ShieldConfig, bounds=None) -> np.n
     return np.column_stack([a, np.zeros_like(a)])
 
 
+def drop_redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> PairConstraints:
+    """Drop the rows that hold for every input in the box: they cannot bind, so QP2's answer is unchanged.
+
+    A row c + a . u_i + b . u_j >= 0 holds for all lo <= u <= hi iff c + min_box(a . u_i) + min_box(b . u_j) >= 0,
+    with min_box(a . u) = sum_k min(a_k lo_k, a_k hi_k): the box bounds each robot's relative acceleration.
+    """
+
+    def least(coeff, k):
+        return np.minimum(coeff * lo[k], coeff * hi[k]).sum(axis=1)
+
+    robot = cons.j >= 0
+    worst = cons.c + least(cons.a, cons.i) + np.where(robot, least(cons.b, np.maximum(cons.j, 0)), 0.0)
+    keep = worst < 0.0
+    if keep.all():
+        return cons
+    return PairConstraints(cons.i[keep], cons.j[keep], cons.a[keep], cons.b[keep], cons.c[keep])
+
+
 def unicycle_qp(
     rows: BarrierRows, states: np.ndarray, u_reference: np.ndarray, config: ShieldConfig, bounds=None
 ) -> QPResult:
@@ -40,8 +58,8 @@ def unicycle_qp(
 
     ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already.
     """
-    cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
+    cons = drop_redundant(unicycle_constraints(rows, states, config.alpha_fn(rows.h)), lo, hi)
     weights = np.empty(u_reference.shape)
     weights[:, 0], weights[:, 1] = config.H
     return solve_cbf_qp(weights, u_reference, cons, lo, hi, config.solver, config.relax_penalty)

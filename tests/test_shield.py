@@ -349,3 +349,31 @@ def test_filter_batch_rejects_bad_shapes(config):
         shield.filter_batch(np.zeros((2, 3, 4)), np.zeros((2, 3, 2)), np.zeros((3, 1, 3)))
     with pytest.raises(ValueError, match="states"):
         shield.filter_batch(np.full((1, 2, 4), np.nan), np.zeros((1, 2, 2)))
+
+
+def test_dropping_rows_that_hold_for_every_admissible_input_leaves_qp2_unchanged(rng):
+    """QP2 culls rows satisfied by the whole input box; the full QP (every row, exact solver) agrees."""
+    import qpsolvers
+
+    from shields.barriers import unicycle_constraints
+    from shields.unicycle import drop_redundant
+
+    config = ShieldConfig()
+    shield = CascadedCBFShield(config)
+    dropped = 0
+    for _ in range(10):
+        states = random_states(rng, 30, side=4.0, min_gap=0.35)
+        u_nominal = rng.uniform(-2, 2, (30, 2))
+        rows = shield._rows(states, None)
+        lo, hi = input_bounds(states, config)
+        full = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+        culled = drop_redundant(full, lo, hi)
+        dropped += len(full.c) - len(culled.c)
+        _, info = shield.filter(states, u_nominal)
+        if info["qp2_status"] != "optimal":
+            continue
+        A = full.dense(np.arange(len(full.c)), np.arange(30), 30)
+        r = info["u_fl"].ravel()
+        x = qpsolvers.solve_qp(np.eye(60), -r, -A, full.c, lb=lo.ravel(), ub=hi.ravel(), solver="daqp")
+        np.testing.assert_allclose(info["u_qp2"].ravel(), x, atol=1e-7)
+    assert dropped > 1000
