@@ -5,13 +5,14 @@ Every policy has the same call, ``actions = policy(observations)``; a learned po
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 
 import numpy as np
 
 from .formation import PDFormationController
 
-POLICIES = ("pd", "zero", "random")
+POLICIES = ("pd", "zero", "random", "learned")
 
 
 class PDPolicy:
@@ -59,13 +60,22 @@ class PDPolicy:
         return {a: u[index[a]] for a in observations}
 
 
-def make_policy(name: str, env, **kwargs) -> Callable[[dict], dict]:
+def make_policy(name: str | os.PathLike, env, **kwargs) -> Callable[[dict], dict]:
     """A policy ``observations -> actions`` for a safe_swarm parallel env (or a wrapper of one).
 
     ``"pd"``: the paper's PD formation controller (``PDPolicy``; kwargs gain, anchor_gain, damping);
     ``"zero"``: zero actions; ``"random"``: uniform in the action space from ``rng`` (kwarg, a
-    np.random.Generator; default a generator seeded with 0, never the global one).
+    np.random.Generator; default a generator seeded with 0, never the global one); ``"learned"``:
+    the shipped PPO checkpoint for billiard; any other string or a ``Path``: a saved stable-baselines3
+    model file (``agents.learned``; kwargs algo, device). Loading a model file runs code from it
+    (pickle): load only files you trust.
     """
+    if name == "learned" or isinstance(name, os.PathLike) or (isinstance(name, str) and name not in POLICIES):
+        if isinstance(name, str) and name != "learned" and not name.endswith(".zip") and os.sep not in name:
+            raise ValueError(f"unknown policy {name!r}; choose one of {POLICIES} or pass a model file path")
+        from .learned import make_learned_policy  # imports stable-baselines3 only when asked for
+
+        return make_learned_policy(name, env, **kwargs)
     if name == "pd":
         return PDPolicy(env, **kwargs)
     if name == "zero":

@@ -1,0 +1,267 @@
+"""Learned nominal policies: a saved stable-baselines3 model behind the same call as ``make_policy("pd", env)``.
+
+Security: an SB3 ``.zip`` holds pickled Python objects, and loading one runs code from it. Load only
+model files you trust (the shipped checkpoint, or ones you trained yourself).
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from safe_swarm_env.rollout import PD_ANCHOR_GAIN, PD_DAMPING, PD_GAIN
+
+SHIPPED_CHECKPOINT = "billiard_ppo.zip"
+META_KEY = "safe_swarm_meta"
+"""Attribute of a saved model (kept in its zip by SB3) that says how its action is used; see ``LearnedPolicy``."""
+
+# the policy module of a saved model names the algorithm that can load it
+_ALGORITHMS = {
+    "stable_baselines3.common.policies": "PPO",  # ActorCriticPolicy: PPO or A2C share the layout
+    "stable_baselines3.ppo.policies": "PPO",
+    "stable_baselines3.a2c.policies": "A2C",
+    "stable_baselines3.sac.policies": "SAC",
+    "stable_baselines3.td3.policies": "TD3",
+    "stable_baselines3.ddpg.policies": "DDPG",
+}
+
+
+def pd_from_observation(
+    obs: np.ndarray,
+    n_agents: int,
+    gain: float = PD_GAIN,
+    anchor_gain: float = PD_ANCHOR_GAIN,
+    damping: float = PD_DAMPING,
+) -> np.ndarray:
+    """The PD formation command (15) of each robot (B, 2) from its own observation (B, obs_dim) alone.
+
+    u_i = k sum_j (sum_k D_ik e_k + sum_k D_ik e_dot_k) - k_d v_i + [anchored] k_a ((p*_i - p_i) - v_i),
+    read off the parallel env's observation layout: v_i at 2:4, anchor error at 7:9 and flag at 9,
+    the per-neighbour edge errors and rates at 10:10+5(N-1). Equal to ``PDPolicy`` up to float32
+    rounding of the observation, so the learned residual sits on a decentralized prior.
+    """
+    obs = np.asarray(obs, dtype=np.float64)
+    velocity = obs[:, 2:4]  # (B, 2)
+    formation = obs[:, 10 : 10 + 5 * (n_agents - 1)].reshape(-1, n_agents - 1, 5)  # (B, N-1, 5)
+    relative = (formation[..., 0:2] + formation[..., 2:4]).sum(axis=1)  # (B, 2)
+    anchored = obs[:, 9:10]  # (B, 1)
+    return gain * relative - damping * velocity + anchored * anchor_gain * (obs[:, 7:9] - velocity)
+
+
+PRIORS = ("pd_pass_right", "pd", "none")
+"""Hand-written priors a learned residual sits on: ``prior_from_observation``."""
+PASS_RIGHT_GAIN = 0.5
+"""k_t of the pass-on-the-right term [m/s^2]."""
+PASS_RIGHT_RADIUS = 0.55
+"""The term acts on neighbours closer than this [m], below the billiard rack's 0.6 m spacing."""
+
+
+def pass_right(
+    obs: np.ndarray,
+    command: np.ndarray,
+    n_agents: int,
+    k_robots: int,
+    gain: float = PASS_RIGHT_GAIN,
+    radius: float = PASS_RIGHT_RADIUS,
+) -> np.ndarray:
+    """A deadlock breaker (B, 2): for each near neighbour j the command pushes towards, a push to the
+    right of the line of sight, gain * w_j * rot(-90 deg) d_ij / |d_ij|, w_j = (radius - |d_ij|) / (radius - 0.3)
+    clipped to [0, 1]. Two robots meeting head-on then both veer right and pass, where the shield alone
+    stops them face to face; at rest in the formation (neighbours >= 0.6 m away) it is zero.
+    """
+    start = 10 + 5 * (n_agents - 1)
+    robots = obs[:, start : start + 5 * k_robots].reshape(-1, k_robots, 5)  # (B, k, 5) dx, dy, dvx, dvy, flag
+    d = robots[..., 0:2]
+    dist = np.hypot(d[..., 0], d[..., 1]) + 1e-9  # (B, k)
+    unit = d / dist[..., None]
+    towards = (command[:, None, :] * unit).sum(axis=-1) > 0  # (B, k)
+    weight = robots[..., 4] * np.clip((radius - dist) / (radius - 0.3), 0.0, 1.0) * towards
+    right = np.stack([unit[..., 1], -unit[..., 0]], axis=-1)  # (B, k, 2)
+    return gain * (weight[..., None] * right).sum(axis=1)
+
+
+def prior_from_observation(obs: np.ndarray, n_agents: int, k_robots: int, prior: str, gains: dict | None = None):
+    """The prior command (B, 2): "pd" (15) from the observation, "pd_pass_right" that plus ``pass_right``,
+    "none" zeros. ``gains`` may set gain, anchor_gain, damping of the PD part."""
+    obs = np.asarray(obs, dtype=np.float64)
+    if prior == "none":
+        return np.zeros((obs.shape[0], 2))
+    if prior not in PRIORS:
+        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+    command = pd_from_observation(obs, n_agents, **(gains or {}))
+    if prior == "pd_pass_right":
+        command = command + pass_right(obs, command, n_agents, k_robots)
+    return command
+
+
+GATE_TOLERANCE = 0.05
+"""The residual is off when every edge and anchor error of the robot is below this [m] (the env's goal tolerance)."""
+GATE_WIDTH = 0.25
+"""... and fully on this far above it [m]."""
+
+
+def residual_gate(obs: np.ndarray, n_agents: int, tolerance: float = GATE_TOLERANCE, width: float = GATE_WIDTH):
+    """Weight (B, 1) in [0, 1] of the learned residual: clip((e_i - tolerance) / width, 0, 1), e_i the
+    largest edge (per neighbour) or anchor error robot i observes [m]. Zero inside the goal tolerance,
+    so a residual can neither move the formation's rest point nor keep a robot from stopping there."""
+    formation = obs[:, 10 : 10 + 5 * (n_agents - 1)].reshape(-1, n_agents - 1, 5)
+    edge = np.hypot(formation[..., 0], formation[..., 1]).max(axis=1, initial=0.0)  # (B,)
+    error = np.maximum(edge, np.hypot(obs[:, 7], obs[:, 8]))
+    return np.clip((error - tolerance) / width, 0.0, 1.0)[:, None]
+
+
+def residual_command(obs, actions, n_agents: int, k_robots: int, meta: dict) -> np.ndarray:
+    """Command (B, 2) of a residual policy: prior(obs) + residual_scale * gate(obs) * clip(actions, -1, 1).
+
+    ``meta`` is a model's metadata (``META_KEY``): prior, residual_scale, pd_gains, gate (bool). Not
+    clipped to the action box; the caller does that.
+    """
+    obs = np.asarray(obs, dtype=np.float64)
+    residual = float(meta.get("residual_scale", 1.0)) * np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+    if meta.get("gate", False):
+        residual = residual * residual_gate(obs, n_agents)
+    prior = meta.get("prior", "none")
+    return prior_from_observation(obs, n_agents, k_robots, prior, meta.get("pd_gains")) + residual
+
+
+class LearnedPolicy:
+    """A saved SB3 model as a policy ``observations -> actions`` on a safe_swarm parallel env.
+
+    Every robot is one row of a batched ``model.predict(..., deterministic=True)`` (parameter sharing,
+    as trained). The model's metadata (``META_KEY``, written by ``train/ppo.py``) decides the action,
+    ``residual_command``: its ``prior`` (from the observation) plus ``residual_scale`` times the model
+    output, gated off near the goal if ``gate``, clipped to the action box. Without metadata (any other
+    SB3 model) the model output, clipped, is the action.
+    """
+
+    def __init__(self, model, env) -> None:
+        self.model = model
+        self.env = env.unwrapped
+        meta = dict(getattr(model, META_KEY, None) or {})
+        self.prior = meta.get("prior", "none")
+        if self.prior not in PRIORS:
+            raise ValueError(f"model metadata names an unknown prior {self.prior!r}; known: {PRIORS}")
+        self.residual_scale = float(meta.get("residual_scale", 1.0))
+        self.metadata = meta
+        space = self.env.action_space(self.env.possible_agents[0])
+        self._low, self._high = space.low.astype(np.float64), space.high.astype(np.float64)
+
+    def actions(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (B, 2) for observations (B, obs_dim) of B robots."""
+        out, _ = self.model.predict(obs, deterministic=True)
+        if not self.metadata:  # a plain SB3 model acts in the env's own action box
+            return np.clip(np.asarray(out, dtype=np.float64), self._low, self._high)
+        command = residual_command(obs, out, self.env.n, self.env.options.k_robots, self.metadata)
+        return np.clip(command, self._low, self._high)
+
+    def __call__(self, observations: dict) -> dict:
+        agents = list(observations)
+        if not agents:
+            return {}
+        batch = np.stack([observations[a] for a in agents])
+        return dict(zip(agents, self.actions(batch), strict=True))
+
+
+class PriorPolicy:
+    """The hand-written prior alone (``prior_from_observation``): the learned policy with a zero residual."""
+
+    def __init__(self, env, prior: str = "pd_pass_right") -> None:
+        if prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+        self.env, self.prior = env.unwrapped, prior
+        space = self.env.action_space(self.env.possible_agents[0])
+        self._low, self._high = space.low.astype(np.float64), space.high.astype(np.float64)
+
+    def __call__(self, observations: dict) -> dict:
+        agents = list(observations)
+        if not agents:
+            return {}
+        obs = np.stack([observations[a] for a in agents])
+        u = prior_from_observation(obs, self.env.n, self.env.options.k_robots, self.prior)
+        return dict(zip(agents, np.clip(u, self._low, self._high), strict=True))
+
+
+def shipped_checkpoint() -> Path:
+    """Path of the checkpoint shipped in the package (agents/checkpoints/billiard_ppo.zip)."""
+    return Path(str(resources.files("agents") / "checkpoints" / SHIPPED_CHECKPOINT))
+
+
+def algorithm_of(path: Path) -> str:
+    """Name of the SB3 algorithm that saved ``path``, read from the zip's data (no unpickling)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not a stable-baselines3 model file ({err})") from err
+    module = str(data.get("policy_class", {}).get("__module__", ""))
+    if module not in _ALGORITHMS:
+        raise ValueError(f"{path}: cannot tell the algorithm from policy module {module!r}; pass algo=")
+    return _ALGORITHMS[module]
+
+
+def load_model(path, algo: str | None = None, device: str = "cpu"):
+    """Load an SB3 model from ``path`` (runs pickled code from the file: trust it). ``algo`` e.g. "PPO"."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"model file {str(path)!r} does not exist")
+    import stable_baselines3
+
+    name = (algo or algorithm_of(path)).upper()
+    if not hasattr(stable_baselines3, name):
+        raise ValueError(f"unknown stable-baselines3 algorithm {algo!r}")
+    return getattr(stable_baselines3, name).load(path, device=device)
+
+
+def check_spaces(model, env) -> None:
+    """ValueError unless the model's observation and action spaces are the env's per-robot spaces."""
+    env = env.unwrapped
+    agent = env.possible_agents[0]
+    observation, action = env.observation_space(agent), env.action_space(agent)
+    if model.observation_space.shape != observation.shape:
+        raise ValueError(
+            f"model observation space {model.observation_space} does not match the env's per-robot "
+            f"observation {observation} (scenario {env.options.scenario!r}, N = {env.n}); "
+            "train on the same scenario and k_robots/k_obstacles"
+        )
+    low, high = getattr(model.action_space, "low", None), getattr(model.action_space, "high", None)
+    if (
+        model.action_space.shape != action.shape
+        or low is None
+        or not np.allclose(low, action.low)
+        or not np.allclose(high, action.high)
+    ):
+        raise ValueError(
+            f"model action space {model.action_space} does not match the env's action space {action} "
+            f"(action_type {env.action_type!r})"
+        )
+
+
+def make_learned_policy(name, env, algo: str | None = None, device: str = "cpu") -> LearnedPolicy:
+    """``"learned"`` -> the shipped billiard checkpoint; a path -> that saved SB3 model. Loading runs
+    code from the file (pickle): load only files you trust."""
+    path = shipped_checkpoint() if name == "learned" else Path(name)
+    model = load_model(path, algo=algo, device=device)
+    check_spaces(model, env)
+    return LearnedPolicy(model, env)
+
+
+__all__ = [
+    "META_KEY",
+    "PRIORS",
+    "SHIPPED_CHECKPOINT",
+    "LearnedPolicy",
+    "PriorPolicy",
+    "check_spaces",
+    "load_model",
+    "make_learned_policy",
+    "pass_right",
+    "pd_from_observation",
+    "prior_from_observation",
+    "residual_command",
+    "residual_gate",
+    "shipped_checkpoint",
+]

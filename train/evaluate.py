@@ -1,0 +1,224 @@
+"""Seeded evaluation of nominal policies behind each shield: a Markdown table and a plot.
+
+``python -m train.evaluate`` runs PD and the learned policy with shield cascaded / fl_qp2 / none over
+100 seeded billiard episodes per row and writes docs/evaluation.md and docs/evaluation.png;
+``--quick`` is a smoke run (3 short episodes per row, written under runs/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+COLUMNS = (
+    ("success", "success rate", "{:.0%}"),
+    ("safe", "safe rate", "{:.0%}"),
+    ("finish", "per-agent finish rate", "{:.0%}"),
+    ("time", "mean time to formation [s]", "{:.1f}"),
+    ("collisions", "collisions / episode", "{:.2f}"),
+    ("cost", "violation robot-steps / episode", "{:.1f}"),
+    ("intervention", "mean shield intervention [-]", "{:.3f}"),
+)
+FINISH_RADIUS = 0.1
+"""A robot has finished when it ends the episode within this distance of its slot in the formation [m]."""
+
+
+def violations(env) -> tuple[np.ndarray, np.ndarray]:
+    """Robot pairs (N, N) upper triangle and robot-obstacle pairs (N, M) in violation now, by the env's
+    cost rule: closer than D_s - tolerance, or deeper than tolerance into an obstacle's keep-out."""
+    base = env.unwrapped
+    states, tol, ds = base.state(), base.options.collision_tolerance, base.shield_config.safe_distance
+    p = states[:, :2]
+    gaps = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))  # (N, N)
+    pairs = np.triu(gaps < ds - tol, k=1)
+    obstacles = base.obstacles
+    if obstacles.shape[0] == 0:
+        return pairs, np.zeros((len(p), 0), dtype=bool)
+    clearance = np.hypot(*(p[:, None, :] - obstacles[None, :, :2]).transpose(2, 0, 1)) - obstacles[:, 2] - ds / 2
+    return pairs, clearance < -tol
+
+
+def run_episode(env, policy, seed: int) -> dict:
+    """One seeded episode; its success, safety, finish fraction, time, collision events, cost, intervention.
+
+    A collision is the onset of a violation of one pair (robot-robot or robot-obstacle): a pair that
+    stays in contact counts once; ``cost`` counts robot-steps in violation (the env's cost).
+    """
+    observations, _ = env.reset(seed=seed)
+    base = env.unwrapped
+    pairs, obstacle_pairs = violations(env)
+    collisions = int(pairs.sum() + obstacle_pairs.sum())
+    steps, cost, intervention, reached = 0, 0.0, 0.0, False
+    while base.agents:
+        observations, _, terminations, _, infos = env.step(policy(observations))
+        steps += 1
+        cost += sum(i["cost"] for i in infos.values())
+        intervention += sum(i["shield_intervention"] for i in infos.values())
+        now, now_obstacle = violations(env)
+        collisions += int((now & ~pairs).sum() + (now_obstacle & ~obstacle_pairs).sum())
+        pairs, obstacle_pairs = now, now_obstacle
+        reached = reached or any(terminations.values())
+    final = base.state()[:, :2]
+    finished = np.hypot(*(final - base.scenario.goals).T) <= FINISH_RADIUS
+    return {
+        "seed": seed,
+        "success": bool(reached),
+        "safe": cost == 0.0,
+        "finish": float(finished.mean()),
+        "time": steps * base.dt if reached else float("nan"),
+        "collisions": collisions,
+        "cost": cost,
+        "intervention": intervention / max(steps * base.n, 1),
+        "steps": steps,
+    }
+
+
+def summarize(episodes: list[dict]) -> dict:
+    """Means over episodes (time over the successful ones only)."""
+    times = [e["time"] for e in episodes if e["success"]]
+    out = {key: float(np.mean([e[key] for e in episodes])) for key, _, _ in COLUMNS if key != "time"}
+    out["time"] = float(np.mean(times)) if times else float("nan")
+    out["episodes"] = len(episodes)
+    return out
+
+
+def evaluate(env, policy, seeds, progress: bool = True) -> dict:
+    """Summary of ``policy`` on ``env`` over the given seeds (one process)."""
+    from tqdm import tqdm
+
+    return summarize([run_episode(env, policy, s) for s in tqdm(list(seeds), disable=not progress, leave=False)])
+
+
+def _chunk(task: tuple) -> tuple[str, str, list[dict]]:
+    """Worker: episodes of one (policy, shield) row over a chunk of seeds."""
+    import torch
+
+    import safe_swarm_env
+    from agents import make_policy
+
+    torch.set_num_threads(1)
+    policy_name, shield, seeds, max_steps, checkpoint = task
+    env = safe_swarm_env.parallel_env(scenario="billiard", shield=shield, max_steps=max_steps)
+    if policy_name == "prior":  # the learned policy's hand-written prior with a zero residual
+        from agents.learned import PriorPolicy
+
+        policy = PriorPolicy(env)
+    else:
+        policy = make_policy(checkpoint if policy_name == "learned" and checkpoint else policy_name, env)
+    return policy_name, shield, [run_episode(env, policy, s) for s in seeds]
+
+
+def markdown(rows: dict, episodes: int, max_steps: int) -> str:
+    head = "| policy | shield | " + " | ".join(title for _, title, _ in COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
+    for (policy, shield), s in rows.items():
+        cells = ["-" if np.isnan(s[k]) else fmt.format(s[k]) for k, _, fmt in COLUMNS]
+        lines.append(f"| {policy} | {shield} | " + " | ".join(cells) + " |")
+    return (
+        f"# Evaluation: PD vs learned nominal policy behind each shield (billiard)\n\n"
+        f"{episodes} seeded episodes per row (seeds 0..{episodes - 1}), at most {max_steps} steps "
+        f"({max_steps * 0.02:.0f} s), deterministic policies. Success: formation reached at rest; safe: no "
+        f"violation in the episode; per-agent finish: robot ends within {FINISH_RADIUS} m of its slot; "
+        "time to formation over the successful episodes; a collision is the onset of one pair's "
+        "violation (robot-robot or robot-obstacle); intervention is |u - unshielded u| per robot-step.\n\n"
+        + "\n".join(lines)
+        + "\n"
+    )
+
+
+def plot(rows: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shields = list(dict.fromkeys(s for _, s in rows))
+    policies = list(dict.fromkeys(p for p, _ in rows))
+    panels = [("success", "success rate"), ("collisions", "collisions / episode"), ("intervention", "intervention")]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    x = np.arange(len(shields))
+    width = 0.8 / len(policies)
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        for k, policy in enumerate(policies):
+            values = [rows.get((policy, s), {}).get(key, np.nan) for s in shields]
+            bars = ax.bar(x + (k - (len(policies) - 1) / 2) * width, values, width, label=policy)
+            ax.bar_label(bars, fmt="%.2f", fontsize=7)
+        ax.set_xticks(x, shields)
+        ax.set_title(title)
+    axes[0].set_ylim(0, 1.1)
+    axes[0].legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--episodes", type=int, default=100, help="seeded episodes per row (seeds 0..episodes-1)")
+    parser.add_argument(
+        "--policies",
+        nargs="+",
+        default=["pd", "prior", "learned"],
+        help="make_policy names or model paths; 'prior' = the learned policy's prior with a zero residual",
+    )
+    parser.add_argument("--shields", nargs="+", default=["cascaded", "fl_qp2", "none"])
+    parser.add_argument("--checkpoint", default="", help="model file used for 'learned' (default: the shipped one)")
+    parser.add_argument("--max-steps", type=int, default=4000, help="episode truncation [steps of 0.02 s]")
+    parser.add_argument("--workers", type=int, default=2, help="processes (1 = in this process)")
+    parser.add_argument("--out-dir", default="", help="where evaluation.md/.png/.json go (default docs/)")
+    parser.add_argument("--reuse", nargs="*", default=[], help="evaluation.json files whose rows are not re-run")
+    parser.add_argument("--quick", action="store_true", help="smoke run: 3 episodes of 200 steps, out in runs/")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.episodes, args.max_steps = 3, 200
+    out = Path(args.out_dir or ("runs/evaluation_quick" if args.quick else "docs"))
+    out.mkdir(parents=True, exist_ok=True)
+
+    from tqdm import tqdm
+
+    results: dict[tuple[str, str], list[dict]] = {(p, s): [] for p in args.policies for s in args.shields}
+    for path in args.reuse:  # rows measured by an earlier run with the same settings
+        for key, row in json.loads(Path(path).read_text()).items():
+            p, s = key.split("/", 1)
+            if (p, s) in results and len(row["episodes"]) == args.episodes:
+                results[(p, s)] = row["episodes"]
+    chunk = max(1, min(10, args.episodes // max(args.workers, 1)))
+    tasks = [
+        (p, s, list(range(i, min(i + chunk, args.episodes))), args.max_steps, args.checkpoint)
+        for p in args.policies
+        for s in args.shields
+        for i in range(0, args.episodes, chunk)
+        if not results[(p, s)]
+    ]
+    start = time.time()
+    with tqdm(total=sum(len(t[2]) for t in tasks), desc="episodes", unit="ep") as bar:
+        if args.workers > 1:
+            import multiprocessing
+
+            with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+                for p, s, episodes in pool.imap_unordered(_chunk, tasks):
+                    results[(p, s)].extend(episodes)
+                    bar.update(len(episodes))
+        else:
+            for task in tasks:
+                p, s, episodes = _chunk(task)
+                results[(p, s)].extend(episodes)
+                bar.update(len(episodes))
+    rows = {key: summarize(sorted(eps, key=lambda e: e["seed"])) for key, eps in results.items()}
+    (out / "evaluation.md").write_text(markdown(rows, args.episodes, args.max_steps))
+    (out / "evaluation.json").write_text(
+        json.dumps({f"{p}/{s}": {"summary": rows[(p, s)], "episodes": results[(p, s)]} for p, s in rows}, indent=1)
+    )
+    plot(rows, out / "evaluation.png")
+    print((out / "evaluation.md").read_text())
+    print(f"wall {time.time() - start:.0f} s -> {out}/evaluation.md, evaluation.png")
+    return rows
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
