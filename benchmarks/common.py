@@ -158,7 +158,23 @@ def markdown_table(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-_PACKAGES = ("numpy", "scipy", "qpsolvers", "clarabel", "daqp", "highspy", "osqp", "piqp", "proxsuite", "quadprog")
+_PACKAGES = (
+    "numpy",
+    "scipy",
+    "qpsolvers",
+    "clarabel",
+    "daqp",
+    "highspy",
+    "osqp",
+    "piqp",
+    "proxsuite",
+    "quadprog",
+    "robotarium-python-simulator",
+    "cvxopt",
+    "mpe2",
+    "vmas",
+    "torch",
+)
 
 
 def machine_summary() -> str:

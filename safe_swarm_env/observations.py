@@ -154,6 +154,7 @@ def observe(
     """
     n_swarms, n = states.shape[:2]
     swarm = np.arange(n_swarms)[:, None]  # (B, 1) batch index for the gathers
+    swarm3, robot3 = swarm[:, :, None], np.arange(n)[None, :, None]  # (B, 1, 1), (1, N, 1)
     v = states[..., 2]  # (B, N)
     c, s = np.cos(states[..., 3]), np.sin(states[..., 3])
     kin = np.empty((n_swarms, n, 4))  # (B, N, 4) [x, y, vx, vy]
@@ -179,7 +180,7 @@ def observe(
     k = min(layout.k_robots, n - 1)
     if k:
         order = np.argsort(dist, axis=2, kind="stable")[..., :k]  # (B, N, k)
-        near = np.take_along_axis(rel, order[..., None], axis=2)  # (B, N, k, 4)
+        near = rel[swarm3, robot3, order]  # (B, N, k, 4)
         obs[..., layout.robots].reshape(n_swarms, n, layout.k_robots, 5)[:, :, :k, :4] = near
 
     m = scene.obstacles.shape[1]
@@ -193,13 +194,13 @@ def observe(
     if k:
         order = np.argsort(od, axis=2, kind="stable")[..., :k]  # (B, N, k)
         block = obs[..., layout.obstacles].reshape(n_swarms, n, layout.k_obstacles, 4)
-        block[:, :, :k, :2] = np.take_along_axis(op, order[..., None], axis=2)
-        block[:, :, :k, 2] = np.take_along_axis(np.broadcast_to(scene.obstacles[:, None, :, 2], od.shape), order, 2)
+        block[:, :, :k, :2] = op[swarm3, robot3, order]
+        block[:, :, :k, 2] = scene.obstacles[swarm3, order, 2]
 
     errors = np.concatenate(
         [np.sqrt(ee[..., 0] ** 2 + ee[..., 1] ** 2), np.sqrt((anchor_error**2).sum(axis=2))], axis=1
     )  # (B, E + A)
-    phi = errors.mean(axis=1) if errors.shape[1] else np.zeros(n_swarms)
+    phi = errors.sum(axis=1) / errors.shape[1] if errors.shape[1] else np.zeros(n_swarms)  # = mean, cheaper
     reached = (errors.max(axis=1, initial=0.0) <= goal_tolerance) & (np.abs(v).max(axis=1) <= rest_speed)
     return Observation(obs, dmin, clearance, phi, reached)
 
