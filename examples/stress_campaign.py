@@ -203,8 +203,10 @@ def main(argv=None) -> int:
             "## Soak",
             "",
             f"{soak_result.steps:,} steps of the cascaded env (random scene, 6 robots, random actions), "
-            f"{soak_result.episodes} episodes, {soak_result.seconds:.0f} s; traced memory growth "
-            f"{soak_result.growth_bytes:,} B, slope {soak_result.slope_bytes_per_kstep:.1f} B per 1000 steps.",
+            f"{soak_result.episodes} episodes, {soak_result.seconds:.0f} s, tracemalloc on throughout: traced "
+            f"memory growth {soak_result.traced_growth_bytes:,} B (slope "
+            f"{soak_result.traced_slope_bytes_per_kstep:.1f} B per 1000 steps), resident memory growth "
+            f"{soak_result.rss_growth_bytes:,} B.",
             "",
         ]
     out_md = args.out / f"safety_campaign{suffix}.md"

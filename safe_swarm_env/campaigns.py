@@ -778,60 +778,95 @@ def unsafe_start(
 
 @dataclass(frozen=True)
 class SoakResult:
-    """A long env run: steps, episodes and traced Python/numpy memory over time."""
+    """A long env run: steps, episodes, resident memory over the run and traced memory over a window."""
 
     steps: int
     episodes: int
     seconds: float
-    samples: tuple  # ((step, traced bytes), ...) after the warm-up
-    growth_bytes: int  # last sample - first sample
-    slope_bytes_per_kstep: float  # least-squares slope over the samples
-    max_cost: float  # summed violation cost (the env's info["cost"])
+    rss_samples: tuple  # ((step, resident bytes), ...) after the warm-up; empty where /proc is missing
+    rss_growth_bytes: int  # last sample - first sample
+    traced_steps: int  # length of the tracemalloc window
+    traced_growth_bytes: int  # traced memory still alive at the window's end minus its start
+    traced_slope_bytes_per_kstep: float  # least-squares slope of the traced samples
+    total_cost: float  # summed violation cost (the env's info["cost"])
 
 
-def soak(steps: int, samples: int = 10, warmup: int = 2000, seed: int = 0, trace: bool = True, **env_options):
-    """Step one env ``steps`` times with random actions (reset at each episode end), memory traced.
+def _rss_bytes() -> int | None:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * _page_size()
+    except (OSError, ValueError, IndexError):
+        return None
 
-    ``tracemalloc`` counts every Python and numpy allocation still alive; a leak of one small
-    array per step would grow it by ~100 B x steps.
+
+def _page_size() -> int:
+    import os
+
+    return os.sysconf("SC_PAGE_SIZE")
+
+
+def soak(
+    steps: int, traced_steps: int | None = None, samples: int = 10, warmup: int = 2000, seed: int = 0, **env_options
+):
+    """Step one env ``steps`` times with seeded random actions (reset at each episode end).
+
+    Resident memory (/proc/self/statm) is sampled over the whole run; ``tracemalloc``, which counts
+    every Python and numpy allocation still alive but slows the loop about 4x, is on for the last
+    ``traced_steps`` (default: all). A leak of one small array per step grows either by ~100 B x steps.
     """
     import tracemalloc
 
     from . import parallel_env
 
-    if steps < 1 or samples < 2 or warmup < 0:
-        raise ValueError(f"need steps >= 1, samples >= 2, warmup >= 0; got {steps}, {samples}, {warmup}")
+    traced_steps = steps if traced_steps is None else traced_steps
+    if steps < 1 or samples < 2 or warmup < 0 or not 0 <= traced_steps <= steps:
+        raise ValueError(
+            f"need steps >= 1, samples >= 2, warmup >= 0, 0 <= traced_steps <= steps; "
+            f"got {steps}, {samples}, {warmup}, {traced_steps}"
+        )
     env = parallel_env(**env_options)
     rng = np.random.default_rng(seed)
     low, high = env._action_low, env._action_high
     env.reset(seed=seed)
-    episodes, cost, points = 1, 0.0, []
+    episodes, cost, rss, traced = 1, 0.0, [], []
+    trace_from = steps - traced_steps
     every = max(1, steps // (samples - 1))
+    trace_every = max(1, traced_steps // (samples - 1))
     t0 = time.perf_counter()
-    total = warmup + steps
-    for k in range(total):
-        if k == warmup and trace:
+    for k in range(-warmup, steps):
+        if k >= 0 and k % every == 0 and (r := _rss_bytes()) is not None:
+            rss.append((k, r))
+        if traced_steps and k == trace_from:
             tracemalloc.start()
-        if k >= warmup and (k - warmup) % every == 0 and trace:
-            points.append((k - warmup, tracemalloc.get_traced_memory()[0]))
+        if traced_steps and k >= trace_from and (k - trace_from) % trace_every == 0:
+            traced.append((k - trace_from, tracemalloc.get_traced_memory()[0]))
         actions = {a: rng.uniform(low, high) for a in env.agents}
         _, _, _, _, infos = env.step(actions)
         cost += sum(i["cost"] for i in infos.values())
         if not env.agents:
             env.reset()
             episodes += 1
-    if trace:
-        points.append((steps, tracemalloc.get_traced_memory()[0]))
+    if traced_steps:
+        traced.append((traced_steps, tracemalloc.get_traced_memory()[0]))
         tracemalloc.stop()
+    if (r := _rss_bytes()) is not None:
+        rss.append((steps, r))
     seconds = time.perf_counter() - t0
-    if len(points) >= 2:
-        x = np.array([p[0] for p in points], dtype=float) / 1000
-        y = np.array([p[1] for p in points], dtype=float)
-        slope = float(np.polyfit(x, y, 1)[0])
-        growth = int(points[-1][1] - points[0][1])
-    else:
-        slope, growth = 0.0, 0
-    return SoakResult(steps, episodes, seconds, tuple(points), growth, slope, cost)
+    slope = 0.0
+    if len(traced) >= 2:
+        x = np.array([p[0] for p in traced], dtype=float) / 1000
+        slope = float(np.polyfit(x, np.array([p[1] for p in traced], dtype=float), 1)[0])
+    return SoakResult(
+        steps=steps,
+        episodes=episodes,
+        seconds=seconds,
+        rss_samples=tuple(rss),
+        rss_growth_bytes=int(rss[-1][1] - rss[0][1]) if len(rss) >= 2 else 0,
+        traced_steps=traced_steps,
+        traced_growth_bytes=int(traced[-1][1] - traced[0][1]) if len(traced) >= 2 else 0,
+        traced_slope_bytes_per_kstep=slope,
+        total_cost=cost,
+    )
 
 
 def as_dicts(rows) -> list[dict]:
