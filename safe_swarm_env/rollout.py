@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from shields import CascadedCBFShield, ShieldConfig, feedback_linearize
+from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig, feedback_linearize
 from shields.unicycle import clip_to_limits
 
 from . import dynamics
@@ -61,8 +61,12 @@ def rollout(
     shield: str = "cascaded",
     steps: int = 1000,
     disturbance: Callable[[np.ndarray], np.ndarray] | None = None,
+    resolve_deadlocks: bool = False,
 ) -> Trajectory:
-    """Run ``steps`` periods: policy(states) -> shield (or plain FL + limits) -> exact dynamics."""
+    """Run ``steps`` periods: policy(states) -> shield (or plain FL + limits) -> exact dynamics.
+
+    ``resolve_deadlocks`` wraps the shield in ``shields.DeadlockResolver`` (right-hand detours).
+    """
     if shield not in SHIELD_MODES:
         raise ValueError(f"shield must be one of {SHIELD_MODES}, got {shield!r}")
     if scenario.safe_distance is not None:
@@ -70,6 +74,8 @@ def rollout(
     if shield != "none":
         config = replace(config, mode=shield)
     filt = CascadedCBFShield(config)
+    if resolve_deadlocks:
+        filt = DeadlockResolver(filt)
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
     states = scenario.states.copy()
     history, inputs, nominal, barriers = [states], [], [], []

@@ -6,6 +6,7 @@ Import it into any control loop; it needs numpy, scipy and qpsolvers, never the 
 from .barriers import BarrierRows, braking_rows, headway_rows
 from .cascade import CascadedCBFShield
 from .config import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, ShieldConfig
+from .deadlock import DeadlockResolver
 from .linearization import feedback_linearize, wrap_angle
 from .wrappers import ShieldedPolicy, ShieldWrapper
 
@@ -14,6 +15,7 @@ __all__ = [
     "DISTANCE_TOLERANCE",
     "BarrierRows",
     "CascadedCBFShield",
+    "DeadlockResolver",
     "ShieldConfig",
     "ShieldWrapper",
     "ShieldedPolicy",

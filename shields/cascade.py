@@ -229,6 +229,14 @@ class CascadedCBFShield:
         qp2_status = "optimal"
         if not ok2.all():
             u, qp2_status = self._second_round(cons2, seen, ~ok2, u, u_fl, states, bounds)
+            if qp2_status != "optimal":  # third round: the stuck robots and their neighbours together
+                robot = cons2.j >= 0
+                linked = robot & seen
+                jr = np.maximum(cons2.j, 0)
+                near = ~ok2
+                near[jr[linked & ~ok2[cons2.i]]] = True
+                near[cons2.i[linked & ~ok2[jr]]] = True
+                u, qp2_status = self._second_round(cons2, seen, near, u, u_fl, states, bounds)
         t_qp2 = time.perf_counter()
         u_unshielded = clip_to_limits(states, feedback_linearize(states, u_nominal, cfg), cfg, bounds)
         qp1_status = "optimal" if ok1.all() else "relaxed"
@@ -251,12 +259,14 @@ class CascadedCBFShield:
         return u, info
 
     def _second_round(self, cons, seen, stuck, u, u_fl, states, bounds):
-        """Robots whose share QP2 is infeasible re-solve with their neighbours' first-round inputs.
+        """The robots ``stuck`` re-solve QP2 jointly against the planned inputs of everyone else.
 
-        A row between a stuck robot i and a settled robot j becomes i's alone with c + b . u_j (j's
-        planned input, which met j's share); rows between two stuck robots stay joint. All of it is
-        one call of the centralized ladder over the stuck robots (relaxed with the box hard, then
-        braking), so a pair is safe whenever that QP is feasible.
+        A row between a re-solving robot i and a settled robot j becomes i's alone with c + b . u_j
+        (j's planned input met j's share, so this asks no more of i than its own share did); rows
+        between two re-solving robots stay joint. It is one call of the centralized ladder over the
+        re-solving robots (relaxed with the box hard, then braking), so a pair is safe whenever that
+        QP is feasible. Round 2 re-solves the robots whose share was infeasible; round 3, if still
+        needed, those robots together with their neighbours.
         """
         cfg = self.config
         robot = cons.j >= 0

@@ -94,3 +94,38 @@ def test_communication_radius_hides_far_robots():
     u_blind, _ = blind.filter(states, push)
     u_seeing, _ = seeing.filter(states, push)
     assert u_blind[0, 0] > 0.5 and u_seeing[0, 0] < 0  # only the robot that sees the other brakes
+
+
+# --- deadlock resolution ----------------------------------------------------------------------
+
+
+def _swap(n, shield, resolve, steps=1500, seed=0):
+    from safe_swarm_env.rollout import rollout, scenario_policy
+    from safe_swarm_env.scenarios import make_scenario
+
+    scenario = make_scenario("antipodal", np.random.default_rng(seed), n_agents=n)
+    traj = rollout(scenario, scenario_policy(scenario), ShieldConfig(), shield, steps, resolve_deadlocks=resolve)
+    home = np.linalg.norm(traj.states[-1, :, :2] - scenario.goals, axis=1) < 0.1
+    return home.mean(), traj.min_distance.min()
+
+
+def test_right_hand_detours_resolve_the_fl_qp2_deadlock():
+    stuck, _ = _swap(4, "fl_qp2", resolve=False)
+    resolved, dmin = _swap(4, "fl_qp2", resolve=True)
+    assert stuck == 0.0 and resolved == 1.0
+    assert dmin >= ShieldConfig().safe_distance - DISTANCE_TOLERANCE  # detours go through the shield
+
+
+def test_decentralized_with_resolution_completes_a_swap_safely():
+    home, dmin = _swap(8, "decentralized", resolve=True)
+    assert home == 1.0 and dmin >= ShieldConfig().safe_distance - DISTANCE_TOLERANCE
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"), [({"stall_time": 0.0}, "stall_time"), ({"turn": 4.0}, "turn"), ({"min_command": -1}, "min")]
+)
+def test_resolver_rejects_bad_parameters(kwargs, match):
+    from shields import DeadlockResolver
+
+    with pytest.raises(ValueError, match=match):
+        DeadlockResolver(CascadedCBFShield(), **kwargs)
