@@ -166,17 +166,29 @@ class PairConstraints:
         out[robot] += self.b[robot, 0] * u[jr, 0] + self.b[robot, 1] * u[jr, 1]
         return out
 
-    def dense(self, rows: np.ndarray, robots: np.ndarray, n_robots: int) -> np.ndarray:
-        """The chosen rows as a dense matrix over the chosen robots' inputs, (len(rows), 2 len(robots))."""
-        position = np.full(n_robots, -1)
-        position[robots] = np.arange(robots.shape[0])
-        i, j = self.i[rows], self.j[rows]
-        out = np.zeros((rows.shape[0], robots.shape[0], 2))
-        r = np.arange(rows.shape[0])
-        out[r, position[i]] = self.a[rows]
+    def dense(self, rows: np.ndarray | None = None, robots: np.ndarray | None = None, n_robots: int = 0) -> np.ndarray:
+        """The chosen rows (default all) as a dense matrix over the chosen robots' inputs.
+
+        Shape (len(rows), 2 len(robots)); ``robots`` None means robots 0 .. n_robots - 1.
+        """
+        i, j, a, b = (
+            (self.i, self.j, self.a, self.b)
+            if rows is None
+            else (self.i[rows], self.j[rows], self.a[rows], self.b[rows])
+        )
+        if robots is None:
+            k = n_robots
+        else:
+            position = np.full(n_robots, -1)
+            position[robots] = np.arange(robots.shape[0])
+            i, j, k = position[i], np.where(j >= 0, position[np.maximum(j, 0)], -1), robots.shape[0]
+        m = i.shape[0]
+        out = np.zeros((m, k, 2))
+        r = np.arange(m)
+        out[r, i] = a
         robot = j >= 0
-        out[r[robot], position[j[robot]]] = self.b[rows][robot]  # i != j: no cell written twice
-        return out.reshape(rows.shape[0], 2 * robots.shape[0])
+        out[r[robot], j[robot]] = b[robot]  # i != j: no cell written twice
+        return out.reshape(m, 2 * k)
 
     def sparse(self, rows: np.ndarray, robots: np.ndarray, n_robots: int):
         """``dense`` as a scipy CSC matrix: at most 4 non-zeros per row, for large swarms."""
@@ -222,8 +234,7 @@ def unicycle_constraints(rows: BarrierRows, states: np.ndarray, alpha_values: np
 
 def double_integrator_matrix(rows: BarrierRows, n_robots: int) -> np.ndarray:
     """Input coefficients (M, 2N) of the rows for Cartesian accelerations u = [ax_0, ay_0, ax_1, ...]."""
-    cons = double_integrator_constraints(rows, np.zeros(len(rows)))
-    return cons.dense(np.arange(len(rows)), np.arange(n_robots), n_robots)
+    return double_integrator_constraints(rows, np.zeros(len(rows))).dense(n_robots=n_robots)
 
 
 def unicycle_input_map(states: np.ndarray) -> np.ndarray:
@@ -237,4 +248,4 @@ def unicycle_input_map(states: np.ndarray) -> np.ndarray:
 def unicycle_matrix(rows: BarrierRows, states: np.ndarray) -> np.ndarray:
     """Input coefficients (M, 2N) of the rows for unicycle inputs u = [a_0, omega_0, a_1, ...]."""
     n = states.shape[0]
-    return unicycle_constraints(rows, states, np.zeros(len(rows))).dense(np.arange(len(rows)), np.arange(n), n)
+    return unicycle_constraints(rows, states, np.zeros(len(rows))).dense(n_robots=n)

@@ -158,7 +158,7 @@ def solve_cbf_qp(
     if m == 0:
         return QPResult(start, "optimal", 0.0)
     if m < all_rows_below:
-        A = cons.dense(np.arange(m), np.arange(n), n)  # (m, 2N)
+        A = cons.dense(n_robots=n)  # (m, 2N)
         if (A @ start.ravel() + cons.c).min() >= 0.0:
             return QPResult(start, "optimal", 0.0)
         solver = choose_solver(solver, m, 2 * n)

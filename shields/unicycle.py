@@ -59,7 +59,9 @@ def unicycle_qp(
     ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already.
     """
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
-    cons = drop_redundant(unicycle_constraints(rows, states, config.alpha_fn(rows.h)), lo, hi)
+    cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+    if cons.c.shape[0] >= 64:  # worth it where rows are many; a handful cost less to keep
+        cons = drop_redundant(cons, lo, hi)
     weights = np.empty(u_reference.shape)
     weights[:, 0], weights[:, 1] = config.H
     return solve_cbf_qp(weights, u_reference, cons, lo, hi, config.solver, config.relax_penalty)
