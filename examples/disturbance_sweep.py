@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from safe_swarm_env.campaigns import as_dicts, perturbation_row
-from shields import BARRIER_TOLERANCE, DISTANCE_TOLERANCE
+from shields import DISTANCE_TOLERANCE
 
 LEVELS = {
     "w uniform": (0.0, 0.02, 0.05, 0.1, 0.2, 0.5),
@@ -53,6 +53,8 @@ def plot(rows, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    from matplotlib.ticker import NullFormatter
+
     styles = {("headway", 1.0): "C0-o", ("braking", 1.0): "C3-s", ("headway", 5.0): "C2-^"}
     for kind, ax in zip(("w uniform", "w adversarial"), axes[:2], strict=True):
         for key, style in styles.items():
@@ -62,9 +64,11 @@ def plot(rows, out: Path) -> None:
             x = [r.level for r in rs]
             label = f"{key[0]} alpha={key[1]:g}"
             ax.semilogx(x, [r.min_distance_margin for r in rs], style, label=f"{label}: min dist - D_s")
-            ax.semilogx(x, [r.min_barrier for r in rs], style, alpha=0.45, ls="--", label=f"{label}: min h^II")
+            if key[0] == "headway":  # h^II is not the braking shield's barrier
+                ax.semilogx(x, [r.min_barrier for r in rs], style, alpha=0.45, ls="--", label=f"{label}: min h^II")
         ax.axhline(-DISTANCE_TOLERANCE, color="k", lw=0.6, ls=":")
-        ax.set_xlabel("w_bar (|w|_inf bound on [x_dot, y_dot, v_dot, phi_dot])")
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel("w_bar: |w|_inf bound on x_dot")
         ax.set_ylabel("[m]")
         ax.set_title(f"{kind}: worst violation")
         ax.legend(fontsize=7)
@@ -82,6 +86,7 @@ def plot(rows, out: Path) -> None:
                     label=f"{key[0]} alpha={key[1]:g}, {kind}",
                 )
     ax.set_xlabel("w_bar")
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_ylabel("QP2 relaxed (infeasible) [% of steps]")
     ax.set_title("infeasible QP2 under disturbance")
     ax.legend(fontsize=7)
@@ -99,7 +104,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
-    episodes, seconds, on = (2, 6.0, 4.0) if args.quick else (args.episodes, 12.0, 8.0)
+    episodes, seconds, on = (2, 6.0, 4.0) if args.quick else (args.episodes, 16.0, 8.0)
     suffix = "_quick" if args.quick else ""
     jobs = [(k, lvl, b, a) for k, levels in LEVELS.items() for lvl in levels for b, a in SHIELDS]
     jobs += [("w adversarial", lvl, "headway", 5.0) for lvl in LEVELS["w adversarial"]]
@@ -129,12 +134,13 @@ def main(argv=None) -> int:
         '- *lag*: first-order actuator lag, the env\'s `disturbance="lag"` law; the shield does not know.',
         "- *noise*: Gaussian noise of std sigma on x, y of the states the nominal policy and the shield see.",
         "",
-        "min h^II is the headway barrier (14) of the true state whatever barrier the shield uses, during the "
-        "perturbation; *samples in violation*: h^II < -"
-        f"{BARRIER_TOLERANCE} or a pair closer than D_s - {DISTANCE_TOLERANCE} m; *longest excursion*: longest "
-        "run of samples with a pair below D_s - 0.01 m; *recovery after off*: time after the perturbation stops "
-        "until h^II >= -0.02 m for good (inf: not within the episode). *QP2 relaxed* = infeasible QP2 steps "
-        "(the slack rung); *QP2 braked* = both rungs failed.",
+        "*min h^II*: the headway barrier (14) of the true state during the perturbation, whatever barrier the "
+        "shield uses (so for the braking rows it only shows that h^I admits states h^II excludes). Distance "
+        f"columns compare the two: *samples in violation*: a pair closer than D_s - {DISTANCE_TOLERANCE} m or a "
+        f"robot deeper than {DISTANCE_TOLERANCE} m in an obstacle's margin, while perturbed; *longest "
+        "excursion*: the longest run of such samples; *recovery after off*: time after the perturbation stops "
+        "until no such sample follows (inf: not within the episode). *QP2 relaxed* = infeasible QP2 steps "
+        "(the slack rung); *QP2 braked* = both rungs failed. A QP1 or QP2 call counts once per step each.",
         "",
         table(rows),
         "",

@@ -579,9 +579,9 @@ class PerturbationRow:
     min_barrier: float  # worst headway barrier h^II during the perturbation [m]
     min_distance_margin: float  # worst pair distance - D_s [m]
     min_clearance: float  # [m]
-    violation_fraction: float  # samples with h < -BARRIER_TOLERANCE or a distance violation
-    longest_excursion: float  # [s] longest run of samples with distance below D_s - DISTANCE_TOLERANCE
-    recovery_time: float  # [s] after the perturbation stops until h >= -BARRIER_TOLERANCE for good (nan: lag stays on)
+    violation_fraction: float  # samples (while perturbed) with a pair or obstacle beyond DISTANCE_TOLERANCE
+    longest_excursion: float  # [s] longest run of such samples
+    recovery_time: float  # [s] after the perturbation stops until no such sample follows (nan: lag stays on)
     qp1_relaxed: int
     qp2_relaxed: int
     qp2_failed: int
@@ -656,10 +656,11 @@ def _perturbation_summary(perturbation, level, barrier, runs, on, config) -> Per
         min_h.append(h[window].min())
         min_d.append(d.min())
         min_c.append(run.min_clearance.min())
-        bad = (h < -BARRIER_TOLERANCE) | (d < -DISTANCE_TOLERANCE)
+        # distance terms only, so the two barriers compare (h^II is not the braking shield's barrier)
+        bad = (d < -DISTANCE_TOLERANCE) | (run.min_clearance < -DISTANCE_TOLERANCE)
         frac.append(bad[window].mean())
-        longest = max(longest, _longest_run(d < -DISTANCE_TOLERANCE) * dt)
-        after = h[on:] < -BARRIER_TOLERANCE
+        longest = max(longest, _longest_run(bad) * dt)
+        after = bad[on:]
         if perturbation == "lag":
             recovery = float("nan")
         elif after.any():
