@@ -157,6 +157,16 @@ def plot(rows: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def save(results: dict, path: Path) -> None:
+    """Episodes and summary of every row with at least one episode, as JSON (``--reuse`` reads it)."""
+    rows = {
+        f"{p}/{s}": {"summary": summarize(sorted(eps, key=lambda e: e["seed"])), "episodes": eps}
+        for (p, s), eps in results.items()
+        if eps
+    }
+    path.write_text(json.dumps(rows, indent=1))
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--episodes", type=int, default=100, help="seeded episodes per row (seeds 0..episodes-1)")
@@ -204,16 +214,16 @@ def main(argv: list[str] | None = None) -> dict:
                 for p, s, episodes in pool.imap_unordered(_chunk, tasks):
                     results[(p, s)].extend(episodes)
                     bar.update(len(episodes))
+                    save(results, out / "evaluation.json")  # a killed run can be continued with --reuse
         else:
             for task in tasks:
                 p, s, episodes = _chunk(task)
                 results[(p, s)].extend(episodes)
                 bar.update(len(episodes))
+                save(results, out / "evaluation.json")
     rows = {key: summarize(sorted(eps, key=lambda e: e["seed"])) for key, eps in results.items()}
     (out / "evaluation.md").write_text(markdown(rows, args.episodes, args.max_steps))
-    (out / "evaluation.json").write_text(
-        json.dumps({f"{p}/{s}": {"summary": rows[(p, s)], "episodes": results[(p, s)]} for p, s in rows}, indent=1)
-    )
+    save(results, out / "evaluation.json")
     plot(rows, out / "evaluation.png")
     print((out / "evaluation.md").read_text())
     print(f"wall {time.time() - start:.0f} s -> {out}/evaluation.md, evaluation.png")
