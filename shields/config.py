@@ -9,10 +9,11 @@ from dataclasses import dataclass
 MODES = ("cascaded", "fl_qp2", "decentralized")
 
 # Discrete-time slack of the continuous-time CBF under zero-order hold at T_s = 0.02 s.
-# Between samples h can dip by about sup|h_ddot| T_s^2 / 2 per step, so the sampled loop keeps
-# h >= -sup|h_ddot| T_s / (2 alpha) instead of h >= 0. Measured worst cases over the seeded
-# campaigns (README, "Safety evidence"): h >= -0.0066 and |dp| >= D_s - 0.0020 m. The claims and
-# the environment's cost use these tolerances, about 3x and 5x the worst seen:
+# Over one held sample h moves by T_s h_dot(t_k+) plus at most sup|h_ddot| T_s^2 / 2, so the
+# sampled loop keeps h >= -sup|h_ddot| T_s / (2 alpha) instead of h >= 0 (about -0.19 m with the
+# h_ddot measured on the campaigns: true but loose). The tolerances below rest on the measured worst
+# cases of the 1,000-episode stress campaign (docs/safety_campaign.md, adversarial commands of
+# 2-5 a_max): h >= -0.0147 and |dp| >= D_s - 0.0068 m, i.e. margins of about 1.4x and 1.5x.
 BARRIER_TOLERANCE = 0.02  # [m] the barrier has units of distance
 DISTANCE_TOLERANCE = 0.01  # [m] a pair closer than D_s - this (or an obstacle overlap beyond it) is a violation
 BARRIERS = ("headway", "braking")
