@@ -52,7 +52,7 @@ def run(scene: str, n: int, shield: str, resolve: bool, seconds: float, seed: in
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 20, 50, 100, 200])
-    parser.add_argument("--scenes", nargs="+", default=["antipodal", "random"])
+    parser.add_argument("--scenes", nargs="+", default=["antipodal", "crossing"])
     parser.add_argument("--seconds", type=float, default=40.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("docs"))

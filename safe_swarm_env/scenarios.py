@@ -11,7 +11,7 @@ import numpy as np
 
 from agents.formation import FormationGraph
 
-SCENARIOS = ("billiard", "two_robots", "antipodal", "random", "line", "circle")
+SCENARIOS = ("billiard", "two_robots", "antipodal", "random", "line", "circle", "crossing")
 
 
 @dataclass(frozen=True)
@@ -146,6 +146,16 @@ def circle(rng: np.random.Generator, n_agents: int = 6) -> Scenario:
     return Scenario("circle", _rest(starts, rng.uniform(-np.pi, np.pi, n_agents)), graph, goals, {0: goals[0]})
 
 
+def crossing(rng: np.random.Generator, n_agents: int = 20) -> Scenario:
+    """Dense crossing: random starts in one square, each robot anchored to a random goal in the same square."""
+    side = 1.2 * np.sqrt(n_agents) + 2
+    starts = _spread(rng, n_agents, side, np.zeros((0, 3)), center=(0.0, 0.0))
+    goals = _spread(rng, n_agents, side, np.zeros((0, 3)), center=(0.0, 0.0))
+    graph = FormationGraph.from_positions(goals, np.zeros((0, 2), dtype=int))
+    anchors = {k: goals[k] for k in range(n_agents)}
+    return Scenario("crossing", _rest(starts, rng.uniform(-np.pi, np.pi, n_agents)), graph, goals, anchors)
+
+
 def make_scenario(name: str, rng: np.random.Generator, n_agents: int | None = None) -> Scenario:
     """Build the named scenario; ``n_agents`` only where the scenario takes it."""
     if name not in SCENARIOS:
@@ -154,5 +164,5 @@ def make_scenario(name: str, rng: np.random.Generator, n_agents: int | None = No
         if n_agents is not None and n_agents != (6 if name == "billiard" else 2):
             raise ValueError(f"scenario {name!r} has a fixed number of robots; do not pass n_agents={n_agents}")
         return billiard(rng) if name == "billiard" else two_robots(rng)
-    builders = {"antipodal": antipodal, "random": random_scene, "line": line, "circle": circle}
+    builders = {"antipodal": antipodal, "random": random_scene, "line": line, "circle": circle, "crossing": crossing}
     return builders[name](rng) if n_agents is None else builders[name](rng, n_agents=n_agents)
