@@ -1,6 +1,7 @@
 """PPO with parameter sharing behind the cascaded shield: one policy, every robot a VecEnv entry.
 
-CleanRL-style single entry: ``python -m train.ppo --total-timesteps 600000 --save-path model.zip``.
+CleanRL-style single entry; the shipped checkpoint is the default run (seed 1, 4 M robot transitions,
+about 12 min on 2 cores): ``python -m train.ppo --save-path agents/checkpoints/billiard_ppo.zip``.
 The policy is a residual on a hand-written decentralized prior by default: PD (15) plus a
 pass-on-the-right deadlock breaker (``--prior pd`` for PD alone, ``--prior none`` to learn the
 command from scratch); see ``agents.learned`` and ``train.vec_env``.
@@ -46,7 +47,7 @@ class Args:
     """Command = clip(prior(obs) + residual_scale * gate * action) [m/s^2 per unit action]."""
     gate: bool = True
     """Gate the residual off inside the goal tolerance (agents.learned.residual_gate): it cannot move the rest point."""
-    total_timesteps: int = 600_000
+    total_timesteps: int = 4_000_000
     """Robot transitions to train for (env steps x N x n_envs)."""
     learning_rate: float = 3e-4
     """Adam step size."""
@@ -70,7 +71,7 @@ class Args:
     """Hidden layers of the policy and value networks."""
     checkpoint_freq: int = 100_000
     """Save a checkpoint every this many robot transitions."""
-    eval_episodes: int = 10
+    eval_episodes: int = 20
     """Deterministic evaluation episodes after training (seeds eval_seed, eval_seed + 1, ...)."""
     eval_max_steps: int = 4000
     """Truncation of the evaluation episodes [steps] (the env default)."""
