@@ -23,7 +23,9 @@ class PDPolicy:
     ``env.unwrapped.scenario`` at call time, and rebuilds the controller when ``reset`` draws a new
     scene. The observations are accepted for the common signature and give the live agents. The
     controller is ``rollout.scenario_policy`` (its tuned gains unless ``gain``, ``anchor_gain``,
-    ``damping`` are given), so an env episode matches ``rollout.rollout`` bit for bit. (The per-robot
+    ``damping`` are given), so an env episode matches ``rollout.rollout`` bit for bit. For
+    acceleration actions its command is scaled to the action bound's norm, so the env's
+    per-component clipping never turns it. (The per-robot
     observation also carries the signed edge errors, so a decentralized policy can learn (15).)
 
     For ``action_type="unicycle"`` the Cartesian command is feedback-linearized (10), (18)-(19).
@@ -45,7 +47,12 @@ class PDPolicy:
         if self._scene is not scenario:
             from safe_swarm_env.rollout import scenario_policy  # the reference gains live with the rollout
 
-            self._controller = scenario_policy(scenario, **self.gains)
+            # acceleration actions are clipped per component by the env; saturating the norm at the
+            # action bound first keeps the command's direction (clipping alone deadlocks billiard)
+            bound = None
+            if self.env.action_type == "acceleration":
+                bound = self.env.options.accel_bound or self.env.shield_config.a_max
+            self._controller = scenario_policy(scenario, max_accel=bound, **self.gains)
             self._scene = scenario
         return self._controller
 

@@ -132,11 +132,25 @@ PD_DAMPING = 0.5  # k_d of the absolute damping; 0 leaves the formation's common
 
 
 def scenario_policy(
-    scenario: Scenario, gain: float = PD_GAIN, anchor_gain: float = PD_ANCHOR_GAIN, damping: float = PD_DAMPING
+    scenario: Scenario,
+    gain: float = PD_GAIN,
+    anchor_gain: float = PD_ANCHOR_GAIN,
+    damping: float = PD_DAMPING,
+    max_accel: float | None = None,
 ):
-    """The paper's PD formation controller (15) for a scenario's graph and anchors."""
+    """The paper's PD formation controller (15) for a scenario's graph and anchors.
+
+    ``max_accel`` scales each command down to that norm (keeping its direction). An env that
+    clips actions per component needs it: clipping [a_x, a_y] to a box turns commands, and on the
+    billiard scene that alone deadlocks 11 of 16 seeds (README, "The environments").
+    """
     from agents.formation import PDFormationController
 
     return PDFormationController(
-        scenario.graph, gain=gain, anchors=scenario.anchors, anchor_gain=anchor_gain, damping=damping
+        scenario.graph,
+        gain=gain,
+        anchors=scenario.anchors,
+        anchor_gain=anchor_gain,
+        damping=damping,
+        max_accel=max_accel,
     )

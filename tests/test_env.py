@@ -135,14 +135,14 @@ def test_reset_without_seed_continues_the_generator():
 
 
 def test_env_matches_reference_rollout_bit_for_bit():
-    """One implementation: the env's step is rollout()'s loop (clipped PD nominal, shield, dynamics)."""
+    """One implementation: the env's step is rollout()'s loop (saturated, clipped PD nominal, shield, dynamics)."""
     env = safe_swarm_env.parallel_env(scenario="billiard", max_steps=200)
     _, _, _, _, states = run_episode(env, make_policy("pd", env), seed=5)
     scenario = make_scenario("billiard", np.random.default_rng(5))
     start = scenario.states.copy()
     start[:, 3] = wrap_angle(start[:, 3])
-    pd = scenario_policy(scenario)
     a_max = ShieldConfig().a_max
+    pd = scenario_policy(scenario, max_accel=a_max)
     traj = rollout(replace(scenario, states=start), lambda s: np.clip(pd(s), -a_max, a_max), ShieldConfig(), steps=200)
     assert np.array_equal(states, traj.states)
 

@@ -28,7 +28,9 @@ def test_pd_from_observation_is_the_pd_controller(scenario):
     pd = make_policy("pd", env)
     for _ in range(30):  # moving robots, so the rate and damping terms count
         observations, *_ = env.step(pd(observations))
-    reference = _batch(pd(observations))
+    from safe_swarm_env.rollout import scenario_policy
+
+    reference = scenario_policy(env.scenario)(env.state())  # the unsaturated (15) the prior rebuilds
     np.testing.assert_allclose(pd_from_observation(_batch(observations), env.n), reference, atol=1e-5)
 
 
@@ -55,7 +57,7 @@ def _check_contract(policy, env, observations, bounded: bool):
     assert list(actions) == list(observations)
     for agent, action in actions.items():
         assert np.shape(action) == (2,) and np.isfinite(action).all()
-        if bounded:  # PD returns the raw (15) command and leaves the clipping to the env
+        if bounded:
             assert env.action_space(agent).contains(np.asarray(action, dtype=np.float32))
     env.step(actions)
 
@@ -67,7 +69,7 @@ def test_make_policy_contract(name):
     policy = make_policy(str(shipped_checkpoint()) if name == "path" else name, env)
     first = policy(observations)
     np.testing.assert_array_equal(_batch(first), _batch(policy(observations)))  # deterministic
-    _check_contract(policy, env, observations, bounded=name != "pd")
+    _check_contract(policy, env, observations, bounded=True)
 
 
 def test_shipped_checkpoint_is_small_and_a_residual_on_the_prior():
