@@ -30,7 +30,7 @@ class SpeedResult:
     rows: float  # median number of CBF rows
 
 
-def time_filter(pool: Pool, mode: str, repeats: int, solver: str = "daqp") -> SpeedResult:
+def time_filter(pool: Pool, mode: str, repeats: int, solver: str = "auto") -> SpeedResult:
     """``repeats`` timed calls per sample after one warm-up call; garbage collection off while timing."""
     shield = CascadedCBFShield(ShieldConfig(mode=mode, solver=solver))
     samples = {c: [] for c in COLUMNS}
@@ -105,7 +105,7 @@ def table(results: list[SpeedResult], pools: dict[int, Pool]) -> str:
             "",
             "`call`: wall time around `filter` (what a control loop pays); `total` and the layers: "
             '`info["solve_time"]`. "QP1/QP2 solver": fraction of the timed states where that QP reached '
-            "the backend (the rest took the feasible-reference shortcut). Solver: daqp (the default).",
+            "the backend (the rest took the feasible-reference shortcut). Solver: the default "auto" (daqp dense for small QPs, clarabel with CSC for large ones).",
             "",
             *notes,
         ]

@@ -88,24 +88,44 @@ def _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_
     """Relative position/velocity and the distance each row must keep, robots then obstacles.
 
     ``obstacle_pairs`` = (robot index, obstacle index) arrays; default every robot x every obstacle.
+    Obstacles are appended to the robots as static points (zero velocity), so every row is one
+    gather: keep = D_s/2 + (D_s/2 for a robot, r for an obstacle).
     """
-    dp = positions[i] - positions[j]  # (P, 2)
-    dv = velocities[i] - velocities[j]  # (P, 2)
-    keep = safe_distance  # a scalar while there are only robot pairs
-    rows_j = j
-    if obstacles is not None and obstacles.shape[0]:
-        if obstacle_pairs is None:
-            n, m = positions.shape[0], obstacles.shape[0]
-            oi, oc = np.repeat(np.arange(n), m), np.tile(np.arange(m), n)  # (N*M,)
-        else:
-            oi, oc = obstacle_pairs
-        dp = np.concatenate([dp, positions[oi] - obstacles[oc, :2]])
-        dv = np.concatenate([dv, velocities[oi]])
-        # an obstacle takes its radius plus the robot's own share D_s / 2
-        keep = np.concatenate([np.full(j.shape[0], safe_distance), obstacles[oc, 2] + safe_distance / 2])
-        i = np.concatenate([i, oi])
-        rows_j = np.concatenate([j, np.full(oi.shape[0], -1)])
-    return i, rows_j, dp, dv, keep
+    if obstacles is None or not obstacles.shape[0]:
+        return i, j, positions[i] - positions[j], velocities[i] - velocities[j], safe_distance
+    n, m = positions.shape[0], obstacles.shape[0]
+    if obstacle_pairs is None:
+        rows_i, other, rows_j = _obstacle_layout(n, m, i, j)
+    else:
+        oi, oc = obstacle_pairs
+        rows_i, other = np.concatenate((i, oi)), np.concatenate((j, n + oc))
+        rows_j = np.where(other >= n, -1, other)
+    points = np.concatenate((positions, obstacles[:, :2]))
+    speeds = np.concatenate((velocities, np.zeros((m, 2))))
+    share = np.concatenate((np.full(n, safe_distance / 2), obstacles[:, 2]))
+    dp = points[rows_i] - points[other]  # (M, 2)
+    dv = speeds[rows_i] - speeds[other]
+    return rows_i, rows_j, dp, dv, safe_distance / 2 + share[other]
+
+
+def _obstacle_layout(n: int, m: int, i: np.ndarray, j: np.ndarray):
+    """Row indices of the robot pairs (i, j) followed by every robot x every obstacle (cached for all pairs)."""
+    if i.shape[0] == n * (n - 1) // 2 and n < 256:
+        return _obstacle_layout_cached(n, m)
+    oi = np.repeat(np.arange(n), m)
+    other = np.concatenate((j, n + np.tile(np.arange(m), n)))
+    return np.concatenate((i, oi)), other, np.where(other >= n, -1, other)
+
+
+@lru_cache(maxsize=64)
+def _obstacle_layout_cached(n: int, m: int):
+    i, j = _all_pairs(n)
+    oi = np.repeat(np.arange(n), m)
+    other = np.concatenate((j, n + np.tile(np.arange(m), n)))
+    out = np.concatenate((i, oi)), other, np.where(other >= n, -1, other)
+    for array in out:
+        array.flags.writeable = False
+    return out
 
 
 def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway, obstacle_pairs=None) -> BarrierRows:
