@@ -105,7 +105,8 @@ def table(results: list[SpeedResult], pools: dict[int, Pool]) -> str:
             "",
             "`call`: wall time around `filter` (what a control loop pays); `total` and the layers: "
             '`info["solve_time"]`. "QP1/QP2 solver": fraction of the timed states where that QP reached '
-            "the backend (the rest took the feasible-reference shortcut). Solver: the default "auto" (daqp dense for small QPs, clarabel with CSC for large ones).",
+            "the backend (the rest took the feasible-reference shortcut). Solver: the default 'auto' "
+            "(daqp dense for small QPs, clarabel with CSC for large ones).",
             "",
             *notes,
         ]
