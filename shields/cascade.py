@@ -28,7 +28,8 @@ def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.nd
         raise ValueError(f"{name} must have shape (n, {columns}), got {array.shape}")
     if n_rows is not None and array.shape[0] != n_rows:
         raise ValueError(f"{name} must have {n_rows} rows (one per robot), got {array.shape[0]}")
-    if not np.all(np.isfinite(array)):
+    # a finite sum proves every entry finite (NaN and inf propagate); only an overflow needs the full check
+    if not np.isfinite(array.sum()) and not np.isfinite(array).all():
         raise ValueError(f"{name} contains NaN or inf")
     return array
 

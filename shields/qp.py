@@ -49,10 +49,13 @@ def _daqp_solve(P, q, G, h, lb, ub) -> np.ndarray | None:
     """daqp's native call, as qpsolvers makes it, without its per-call problem checks (~2x faster here)."""
     import daqp
 
-    m = h.shape[0]
-    upper = np.concatenate((np.minimum(ub, 1e30), h))  # daqp's infinity is 1e30
-    lower = np.concatenate((np.maximum(lb, -1e30), np.full(m, -1e30)))
-    x, _, exitflag, _ = daqp.solve(P, q, G, upper, lower, np.zeros(q.shape[0] + m, dtype=np.intc))
+    n, m = q.shape[0], h.shape[0]
+    upper = np.empty(n + m)
+    lower = np.full(n + m, -1e30)  # daqp's infinity is 1e30
+    np.minimum(ub, 1e30, out=upper[:n])
+    np.maximum(lb, -1e30, out=lower[:n])
+    upper[n:] = h
+    x, _, exitflag, _ = daqp.solve(P, q, G, upper, lower, np.zeros(n + m, dtype=np.intc))  # daqp writes it
     return x if exitflag > 0 else None
 
 
@@ -87,8 +90,10 @@ def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
 
 def _violation(x, A, c, lb, ub) -> float:
     """Largest row or bound violation of x (0 when feasible)."""
-    worst_row = -(A @ x + c).min() if A.shape[0] else 0.0
-    return max(0.0, float(worst_row), float((lb - x).max()), float((x - ub).max()))
+    worst = float(-(A @ x + c).min()) if A.shape[0] else 0.0
+    if np.isfinite(lb).any() or np.isfinite(ub).any():  # QP1 has no bounds to check
+        worst = max(worst, float((lb - x).max()), float((x - ub).max()))
+    return max(0.0, worst)
 
 
 def _robots_of(cons: PairConstraints, rows: np.ndarray) -> np.ndarray:
