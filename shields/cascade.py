@@ -186,20 +186,7 @@ class CascadedCBFShield:
         u_fl_nominal = u_fl if same else feedback_linearize(states, u_nominal, cfg)
         u_unshielded = clip_to_limits(states, u_fl_nominal, cfg, bounds)
         info = self._info(rows, u, u_unshielded, qp1_status, qp1_slack, qp2_status, qp2_slack)
-        info.update(
-            u_nominal=u_nominal,
-            u_qp1=u_qp1,
-            u_fl=u_fl,
-            u_qp2=u,
-            intervention_qp1=np.hypot(*(u_qp1 - u_nominal).T),
-            solve_time={
-                "rows": t_rows - t0,
-                "qp1": t_qp1 - t_rows,
-                "fl": t_fl - t_qp1,
-                "qp2": t_qp2 - t_fl,
-                "total": t_qp2 - t0,
-            },
-        )
+        info.update(self._layer_outputs(u_nominal, u_qp1, u_fl, u, (t0, t_rows, t_qp1, t_fl, t_qp2)))
         return u, info
 
     def _decentralized(self, states, u_nominal, rows, bounds, t0) -> tuple[np.ndarray, dict]:
@@ -242,21 +229,8 @@ class CascadedCBFShield:
         u_unshielded = clip_to_limits(states, feedback_linearize(states, u_nominal, cfg), cfg, bounds)
         qp1_status = "optimal" if ok1.all() else "relaxed"
         info = self._info(rows, u, u_unshielded, qp1_status, 0.0, qp2_status, 0.0)
-        info.update(
-            u_nominal=u_nominal,
-            u_qp1=u_qp1,
-            u_fl=u_fl,
-            u_qp2=u,
-            intervention_qp1=np.hypot(*(u_qp1 - u_nominal).T),
-            infeasible_robots=~ok2,
-            solve_time={
-                "rows": t_rows - t0,
-                "qp1": t_qp1 - t_rows,
-                "fl": t_fl - t_qp1,
-                "qp2": t_qp2 - t_fl,
-                "total": t_qp2 - t0,
-            },
-        )
+        info.update(self._layer_outputs(u_nominal, u_qp1, u_fl, u, (t0, t_rows, t_qp1, t_fl, t_qp2)))
+        info["infeasible_robots"] = ~ok2
         return u, info
 
     def _second_round(self, cons, seen, stuck, u, u_fl, states, bounds):
@@ -309,6 +283,25 @@ class CascadedCBFShield:
         if qp2.x is None:
             return braking_input(states, self.config, bounds), "failed", qp2.max_slack
         return qp2.x, qp2.status, qp2.max_slack
+
+    @staticmethod
+    def _layer_outputs(u_nominal, u_qp1, u_fl, u, times) -> dict:
+        """Each layer's output and its time: times = (start, rows built, QP1, FL, QP2 done)."""
+        t0, t_rows, t_qp1, t_fl, t_qp2 = times
+        return {
+            "u_nominal": u_nominal,
+            "u_qp1": u_qp1,
+            "u_fl": u_fl,
+            "u_qp2": u,
+            "intervention_qp1": np.hypot(*(u_qp1 - u_nominal).T),
+            "solve_time": {
+                "rows": t_rows - t0,
+                "qp1": t_qp1 - t_rows,
+                "fl": t_fl - t_qp1,
+                "qp2": t_qp2 - t_fl,
+                "total": t_qp2 - t0,
+            },
+        }
 
     @staticmethod
     def _info(rows, u, reference, qp1_status, qp1_slack, qp2_status, qp2_slack) -> dict:
