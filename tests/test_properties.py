@@ -71,15 +71,19 @@ def test_exact_qp2_keeps_every_cbf_row(swarm):
 
 @settings(max_examples=80, deadline=None)
 @given(swarms(), st.floats(1.0, 1.5))
-def test_a_robot_pushed_beyond_v_max_gets_the_hardest_braking(swarm, factor):
+def test_a_robot_pushed_beyond_v_max_brakes_back_within_the_limit(swarm, factor):
     states, u_nominal, obstacles = swarm
     states = states.copy()
     states[0, 2] = factor * CONFIG.v_max * (1 if states[0, 2] >= 0 else -1)
     u, _ = SHIELD.filter(states, u_nominal, obstacles)
     lo, hi = input_bounds(states, CONFIG)
     assert np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
-    if factor > 1.0 + 1e-6:
-        assert np.sign(u[0, 0]) == -np.sign(states[0, 2]) and abs(u[0, 0]) == CONFIG.a_max
+    excess = abs(states[0, 2]) - CONFIG.v_max
+    braking = -np.sign(states[0, 2]) * u[0, 0]  # deceleration towards v = 0
+    if excess > CONFIG.a_max * CONFIG.dt + 1e-12:  # no admissible input is back within v_max in one step
+        assert braking == CONFIG.a_max
+    elif excess > 1e-9:  # back within v_max after one step: it brakes at least excess / dt
+        assert braking >= excess / CONFIG.dt - 1e-9
 
 
 def _run(states, u_nominal, obstacles, seconds):
