@@ -1,9 +1,18 @@
 """Shared fixtures: the paper's configuration and seeded generators."""
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from shields import ShieldConfig
+
+# CI runs the property tests on a fixed sequence of examples, so a green run can be reproduced;
+# HYPOTHESIS_PROFILE=explore draws new examples each run (and keeps hypothesis' example database).
+settings.register_profile("ci", derandomize=True, database=None)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture
