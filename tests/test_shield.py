@@ -377,3 +377,13 @@ def test_dropping_rows_that_hold_for_every_admissible_input_leaves_qp2_unchanged
         x = qpsolvers.solve_qp(np.eye(60), -r, -A, full.c, lb=lo.ravel(), ub=hi.ravel(), solver="daqp")
         np.testing.assert_allclose(info["u_qp2"].ravel(), x, atol=1e-7)
     assert dropped > 1000
+
+
+def test_validation_accepts_huge_finite_values_whose_sum_overflows():
+    from shields.cascade import _checked
+
+    huge = np.full((3, 4), 1e308)  # the sum overflows to inf; every entry is finite
+    np.testing.assert_array_equal(_checked("states", huge, 4), huge)
+    huge[1, 2] = np.inf
+    with pytest.raises(ValueError, match="states contains NaN or inf"):
+        _checked("states", huge, 4)
