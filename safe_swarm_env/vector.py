@@ -14,7 +14,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
 from shields import CascadedCBFShield, ShieldConfig, feedback_linearize, wrap_angle
-from shields.barriers import barrier_rows, candidate_pairs, cartesian
+from shields.barriers import barrier_rows, batch_obstacle_pairs, candidate_pairs, cartesian
 from shields.unicycle import clip_to_limits
 
 from . import dynamics
@@ -260,9 +260,7 @@ def unshielded_batch(config: ShieldConfig, states, commands, obstacles) -> tuple
     i, j = candidate_pairs(positions, None, config.dense_below, n_swarms)
     flat_obstacles, obstacle_pairs = None, None
     if obstacles is not None:
-        m = obstacles.shape[1]
-        robot = np.repeat(np.arange(n_swarms * n), m)  # each robot against its own swarm's obstacles
-        obstacle_pairs = (robot, (robot // n) * m + np.tile(np.arange(m), n_swarms * n))
+        obstacle_pairs = batch_obstacle_pairs(n_swarms, n, obstacles.shape[1])  # each swarm's own obstacles
         flat_obstacles = obstacles.reshape(-1, 3)
     rows = barrier_rows(
         config.barrier,

@@ -64,6 +64,15 @@ def candidate_pairs(
     return pairs[:, 0], pairs[:, 1]
 
 
+def batch_obstacle_pairs(n_swarms: int, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """(robot, obstacle) indices pairing each of B swarms' N robots with its own M obstacles.
+
+    Robots are numbered swarm-major over B N, obstacles over the flattened (B M, 3) array.
+    """
+    robot = np.repeat(np.arange(n_swarms * n), m)
+    return robot, (robot // n) * m + np.tile(np.arange(m), n_swarms * n)
+
+
 @lru_cache(maxsize=64)
 def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     i, j = np.triu_indices(n, k=1)

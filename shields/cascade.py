@@ -9,6 +9,7 @@ import numpy as np
 from .barriers import (
     PairConstraints,
     barrier_rows,
+    batch_obstacle_pairs,
     candidate_pairs,
     cartesian,
     double_integrator_constraints,
@@ -126,9 +127,7 @@ class CascadedCBFShield:
             if obstacles.ndim == 3:
                 if obstacles.shape[0] != n_swarms or obstacles.shape[2] != 3:
                     raise ValueError(f"obstacles must have shape (M, 3) or ({n_swarms}, M, 3), got {obstacles.shape}")
-                m = obstacles.shape[1]
-                robot = np.repeat(np.arange(n_swarms * n), m)  # each robot against its own swarm's set
-                obstacle_pairs = (robot, (robot // n) * m + np.tile(np.arange(m), n_swarms * n))
+                obstacle_pairs = batch_obstacle_pairs(n_swarms, n, obstacles.shape[1])  # each swarm's own set
                 obstacles = obstacles.reshape(-1, 3)
             flat_obstacles = obstacles
         states_flat, u_flat, flat_obstacles = self._validate(
