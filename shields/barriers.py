@@ -13,6 +13,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import kernels
+
 _EPS_DISTANCE = 1e-9  # [m] below this two centres count as coincident
 _FALLBACK_NORMAL = np.array([1.0, 0.0])  # separation direction used for coincident centres
 
@@ -151,6 +153,29 @@ def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway,
     return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=headway)
 
 
+_NO_OBSTACLES = np.zeros((0, 3))
+_NO_INDEX = np.zeros(0, dtype=np.intp)
+
+
+def headway_rows_of_states(states, i, j, obstacles, safe_distance, headway, obstacle_pairs=None) -> BarrierRows:
+    """``headway_rows`` on unicycle states (N, 4): the same rows in the same order, by the kernel when enabled."""
+    if not kernels.ENABLED:
+        positions, velocities = cartesian(states)
+        return headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway, obstacle_pairs)
+    if obstacles is None or not obstacles.shape[0]:
+        obstacles, oi, oc, rows_i, rows_j = _NO_OBSTACLES, _NO_INDEX, _NO_INDEX, i, j
+    else:
+        n, m = states.shape[0], obstacles.shape[0]
+        if obstacle_pairs is None:
+            rows_i, other, rows_j = _obstacle_layout(n, m, i, j)
+            oi, oc = rows_i[i.shape[0] :], other[i.shape[0] :] - n
+        else:
+            oi, oc = obstacle_pairs
+            rows_i, rows_j = np.concatenate((i, oi)), np.concatenate((j, np.full(oi.shape[0], -1)))
+    h, drift, normal = kernels.headway_rows(states, obstacles, i, j, oi, oc, safe_distance, headway, _EPS_DISTANCE)
+    return BarrierRows(i=rows_i, j=rows_j, h=h, drift=drift, normal=normal, gain=headway)
+
+
 def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, obstacle_pairs=None) -> BarrierRows:
     """Braking-distance CBF (12): h = n.dv + sqrt(2 da_max (|dp| - D_s)), da_max = 2 a_max for a pair.
 
@@ -189,6 +214,8 @@ class PairConstraints:
 
     def residual(self, u: np.ndarray) -> np.ndarray:
         """Row values (M,) at inputs u (N, 2); a row holds where it is >= 0."""
+        if kernels.ENABLED:
+            return kernels.pair_residual(self.i, self.j, self.a, self.b, self.c, u)
         out = self.c + self.a[:, 0] * u[self.i, 0] + self.a[:, 1] * u[self.i, 1]
         robot = self.j >= 0
         jr = self.j[robot]
@@ -200,6 +227,8 @@ class PairConstraints:
 
         Shape (len(rows), 2 len(robots)); ``robots`` None means robots 0 .. n_robots - 1.
         """
+        if rows is None and robots is None and kernels.ENABLED:
+            return kernels.pair_dense(self.i, self.j, self.a, self.b, n_robots)
         i, j, a, b = (
             (self.i, self.j, self.a, self.b)
             if rows is None
@@ -247,6 +276,9 @@ def unicycle_constraints(rows: BarrierRows, states: np.ndarray, alpha_values: np
 
     Robot k's coefficients in a row with normal n are gain * [n . e_k, v_k n . e_k_perp].
     """
+    if kernels.ENABLED:
+        a, b = kernels.unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain)
+        return PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_values)
     c, s, v = np.cos(states[:, 3]), np.sin(states[:, 3]), states[:, 2]
     nx, ny = rows.normal[:, 0], rows.normal[:, 1]
 

@@ -13,6 +13,7 @@ from .barriers import (
     candidate_pairs,
     cartesian,
     double_integrator_constraints,
+    headway_rows_of_states,
     unicycle_constraints,
 )
 from .config import ShieldConfig
@@ -64,12 +65,14 @@ class CascadedCBFShield:
 
     def _rows(self, states: np.ndarray, obstacles: np.ndarray | None, n_swarms: int = 1, obstacle_pairs=None):
         cfg = self.config
-        positions, velocities = cartesian(states)
         dense = states.shape[0] // n_swarms < cfg.dense_below
         radius = None if dense else self.interaction_radius(states)
         if radius is not None and cfg.mode == "decentralized":
             radius = min(radius, cfg.communication_radius)
-        i, j = candidate_pairs(positions, radius, cfg.dense_below, n_swarms)
+        i, j = candidate_pairs(states[:, :2], radius, cfg.dense_below, n_swarms)
+        if cfg.barrier == "headway":
+            return headway_rows_of_states(states, i, j, obstacles, cfg.safe_distance, cfg.headway, obstacle_pairs)
+        positions, velocities = cartesian(states)
         return barrier_rows(
             cfg.barrier,
             positions,

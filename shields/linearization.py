@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
 from .config import ShieldConfig
 
 
@@ -29,6 +30,9 @@ def feedback_linearize(states: np.ndarray, accel: np.ndarray, config: ShieldConf
     row of (10), positive once aligned), so a robot at rest always starts forwards. A zero command
     leaves omega = 0 and a = the same first row (zero for a zero command).
     """
+    if kernels.ENABLED:
+        c = config
+        return kernels.feedback_linearize(states, accel, c.singular_speed, c.dt, c.align_gain, c.align_tolerance)
     phi, v = states[:, 3], states[:, 2]
     c, s = np.cos(phi), np.sin(phi)
     ax, ay = accel[:, 0], accel[:, 1]

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import qpsolvers
 
+from . import kernels
 from .barriers import PairConstraints
 
 FEASIBILITY_TOL = 1e-6  # accepted row / bound violation of a returned solution
@@ -57,6 +58,27 @@ def _daqp_solve(P, q, G, h, lb, ub) -> np.ndarray | None:
     upper[n:] = h
     x, _, exitflag, _ = daqp.solve(P, q, G, upper, lower, np.zeros(n + m, dtype=np.intc))  # daqp writes it
     return x if exitflag > 0 else None
+
+
+def _daqp_small(cons: PairConstraints, w, r, lo, hi, n: int) -> np.ndarray | None:
+    """The exact rung of a small QP through daqp, its problem built and its answer checked by kernels.
+
+    Solves what ``_solve_matrix(A, c, w, r, lo, hi, "daqp", None)`` solves, with the same acceptance
+    test; the flat solution clipped to the box, or None.
+    """
+    import daqp
+
+    H, f, A, upper, lower = kernels.daqp_dense(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lo, hi, n, 1e30)
+    try:
+        x, _, exitflag, _ = daqp.solve(H, f, A, upper, lower, np.zeros(upper.shape[0], dtype=np.intc))
+    except Exception:  # any backend failure is a rung of the ladder, never a crash
+        return None
+    if exitflag <= 0 or not isinstance(x, np.ndarray) or x.shape != f.shape or not np.isfinite(x).all():
+        return None
+    tol = FEASIBILITY_TOL * (1 + np.abs(cons.c).max())
+    if kernels.max_violation(cons.i, cons.j, cons.a, cons.b, cons.c, x, lo, hi) > tol:
+        return None
+    return np.minimum(np.maximum(x, lo), hi)
 
 
 def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
@@ -158,17 +180,23 @@ def solve_cbf_qp(
     A problem with fewer than ``all_rows_below`` rows is solved with every row as one dense QP;
     a larger one by constraint generation from the violated rows.
     """
-    start = np.clip(reference, lb, ub)  # optimum of the box-only problem, W being diagonal
+    start = np.minimum(np.maximum(reference, lb), ub)  # optimum of the box-only problem, W being diagonal
     m, n = cons.c.shape[0], reference.shape[0]
     if m == 0:
         return QPResult(start, "optimal", 0.0)
     if m < all_rows_below:
-        A = cons.dense(n_robots=n)  # (m, 2N)
-        if (A @ start.ravel() + cons.c).min() >= 0.0:
+        if cons.residual(start).min() >= 0.0:
             return QPResult(start, "optimal", 0.0)
         solver = choose_solver(solver, m, 2 * n)
         w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
-        for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed")):
+        rungs = ((None, "optimal"), (relax_penalty, "relaxed"))
+        if solver == "daqp" and kernels.ENABLED:
+            x = _daqp_small(cons, w, r, lo, hi, n)
+            if x is not None:
+                return QPResult(x.reshape(n, 2), "optimal", 0.0)
+            rungs = rungs[1:]
+        A = cons.dense(n_robots=n)  # (m, 2N)
+        for penalty, status in rungs:
             x = _solve_matrix(A, cons.c, w, r, lo, hi, solver, penalty)
             if x is not None:
                 return QPResult(x.reshape(n, 2), status, float(max(0.0, -(A @ x + cons.c).min())))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
 from .barriers import BarrierRows, PairConstraints, unicycle_constraints
 from .config import ShieldConfig
 from .qp import QPResult, solve_cbf_qp
@@ -15,6 +16,8 @@ def input_bounds(states: np.ndarray, config: ShieldConfig) -> tuple[np.ndarray, 
     A robot already faster than v_max (a disturbance pushed it) gets the acceleration limit's
     hardest braking instead of an empty box: a_max has priority over the speed row.
     """
+    if kernels.ENABLED:
+        return kernels.input_bounds(states, config.a_max, config.v_max, config.omega_max, config.dt)
     v = states[:, 2]
     a_lo = np.maximum(-config.a_max, (-config.v_max - v) / config.dt)
     a_hi = np.minimum(config.a_max, (config.v_max - v) / config.dt)

@@ -1,0 +1,192 @@
+"""Compiled kernels for the shield's hot loops, each beside the numpy reference it must match.
+
+The profile of one cascaded call at N = 6 (``benchmarks/results/profile.md``) has no single hot
+spot: the time is some 150 numpy calls of 1-2 us each on arrays of 15-40 rows. These numba
+kernels fuse each stage (barrier rows, the dense row matrix, the QP2 row coefficients, feedback
+linearization, the input box, row residuals) into one loop. Every kernel computes exactly what the
+vectorized numpy function named in its docstring computes; ``tests/test_kernels.py`` checks each
+pair on random inputs and the whole shield with and without kernels.
+
+``ENABLED`` is False when numba is not installed or ``SAFE_SWARM_NUMBA=0`` is set in the
+environment; the callers then run the numpy references. Compiled code is cached on disk
+(``cache=True``), so only the first import on a machine pays the compilation (a few seconds).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps the numpy path usable
+    numba = None
+
+ENABLED = numba is not None and os.environ.get("SAFE_SWARM_NUMBA", "1") != "0"
+
+
+def _jit(function):
+    return numba.njit(cache=True, nogil=True)(function) if numba is not None else function
+
+
+@_jit
+def headway_rows(states, obstacles, i, j, oi, oc, safe_distance, headway, eps_distance):
+    """Rows of ``barriers.headway_rows``: robot pairs (i, j), then robot-obstacle pairs (oi, oc).
+
+    Returns (h, drift, normal); an obstacle is a static point with keep distance D_s/2 + r.
+    """
+    m_pairs, m_obst = i.shape[0], oi.shape[0]
+    m = m_pairs + m_obst
+    h = np.empty(m)
+    drift = np.empty(m)
+    normal = np.empty((m, 2))
+    for r in range(m):
+        a = i[r] if r < m_pairs else oi[r - m_pairs]
+        va = states[a, 2]
+        vxa, vya = va * math.cos(states[a, 3]), va * math.sin(states[a, 3])
+        if r < m_pairs:
+            b = j[r]
+            vb = states[b, 2]
+            dx, dy = states[a, 0] - states[b, 0], states[a, 1] - states[b, 1]
+            dvx, dvy = vxa - vb * math.cos(states[b, 3]), vya - vb * math.sin(states[b, 3])
+            keep = safe_distance
+        else:
+            o = oc[r - m_pairs]
+            dx, dy = states[a, 0] - obstacles[o, 0], states[a, 1] - obstacles[o, 1]
+            dvx, dvy = vxa, vya
+            keep = safe_distance / 2 + obstacles[o, 2]
+        dist = math.hypot(dx, dy)
+        if dist < eps_distance:
+            dist, nx, ny = eps_distance, 1.0, 0.0
+        else:
+            nx, ny = dx / dist, dy / dist
+        ndv = nx * dvx + ny * dvy
+        h[r] = dist - keep + headway * ndv
+        drift[r] = ndv + headway * (dvx * dvx + dvy * dvy - ndv * ndv) / dist
+        normal[r, 0], normal[r, 1] = nx, ny
+    return h, drift, normal
+
+
+@_jit
+def pair_dense(i, j, a, b, n_robots):
+    """``PairConstraints.dense()`` over every robot: rows (M, 2N) with a at u_i and b at u_j."""
+    m = i.shape[0]
+    out = np.zeros((m, 2 * n_robots))
+    for r in range(m):
+        out[r, 2 * i[r]] = a[r, 0]
+        out[r, 2 * i[r] + 1] = a[r, 1]
+        if j[r] >= 0:
+            out[r, 2 * j[r]] = b[r, 0]
+            out[r, 2 * j[r] + 1] = b[r, 1]
+    return out
+
+
+@_jit
+def pair_residual(i, j, a, b, c, u):
+    """``PairConstraints.residual(u)``: c + a . u_i + b . u_j per row (M,)."""
+    m = i.shape[0]
+    out = np.empty(m)
+    for r in range(m):
+        value = c[r] + a[r, 0] * u[i[r], 0] + a[r, 1] * u[i[r], 1]
+        if j[r] >= 0:
+            value += b[r, 0] * u[j[r], 0] + b[r, 1] * u[j[r], 1]
+        out[r] = value
+    return out
+
+
+@_jit
+def unicycle_coefficients(i, j, normal, states, gain):
+    """The (a, b) of ``barriers.unicycle_constraints``: gain [n . e_k, v_k n . e_k_perp], b negated."""
+    m = i.shape[0]
+    a = np.empty((m, 2))
+    b = np.empty((m, 2))
+    for r in range(m):
+        nx, ny = normal[r, 0], normal[r, 1]
+        k = i[r]
+        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
+        a[r, 0] = gain * (nx * c + ny * s)
+        a[r, 1] = gain * states[k, 2] * (ny * c - nx * s)
+        k = j[r] if j[r] >= 0 else 0
+        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
+        b[r, 0] = -(gain * (nx * c + ny * s))
+        b[r, 1] = -(gain * states[k, 2] * (ny * c - nx * s))
+    return a, b
+
+
+@_jit
+def feedback_linearize(states, accel, singular_speed, dt, align_gain, align_tolerance):
+    """``linearization.feedback_linearize``: (10) for |v| >= singular_speed, else (18)-(19)."""
+    n = states.shape[0]
+    out = np.empty((n, 2))
+    for k in range(n):
+        phi, v = states[k, 3], states[k, 2]
+        c, s = math.cos(phi), math.sin(phi)
+        ax, ay = accel[k, 0], accel[k, 1]
+        a = c * ax + s * ay
+        if abs(v) >= singular_speed:
+            out[k, 0], out[k, 1] = a, (c * ay - s * ax) / v
+            continue
+        error = (math.atan2(ay, ax) - phi + math.pi) % (2 * math.pi) - math.pi
+        commanded = math.hypot(ax, ay) > 1e-9
+        aligned = abs(error) <= align_tolerance
+        out[k, 0] = a if (aligned or not commanded) else -v / dt
+        out[k, 1] = align_gain * error if commanded else 0.0
+    return out
+
+
+@_jit
+def input_bounds(states, a_max, v_max, omega_max, dt):
+    """``unicycle.input_bounds``: the box (lo, hi), each (N, 2), of [a, omega]."""
+    n = states.shape[0]
+    lo = np.empty((n, 2))
+    hi = np.empty((n, 2))
+    for k in range(n):
+        v = states[k, 2]
+        a_lo = max(-a_max, (-v_max - v) / dt)
+        a_hi = min(a_max, (v_max - v) / dt)
+        a_hi = max(a_hi, -a_max)
+        a_lo = min(a_lo, a_max)
+        lo[k, 0], hi[k, 0] = min(a_lo, a_hi), max(a_lo, a_hi)
+        lo[k, 1], hi[k, 1] = -omega_max, omega_max
+    return lo, hi
+
+
+@_jit
+def daqp_dense(i, j, a, b, c, w, r, lb, ub, n_robots, infinity):
+    """The dense problem ``qp._solve_matrix`` hands daqp, in daqp's form lower <= [x; A x] <= upper.
+
+    min 1/2 (x - r)^T diag(w) (x - r) s.t. A x + c >= 0, lb <= x <= ub over x = u.ravel() (2N,):
+    returns (H, f, A, upper, lower) with bounds clamped to daqp's infinity.
+    """
+    n, m = 2 * n_robots, i.shape[0]
+    H = np.zeros((n, n))
+    f = np.empty(n)
+    for k in range(n):
+        H[k, k] = w[k]
+        f[k] = -w[k] * r[k]
+    A = pair_dense(i, j, a, b, n_robots)
+    upper = np.empty(n + m)
+    lower = np.empty(n + m)
+    for k in range(n):
+        upper[k] = min(ub[k], infinity)
+        lower[k] = max(lb[k], -infinity)
+    for k in range(m):
+        upper[n + k] = infinity
+        lower[n + k] = -c[k]
+    return H, f, A, upper, lower
+
+
+@_jit
+def max_violation(i, j, a, b, c, x, lb, ub):
+    """Largest row or bound violation of the flat solution x (2N,), 0 when feasible (``qp._violation``)."""
+    worst = 0.0
+    for r in range(i.shape[0]):
+        value = c[r] + a[r, 0] * x[2 * i[r]] + a[r, 1] * x[2 * i[r] + 1]
+        if j[r] >= 0:
+            value += b[r, 0] * x[2 * j[r]] + b[r, 1] * x[2 * j[r] + 1]
+        worst = max(worst, -value)
+    for k in range(x.shape[0]):
+        worst = max(worst, lb[k] - x[k], x[k] - ub[k])
+    return worst

@@ -1,0 +1,95 @@
+"""The compiled kernels (shields.kernels) against their numpy references, and the shield with and without them."""
+
+import numpy as np
+import pytest
+
+from shields import CascadedCBFShield, ShieldConfig, kernels
+from shields.barriers import PairConstraints, _all_pairs, headway_rows_of_states, unicycle_constraints
+from shields.linearization import feedback_linearize
+from shields.unicycle import input_bounds
+
+pytestmark = pytest.mark.skipif(kernels.numba is None, reason="numba not installed: the numpy path is the only one")
+
+
+def scene(rng, n, m):
+    """Random states (N, 4) with some robots in the singular band, at rest, reversing or too fast."""
+    states = np.column_stack(
+        [
+            rng.uniform(-3, 3, (n, 2)),
+            rng.choice([0.0, 0.01, -0.03, 0.4, -0.7, 1.0, 1.2], n) * rng.uniform(0.5, 1.0, n),
+            rng.uniform(-4, 4, n),
+        ]
+    )
+    states[1, :2] = states[0, :2]  # coincident centres: the fixed fallback normal
+    obstacles = np.column_stack([rng.uniform(-3, 3, (m, 2)), rng.uniform(0, 0.5, m)])
+    return states, obstacles
+
+
+def both(monkeypatch, function):
+    """function() with the kernels, then with the numpy references."""
+    compiled = function()
+    monkeypatch.setattr(kernels, "ENABLED", False)
+    reference = function()
+    monkeypatch.setattr(kernels, "ENABLED", True)
+    return compiled, reference
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_every_kernel_matches_its_numpy_reference(monkeypatch, seed):
+    rng = np.random.default_rng(seed)
+    n, m = 9, 3
+    states, obstacles = scene(rng, n, m)
+    config = ShieldConfig()
+    i, j = _all_pairs(n)
+    for obs in (None, obstacles):
+        rows_k, rows_n = both(monkeypatch, lambda o=obs: headway_rows_of_states(states, i, j, o, 0.3, 0.8))
+        np.testing.assert_array_equal(rows_k.i, rows_n.i)
+        np.testing.assert_array_equal(rows_k.j, rows_n.j)
+        for field in ("h", "drift", "normal"):
+            np.testing.assert_allclose(getattr(rows_k, field), getattr(rows_n, field), rtol=1e-12, atol=1e-12)
+    alpha_h = config.alpha_fn(rows_n.h)
+    cons_k, cons_n = both(monkeypatch, lambda: unicycle_constraints(rows_n, states, alpha_h))
+    np.testing.assert_allclose(cons_k.a, cons_n.a, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(cons_k.b[cons_n.j >= 0], cons_n.b[cons_n.j >= 0], rtol=1e-12, atol=1e-12)
+    u = rng.normal(size=(n, 2)) * 3
+    u[2] = 0.0  # a zero command in the singular band
+    dense_k, dense_n = both(monkeypatch, lambda: cons_n.dense(n_robots=n))
+    np.testing.assert_array_equal(dense_k, dense_n)
+    res_k, res_n = both(monkeypatch, lambda: cons_n.residual(u))
+    np.testing.assert_allclose(res_k, res_n, rtol=1e-12, atol=1e-12)
+    fl_k, fl_n = both(monkeypatch, lambda: feedback_linearize(states, u, config))
+    np.testing.assert_allclose(fl_k, fl_n, rtol=1e-12, atol=1e-12)
+    (lo_k, hi_k), (lo_n, hi_n) = both(monkeypatch, lambda: input_bounds(states, config))
+    np.testing.assert_array_equal(lo_k, lo_n)
+    np.testing.assert_array_equal(hi_k, hi_n)
+
+
+def test_violation_kernel_is_the_largest_row_or_bound_violation():
+    cons = PairConstraints(
+        np.array([0, 1]), np.array([1, -1]), np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([[-1.0, 0.0], [0, 0]]),
+        np.array([0.5, -2.0]),
+    )  # fmt: skip
+    x = np.array([0.0, 0.0, 1.0, 1.5])  # row 0: 0.5 - 1 = -0.5; row 1: -2 + 1.5 = -0.5; x_3 above ub by 0.7
+    lb, ub = np.full(4, -1.0), np.array([1.0, 1.0, 1.0, 0.8])
+    assert kernels.max_violation(cons.i, cons.j, cons.a, cons.b, cons.c, x, lb, ub) == pytest.approx(0.7)
+    assert (
+        kernels.max_violation(cons.i, cons.j, cons.a, cons.b, cons.c, np.array([1.0, 0, 0, 2.0]), lb - 9, ub + 9) == 0
+    )
+
+
+@pytest.mark.parametrize("mode", ["cascaded", "fl_qp2", "decentralized"])
+def test_shield_with_kernels_matches_the_numpy_path(monkeypatch, mode):
+    """Whole filter calls on random scenes, small (one dense QP) and large (constraint generation)."""
+    shield = CascadedCBFShield(ShieldConfig(mode=mode))
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        n = (4, 7, 30)[seed % 3]
+        states, obstacles = scene(rng, n, 2)
+        states[:, :2] *= np.sqrt(n) / 3  # about one robot per m^2 at every size
+        u_nominal = rng.normal(size=(n, 2)) * 2
+        (u_k, info_k), (u_n, info_n) = both(
+            monkeypatch, lambda s=states, u=u_nominal, o=obstacles: shield.filter(s, u, o)
+        )
+        assert info_k["qp1_status"] == info_n["qp1_status"] and info_k["qp2_status"] == info_n["qp2_status"]
+        np.testing.assert_allclose(u_k, u_n, atol=1e-6)
+        np.testing.assert_allclose(info_k["barrier_values"], info_n["barrier_values"], rtol=1e-12, atol=1e-12)
