@@ -34,6 +34,7 @@ FEASIBILITY_TOL = 1e-6  # accepted row / bound violation of a returned solution
 # solver="auto": a restricted QP with more rows x variables than this goes to clarabel with CSC
 # matrices, smaller ones to daqp dense (measured crossover: ~40 robots, ~800 rows; README, "Speed")
 AUTO_SPARSE_ABOVE = 60_000
+AUTO_SPARSE_ABOVE_WARM = 200_000  # the same for warm-started daqp (N = 100 crossings: median 7.4 -> 5.2 ms)
 _MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row at once
 
 
@@ -60,25 +61,67 @@ def _daqp_solve(P, q, G, h, lb, ub) -> np.ndarray | None:
     return x if exitflag > 0 else None
 
 
-def _daqp_small(cons: PairConstraints, w, r, lo, hi, n: int) -> np.ndarray | None:
-    """The exact rung of a small QP through daqp, its problem built and its answer checked by kernels.
+_DAQP_ACTIVE_UPPER, _DAQP_ACTIVE_LOWER = 1, 3  # daqp's sense flags: ACTIVE, ACTIVE | LOWER
 
-    Solves what ``_solve_matrix(A, c, w, r, lo, hi, "daqp", None)`` solves, with the same acceptance
-    test; the flat solution clipped to the box, or None.
+
+def _daqp_dense(i, j, a, b, c, w, r, lo, hi, n: int, sense=None):
+    """The exact rung through daqp for rows (i, j, a, b, c) over n robots: flat x and multipliers, or None.
+
+    The problem is built and the answer checked by kernels; it solves what ``_solve_matrix(A, c, w,
+    r, lo, hi, "daqp", None)`` solves, with the same acceptance test, and returns x clipped to the
+    box. ``sense`` (bounds, then rows) warm-starts daqp from a guess of the active set.
     """
     import daqp
 
-    H, f, A, upper, lower = kernels.daqp_dense(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lo, hi, n, 1e30)
+    H, f, A, upper, lower = kernels.daqp_dense(i, j, a, b, c, w, r, lo, hi, n, 1e30)
+    if sense is None:
+        sense = np.zeros(upper.shape[0], dtype=np.intc)  # daqp writes it
     try:
-        x, _, exitflag, _ = daqp.solve(H, f, A, upper, lower, np.zeros(upper.shape[0], dtype=np.intc))
+        x, _, exitflag, info = daqp.solve(H, f, A, upper, lower, sense)
     except Exception:  # any backend failure is a rung of the ladder, never a crash
-        return None
+        return None, None
     if exitflag <= 0 or not isinstance(x, np.ndarray) or x.shape != f.shape or not np.isfinite(x).all():
-        return None
-    tol = FEASIBILITY_TOL * (1 + np.abs(cons.c).max())
-    if kernels.max_violation(cons.i, cons.j, cons.a, cons.b, cons.c, x, lo, hi) > tol:
-        return None
-    return np.minimum(np.maximum(x, lo), hi)
+        return None, None
+    tol = FEASIBILITY_TOL * (1 + np.abs(c).max())
+    if kernels.max_violation(i, j, a, b, c, x, lo, hi) > tol:
+        return None, None
+    return np.minimum(np.maximum(x, lo), hi), info.get("lam") if isinstance(info, dict) else None
+
+
+class _WarmStart:
+    """daqp's active set carried across constraint-generation rounds: which rows and bounds held with equality.
+
+    Each round adds rows, so the previous optimum's active set is a near-exact guess for the next
+    solve (measured: 1 daqp iteration instead of ~100 at N = 100). It only seeds daqp's working
+    set; daqp drops any guess that is wrong, so the answer is the same as a cold start's.
+    """
+
+    def __init__(self, m: int, n: int) -> None:
+        self.rows = np.zeros(m, dtype=np.intc)
+        self.bounds = np.zeros(2 * n, dtype=np.intc)
+
+    @staticmethod
+    def flags(lam: np.ndarray) -> np.ndarray:
+        return np.where(lam < 0, _DAQP_ACTIVE_LOWER, np.where(lam > 0, _DAQP_ACTIVE_UPPER, 0)).astype(np.intc)
+
+    def solve(self, cons: PairConstraints, rows, weights, reference, lb, ub, start):
+        """The exact QP restricted to ``rows`` and their robots, warm-started; the others keep ``start``."""
+        robots = _robots_of(cons, rows)
+        position = np.full(start.shape[0], -1)
+        position[robots] = np.arange(robots.shape[0])
+        j = cons.j[rows]
+        i, j = position[cons.i[rows]], np.where(j >= 0, position[np.maximum(j, 0)], -1)
+        cols = (2 * robots[:, None] + np.arange(2)).ravel()
+        sense = np.concatenate((self.bounds[cols], self.rows[rows]))
+        w, r, lo, hi = (v.ravel()[cols] for v in (weights, reference, lb, ub))
+        x, lam = _daqp_dense(i, j, cons.a[rows], cons.b[rows], cons.c[rows], w, r, lo, hi, robots.shape[0], sense)
+        if x is None:
+            return None
+        if lam is not None and lam.shape[0] == sense.shape[0]:
+            self.bounds[cols], self.rows[rows] = self.flags(lam[: cols.shape[0]]), self.flags(lam[cols.shape[0] :])
+        u = start.copy()
+        u[robots] = x.reshape(-1, 2)
+        return u
 
 
 def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
@@ -123,11 +166,15 @@ def _robots_of(cons: PairConstraints, rows: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate((cons.i[rows], j[j >= 0])))
 
 
-def choose_solver(solver: str, n_rows: int, n_vars: int) -> str:
-    """The backend for one restricted QP: ``solver`` itself, or by size when it is "auto"."""
+def choose_solver(solver: str, n_rows: int, n_vars: int, warm: bool = False) -> str:
+    """The backend for one restricted QP: ``solver`` itself, or by size when it is "auto".
+
+    ``warm``: daqp will be warm-started (constraint generation with kernels), which moves the
+    measured crossover to clarabel up to ``AUTO_SPARSE_ABOVE_WARM``.
+    """
     if solver != "auto":
         return solver
-    return "clarabel" if n_rows * n_vars > AUTO_SPARSE_ABOVE else "daqp"
+    return "clarabel" if n_rows * n_vars > (AUTO_SPARSE_ABOVE_WARM if warm else AUTO_SPARSE_ABOVE) else "daqp"
 
 
 def _solve_matrix(A, c, w, r, lo, hi, solver: str, relax_penalty: float | None) -> np.ndarray | None:
@@ -191,7 +238,7 @@ def solve_cbf_qp(
         w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
         rungs = ((None, "optimal"), (relax_penalty, "relaxed"))
         if solver == "daqp" and kernels.ENABLED:
-            x = _daqp_small(cons, w, r, lo, hi, n)
+            x, _ = _daqp_dense(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lo, hi, n)
             if x is not None:
                 return QPResult(x.reshape(n, 2), "optimal", 0.0)
             rungs = rungs[1:]
@@ -208,8 +255,13 @@ def solve_cbf_qp(
     for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed")):
         active = residual < 0.0
         u = start
+        warm = _WarmStart(m, n) if penalty is None and kernels.ENABLED else None
         for _ in range(_MAX_ROUNDS):
-            u = _solve_rows(cons, np.flatnonzero(active), weights, reference, lb, ub, start, solver, penalty)
+            rows = np.flatnonzero(active)
+            if warm is not None and choose_solver(solver, rows.shape[0], 2 * n, warm=True) == "daqp":
+                u = warm.solve(cons, rows, weights, reference, lb, ub, start)
+            else:
+                u = _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, penalty)
             if u is None:
                 break  # the restricted QP already fails: so does the full one
             missed = (cons.residual(u) < -tol) & ~active
