@@ -387,3 +387,44 @@ def test_validation_accepts_huge_finite_values_whose_sum_overflows():
     huge[1, 2] = np.inf
     with pytest.raises(ValueError, match="states contains NaN or inf"):
         _checked("states", huge, 4)
+
+
+@pytest.mark.parametrize("n", [25, 40])
+def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
+    """Many rows: warm-started daqp rounds over the violated rows give the full QP's answer (quadprog, every row)."""
+    import qpsolvers
+
+    from shields.barriers import double_integrator_constraints, unicycle_constraints
+    from shields.qp import solve_cbf_qp
+    from shields.unicycle import input_bounds
+
+    if "quadprog" not in qpsolvers.available_solvers:
+        pytest.skip("quadprog (an exact active-set reference) not installed")
+    config = ShieldConfig()
+    shield = CascadedCBFShield(config)
+    compared = {"qp1": 0, "qp2": 0}
+    for _ in range(40):
+        states = random_states(rng, n, side=1.0 * np.sqrt(n), min_gap=0.4)
+        u_nominal = 2.0 * (states[:, :2].mean(0) - states[:, :2])
+        rows = shield._rows(states, None)
+        alpha_h = config.alpha_fn(rows.h)
+        lo, hi = input_bounds(states, config)
+        free = np.full((n, 2), np.inf)
+        u_fl = shield.filter(states, u_nominal)[1]["u_fl"]
+        problems = {
+            "qp1": (double_integrator_constraints(rows, alpha_h), u_nominal, -free, free),
+            "qp2": (unicycle_constraints(rows, states, alpha_h), u_fl, lo, hi),
+        }
+        for layer, (cons, ref, lb, ub) in problems.items():
+            if compared[layer] == 4 or (cons.residual(np.clip(ref, lb, ub)) < 0).sum() <= 10:
+                continue  # constraint generation needs >= 64 rows (all pairs: 300+) and some violated
+            full = solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "quadprog", 1e6, all_rows_below=10**9)
+            if full.status != "optimal":
+                continue  # an infeasible QP2: the relaxed rung, not the warm-started one, answers it
+            ours = solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "auto", config.relax_penalty)
+            assert ours.status == "optimal" and cons.residual(ours.x).min() >= -1e-6, layer
+            f_ours, f_full = (0.5 * np.sum((x - ref) ** 2) for x in (ours.x, full.x))
+            assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full), layer
+            np.testing.assert_allclose(ours.x, full.x, atol=1e-6, err_msg=layer)
+            compared[layer] += 1
+    assert compared == {"qp1": 4, "qp2": 4}
