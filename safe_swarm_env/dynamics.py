@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from shields import kernels
+
 _SERIES_BELOW = 0.5  # |omega T| under which the series is used; 14 terms keep the error < 1e-16
 _SERIES_TERMS = 14
 _FACT = np.cumprod(np.concatenate([[1.0], np.arange(1, _SERIES_TERMS + 1)]))  # k!
@@ -38,6 +40,9 @@ def step(states: np.ndarray, inputs: np.ndarray, dt: float, disturbance: np.ndar
     its v and phi parts act like extra a and omega, its x and y parts drift the position linearly.
     The heading is returned wrapped to [-pi, pi).
     """
+    if kernels.ENABLED:  # the same step, compiled (tests/test_kernels.py compares the two)
+        w = np.zeros(states.shape) if disturbance is None else np.asarray(disturbance, dtype=float)
+        return kernels.unicycle_step(states, inputs, dt, w, _SERIES_BELOW, _SERIES_TERMS)
     a, omega = inputs[:, 0], inputs[:, 1]
     drift_xy = np.zeros((states.shape[0], 2))
     if disturbance is not None:

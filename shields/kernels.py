@@ -190,3 +190,38 @@ def max_violation(i, j, a, b, c, x, lb, ub):
     for k in range(x.shape[0]):
         worst = max(worst, lb[k] - x[k], x[k] - ub[k])
     return worst
+
+
+@_jit
+def unicycle_step(states, inputs, dt, drift, series_below, series_terms):
+    """``safe_swarm_env.dynamics.step``: the exact zero-order-hold step of (11), drift (N, 4) the additive w.
+
+    With th = omega dt, the position moves by e^{i phi} (v dt E1(th) + a dt^2 E2(th)); E1, E2 by
+    their power series for |th| < series_below and in closed form above.
+    """
+    n = states.shape[0]
+    out = np.empty((n, 4))
+    for k in range(n):
+        a = inputs[k, 0] + drift[k, 2]
+        omega = inputs[k, 1] + drift[k, 3]
+        x, y, v, phi = states[k, 0], states[k, 1], states[k, 2], states[k, 3]
+        theta = omega * dt
+        if abs(theta) < series_below:
+            e1, e2 = 0j, 0j
+            power, factorial = 1.0 + 0j, 1.0  # (i th)^m and m!
+            for m in range(series_terms):
+                e1 += power / (factorial * (m + 1))
+                e2 += power / (factorial * (m + 2))
+                power *= 1j * theta
+                factorial *= m + 1
+        else:
+            ith = 1j * theta
+            eith = np.exp(ith)
+            e1 = (eith - 1) / ith
+            e2 = eith / ith - (eith - 1) / (ith * ith)
+        move = np.exp(1j * phi) * (v * dt * e1 + a * dt * dt * e2)
+        out[k, 0] = x + move.real + drift[k, 0] * dt
+        out[k, 1] = y + move.imag + drift[k, 1] * dt
+        out[k, 2] = v + a * dt
+        out[k, 3] = (phi + omega * dt + math.pi) % (2 * math.pi) - math.pi
+    return out

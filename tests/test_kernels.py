@@ -93,3 +93,14 @@ def test_shield_with_kernels_matches_the_numpy_path(monkeypatch, mode):
         assert info_k["qp1_status"] == info_n["qp1_status"] and info_k["qp2_status"] == info_n["qp2_status"]
         np.testing.assert_allclose(u_k, u_n, atol=1e-6)
         np.testing.assert_allclose(info_k["barrier_values"], info_n["barrier_values"], rtol=1e-12, atol=1e-12)
+
+
+def test_dynamics_kernel_matches_the_numpy_step(monkeypatch):
+    from safe_swarm_env import dynamics
+
+    rng = np.random.default_rng(7)
+    states, _ = scene(rng, 200, 0)
+    inputs = np.column_stack([rng.uniform(-1, 1, 200), rng.choice([0.0, 1e-9, 3.0, 24.9, 25.1, -40.0], 200)])
+    for w in (None, rng.uniform(-0.05, 0.05, (200, 4))):
+        compiled, reference = both(monkeypatch, lambda w=w: dynamics.step(states, inputs, 0.02, w))
+        np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-14)
