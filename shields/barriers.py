@@ -77,10 +77,8 @@ def batch_obstacle_pairs(n_swarms: int, n: int, m: int) -> tuple[np.ndarray, np.
 
 @lru_cache(maxsize=64)
 def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    i, j = np.triu_indices(n, k=1)
-    i.flags.writeable = False  # shared between calls
-    j.flags.writeable = False
-    return i, j
+    # shared between calls and never written; left writeable so the kernels see one array type
+    return np.triu_indices(n, k=1)
 
 
 def _relative(dp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -133,10 +131,7 @@ def _obstacle_layout_cached(n: int, m: int):
     i, j = _all_pairs(n)
     oi = np.repeat(np.arange(n), m)
     other = np.concatenate((j, n + np.tile(np.arange(m), n)))
-    out = np.concatenate((i, oi)), other, np.where(other >= n, -1, other)
-    for array in out:
-        array.flags.writeable = False
-    return out
+    return np.concatenate((i, oi)), other, np.where(other >= n, -1, other)  # shared: never written
 
 
 def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway, obstacle_pairs=None) -> BarrierRows:

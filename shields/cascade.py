@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from . import kernels
 from .barriers import (
     PairConstraints,
     barrier_rows,
@@ -25,7 +26,7 @@ from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
 def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
+    array = np.ascontiguousarray(value, dtype=float)  # one memory layout: the kernels compile once
     if array.ndim != 2 or array.shape[1] != columns:
         raise ValueError(f"{name} must have shape (n, {columns}), got {array.shape}")
     if n_rows is not None and array.shape[0] != n_rows:
@@ -48,6 +49,7 @@ class CascadedCBFShield:
 
     def __init__(self, config: ShieldConfig | None = None) -> None:
         self.config = config if config is not None else ShieldConfig()
+        kernels.warm_up()
 
     def interaction_radius(self, states: np.ndarray) -> float:
         """Distance beyond which a pair row holds for every admissible input, so QP2 cannot need it.

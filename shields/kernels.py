@@ -225,3 +225,32 @@ def unicycle_step(states, inputs, dt, drift, series_below, series_terms):
         out[k, 2] = v + a * dt
         out[k, 3] = (phi + omega * dt + math.pi) % (2 * math.pi) - math.pi
     return out
+
+
+_WARM = False
+
+
+def warm_up() -> None:
+    """Load (or, on a new machine, compile) every kernel once, so no control-loop call pays for it.
+
+    Called by the first ``CascadedCBFShield``; loading from the disk cache takes about 0.2 s once
+    per process. The arguments have the types the shield passes (C-contiguous float64, intp indices).
+    """
+    global _WARM
+    if _WARM or not ENABLED:
+        return
+    _WARM = True
+    states = np.array([[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, 0.02, 3.0]])
+    obstacles = np.array([[0.0, 1.0, 0.2]])
+    i, j, one = np.array([0], dtype=np.intp), np.array([1], dtype=np.intp), np.array([0], dtype=np.intp)
+    h, _, normal = headway_rows(states, obstacles, i, j, one, one, 0.3, 0.8, 1e-9)
+    rows_i, rows_j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
+    a, b = unicycle_coefficients(rows_i, rows_j, normal, states, 0.8)
+    u = np.ones((2, 2))
+    pair_residual(rows_i, rows_j, a, b, h, u)
+    lo, hi = input_bounds(states, 1.0, 1.0, 6.0, 0.02)
+    daqp_dense(rows_i, rows_j, a, b, h, np.ones(4), u.ravel(), lo.ravel(), hi.ravel(), 2, 1e30)
+    pair_dense(rows_i, rows_j, a, b, 2)
+    max_violation(rows_i, rows_j, a, b, h, u.ravel(), lo.ravel(), hi.ravel())
+    feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
+    unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)
