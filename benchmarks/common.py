@@ -106,6 +106,14 @@ _SCENES = {
     100: (("antipodal",), (0, 1), 120, 8),
 }
 _QUICK_STEPS = {6: 200, 20: 200, 100: 40}
+# The nominal saturated at a_max (what ``make_policy("pd")`` feeds the env) meets later and softer:
+# N = 100 needs a crossing and a longer antipodal rollout (robots meet after about 12 s).
+_SCENES_SATURATED = {**_SCENES, 100: (("crossing", "antipodal"), (0, 1), 700, 8)}
+_QUICK_STEPS_SATURATED = {**_QUICK_STEPS, 100: 200}
+NOMINALS = {
+    "pd": "the paper's PD (15) as printed, unbounded",
+    "pd_saturated": "the PD with its norm saturated at a_max, as make_policy('pd') feeds the env",
+}
 
 
 @dataclass(frozen=True)
@@ -116,21 +124,29 @@ class Pool:
     samples: list[Sample]
     checked: int  # rollout states examined
     active: int  # of which QP1 or QP2 (cascaded) hit the solver
+    nominal: str = "pd"  # a key of NOMINALS
 
 
-def sample_pool(n: int, size: int, quick: bool = False) -> Pool:
-    """Up to ``size`` states of N = n robots, evenly spread over the rollout steps where a QP is active."""
-    names, seeds, steps, stride = _SCENES[n]
+def sample_pool(n: int, size: int, quick: bool = False, nominal: str = "pd") -> Pool:
+    """Up to ``size`` states of N = n robots, evenly spread over the rollout steps where a QP is active.
+
+    ``nominal``: "pd" (unbounded, up to tens of m/s^2 on large circles) or "pd_saturated" (norm <= a_max).
+    """
+    if nominal not in NOMINALS:
+        raise ValueError(f"nominal must be one of {sorted(NOMINALS)}, got {nominal!r}")
+    saturated = nominal == "pd_saturated"
+    names, seeds, steps, stride = (_SCENES_SATURATED if saturated else _SCENES)[n]
     if quick:
-        steps, seeds = _QUICK_STEPS[n], seeds[:1]
+        steps, seeds = (_QUICK_STEPS_SATURATED if saturated else _QUICK_STEPS)[n], seeds[:1]
     config = ShieldConfig()
     shield = CascadedCBFShield(config)
     active, checked = [], 0
     for name in names:
         for seed in seeds:
             scenario = make_scenario(name, np.random.default_rng(seed), n)
-            progress(f"rollout {name} N={n} seed {seed}: {steps} steps")
-            traj = rollout(scenario, scenario_policy(scenario), config, "cascaded", steps=steps)
+            progress(f"rollout {name} N={n} seed {seed}: {steps} steps, nominal {nominal}")
+            policy = scenario_policy(scenario, max_accel=config.a_max if saturated else None)
+            traj = rollout(scenario, policy, config, "cascaded", steps=steps)
             obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
             if scenario.safe_distance is not None:
                 raise ValueError(f"scenario {name} overrides D_s; the benchmark assumes the default config")
@@ -142,7 +158,7 @@ def sample_pool(n: int, size: int, quick: bool = False) -> Pool:
     if not active:
         raise RuntimeError(f"no rollout state at N={n} made a QP active; the benchmark would time shortcuts only")
     keep = np.unique(np.linspace(0, len(active) - 1, min(size, len(active))).round().astype(int))
-    return Pool(n, [active[k] for k in keep], checked, len(active))
+    return Pool(n, [active[k] for k in keep], checked, len(active), nominal)
 
 
 def percentiles(values) -> tuple[float, float]:

@@ -20,7 +20,7 @@ import numpy as np
 
 from shields import CascadedCBFShield, ShieldConfig
 
-from .common import SIZES, Pool, markdown_table, progress
+from .common import NOMINALS, SIZES, Pool, markdown_table, progress
 
 TARGETS = {6: 10.0, 20: 20.0, 100: 100.0}  # issue 5: ours must be this many times faster
 MODES = ("cascaded", "fl_qp2")
@@ -38,6 +38,7 @@ def robotarium_available() -> bool:
 @dataclass(frozen=True)
 class Comparison:
     n: int
+    nominal: str  # a key of common.NOMINALS
     calls: int  # timed calls per contender
     ours: dict[str, float]  # mode -> median call [s]
     robotarium: float  # median call [s]
@@ -82,21 +83,25 @@ def compare(pool: Pool, repeats: int) -> Comparison:
             gc.enable()
     return Comparison(
         pool.n,
+        pool.nominal,
         len(times["robotarium"]),
         {m: float(np.median(times[m])) for m in MODES},
         float(np.median(times["robotarium"])),
     )
 
 
-def run(pools: dict[int, Pool], quick: bool = False) -> list[Comparison]:
+def run(pool_sets: list[dict[int, Pool]], quick: bool = False) -> list[Comparison]:
+    """One comparison per pool: every size of every pool set (one set per nominal policy)."""
     if not robotarium_available():
         progress("robotarium: robotarium-python-simulator not installed, skipped")
         return []
     results = []
-    for n in SIZES:
-        repeats = {6: 40, 20: 15, 100: 2}[n] // (4 if quick else 1) or 1
-        progress(f"robotarium N={n}: {len(pools[n].samples)} states x {repeats} alternating calls")
-        results.append(compare(pools[n], repeats))
+    for pools in pool_sets:
+        for n in SIZES:
+            repeats = {6: 40, 20: 15, 100: 2}[n] // (4 if quick else 1) or 1
+            pool = pools[n]
+            progress(f"robotarium N={n} ({pool.nominal}): {len(pool.samples)} states x {repeats} alternating calls")
+            results.append(compare(pool, repeats))
     return results
 
 
@@ -109,6 +114,7 @@ def table(results: list[Comparison]) -> str:
         return "Robotarium not installed (`pip install robotarium-python-simulator`): no comparison."
     header = [
         "N",
+        "nominal",
         "calls each",
         "Robotarium [ms]",
         "ours cascaded [ms]",
@@ -125,6 +131,7 @@ def table(results: list[Comparison]) -> str:
         body.append(
             [
                 r.n,
+                f"`{r.nominal}`",
                 r.calls,
                 _ms(r.robotarium),
                 _ms(r.ours["cascaded"]),
@@ -143,6 +150,9 @@ def table(results: list[Comparison]) -> str:
             "states (`common.sample_pool`: states where our QPs are active). Robotarium: "
             "`create_unicycle_barrier_certificate(safety_radius=D_s, projection_distance=0.05)`, pairs only; "
             "ours: `CascadedCBFShield(ShieldConfig(mode=...)).filter` with default `solver='auto'`, pairs and "
-            "the scene's obstacles, two QPs for `cascaded`.",
+            "the scene's obstacles, two QPs for `cascaded`. Nominal policies of the rollouts (the Robotarium "
+            "certificate gets the velocity each one commands): "
+            + "; ".join(f"`{k}`: {v}" for k, v in NOMINALS.items())
+            + ".",
         ]
     )

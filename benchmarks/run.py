@@ -55,7 +55,7 @@ def summary(found: dict) -> str:
         target = robotarium.TARGETS[r.n]
         rows.append(
             [
-                f"shield call vs Robotarium, N = {r.n}",
+                f"shield call vs Robotarium, N = {r.n}, nominal `{r.nominal}`",
                 f">= {target:.0f}x",
                 f"{up:.1f}x ({r.robotarium * 1e3:,.2f} ms vs {r.ours['cascaded'] * 1e3:,.3f} ms)",
                 "yes" if up >= target else "**no**",
@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> None:
     if "profile" in only:
         write("profile.md", "Profile: cascaded filter at N = 6", profile_shield.run(pools[6], quick), quick)
     if "robotarium" in only:
-        found["robotarium"] = robotarium.run(pools, quick)
+        saturated = {n: sample_pool(n, sizes[n], quick, nominal="pd_saturated") for n in SIZES}
+        found["robotarium"] = robotarium.run([pools, saturated], quick)
         title = "Shield call vs the Robotarium unicycle barrier certificate"
         write("robotarium.md", title, robotarium.table(found["robotarium"]), quick)
     if "scale" in only:

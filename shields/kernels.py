@@ -179,6 +179,24 @@ def daqp_dense(i, j, a, b, c, w, r, lb, ub, n_robots, infinity):
 
 
 @_jit
+def accept(i, j, a, b, c, x, lb, ub, tol_rel):
+    """A backend's flat answer x (2N,) checked and clipped (``qp._solve_matrix``'s acceptance test).
+
+    Returns (ok, x clipped to [lb, ub]): ok when x is finite and violates no row or bound by more
+    than tol_rel * (1 + max |c|).
+    """
+    scale = 0.0
+    for r in range(c.shape[0]):
+        scale = max(scale, abs(c[r]))
+    out = np.empty(x.shape[0])
+    for k in range(x.shape[0]):
+        if not np.isfinite(x[k]):
+            return False, out
+        out[k] = min(max(x[k], lb[k]), ub[k])
+    return max_violation(i, j, a, b, c, x, lb, ub) <= tol_rel * (1 + scale), out
+
+
+@_jit
 def max_violation(i, j, a, b, c, x, lb, ub):
     """Largest row or bound violation of the flat solution x (2N,), 0 when feasible (``qp._violation``)."""
     worst = 0.0
@@ -252,5 +270,6 @@ def warm_up() -> None:
     daqp_dense(rows_i, rows_j, a, b, h, np.ones(4), u.ravel(), lo.ravel(), hi.ravel(), 2, 1e30)
     pair_dense(rows_i, rows_j, a, b, 2)
     max_violation(rows_i, rows_j, a, b, h, u.ravel(), lo.ravel(), hi.ravel())
+    accept(rows_i, rows_j, a, b, h, u.ravel(), lo.ravel(), hi.ravel(), 1e-6)
     feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
     unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)

@@ -80,12 +80,12 @@ def _daqp_dense(i, j, a, b, c, w, r, lo, hi, n: int, sense=None):
         x, _, exitflag, info = daqp.solve(H, f, A, upper, lower, sense)
     except Exception:  # any backend failure is a rung of the ladder, never a crash
         return None, None
-    if exitflag <= 0 or not isinstance(x, np.ndarray) or x.shape != f.shape or not np.isfinite(x).all():
+    if exitflag <= 0 or not isinstance(x, np.ndarray) or x.shape != f.shape:
         return None, None
-    tol = FEASIBILITY_TOL * (1 + np.abs(c).max())
-    if kernels.max_violation(i, j, a, b, c, x, lo, hi) > tol:
+    ok, x = kernels.accept(i, j, a, b, c, x, lo, hi, FEASIBILITY_TOL)
+    if not ok:
         return None, None
-    return np.minimum(np.maximum(x, lo), hi), info.get("lam") if isinstance(info, dict) else None
+    return x, info.get("lam") if isinstance(info, dict) else None
 
 
 class _WarmStart:

@@ -73,4 +73,4 @@ def unicycle_qp(
 def clip_to_limits(states: np.ndarray, u: np.ndarray, config: ShieldConfig, bounds=None) -> np.ndarray:
     """Unicycle inputs (N, 2) clipped to the box of ``input_bounds``: the actuators' limits, no safety."""
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
-    return np.clip(u, lo, hi)
+    return np.minimum(np.maximum(u, lo), hi)  # = np.clip, without its dispatch overhead
