@@ -197,6 +197,27 @@ def accept(i, j, a, b, c, x, lb, ub, tol_rel):
 
 
 @_jit
+def tightest_rows(i, j, order, per_robot):
+    """Rows taken in ``order`` (tightest first) while one of their robots has fewer than per_robot of them.
+
+    The guess of QP1/QP2's active set that seeds daqp (``qp._WarmStart``): mask (M,).
+    """
+    n = 0
+    for r in range(i.shape[0]):
+        n = max(n, i[r] + 1, j[r] + 1)
+    count = np.zeros(n, dtype=np.int64)
+    chosen = np.zeros(i.shape[0], dtype=np.bool_)
+    for r in order:
+        a, b = i[r], j[r]
+        if count[a] < per_robot or (b >= 0 and count[b] < per_robot):
+            chosen[r] = True
+            count[a] += 1
+            if b >= 0:
+                count[b] += 1
+    return chosen
+
+
+@_jit
 def max_violation(i, j, a, b, c, x, lb, ub):
     """Largest row or bound violation of the flat solution x (2N,), 0 when feasible (``qp._violation``)."""
     worst = 0.0
@@ -271,5 +292,6 @@ def warm_up() -> None:
     pair_dense(rows_i, rows_j, a, b, 2)
     max_violation(rows_i, rows_j, a, b, h, u.ravel(), lo.ravel(), hi.ravel())
     accept(rows_i, rows_j, a, b, h, u.ravel(), lo.ravel(), hi.ravel(), 1e-6)
+    tightest_rows(rows_i, rows_j, np.argsort(h), 2)
     feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
     unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)
