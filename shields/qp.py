@@ -36,6 +36,7 @@ FEASIBILITY_TOL = 1e-6  # accepted row / bound violation of a returned solution
 AUTO_SPARSE_ABOVE = 60_000
 AUTO_SPARSE_ABOVE_WARM = 200_000  # the same for warm-started daqp (N = 100 crossings: median 7.4 -> 5.2 ms)
 GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0: cold start)
+GROUP_ROBOTS = 64  # robots per daqp call when independent clusters are packed together
 _MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row at once
 
 
@@ -115,10 +116,9 @@ class _WarmStart:
     def flags(lam: np.ndarray) -> np.ndarray:
         return np.where(lam < 0, _DAQP_ACTIVE_LOWER, np.where(lam > 0, _DAQP_ACTIVE_UPPER, 0)).astype(np.intc)
 
-    def solve(self, cons: PairConstraints, rows, weights, reference, lb, ub, start):
-        """The exact QP restricted to ``rows`` and their robots, warm-started; the others keep ``start``."""
-        robots = _robots_of(cons, rows)
-        position = np.full(start.shape[0], -1)
+    def solve(self, cons: PairConstraints, rows, robots, weights, reference, lb, ub, out) -> bool:
+        """The exact QP restricted to ``rows`` and their ``robots``, warm-started; writes out[robots]."""
+        position = np.full(out.shape[0], -1)
         position[robots] = np.arange(robots.shape[0])
         j = cons.j[rows]
         i, j = position[cons.i[rows]], np.where(j >= 0, position[np.maximum(j, 0)], -1)
@@ -127,12 +127,11 @@ class _WarmStart:
         w, r, lo, hi = (v.ravel()[cols] for v in (weights, reference, lb, ub))
         x, lam = _daqp_dense(i, j, cons.a[rows], cons.b[rows], cons.c[rows], w, r, lo, hi, robots.shape[0], sense)
         if x is None:
-            return None
+            return False
         if lam is not None and lam.shape[0] == sense.shape[0]:
             self.bounds[cols], self.rows[rows] = self.flags(lam[: cols.shape[0]]), self.flags(lam[cols.shape[0] :])
-        u = start.copy()
-        u[robots] = x.reshape(-1, 2)
-        return u
+        out[robots] = x.reshape(-1, 2)
+        return True
 
 
 def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
@@ -230,6 +229,74 @@ def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_pen
     return u
 
 
+def _clusters(cons: PairConstraints, rows: np.ndarray, fresh: np.ndarray, n: int):
+    """The independent sub-QPs among ``rows`` that hold a ``fresh`` row, packed into groups: [(rows, robots)].
+
+    Robots linked by rows form clusters (connected components); the QP separates across them. A
+    cluster without a fresh row has the rows it had when it was last solved (clusters only grow,
+    by fresh rows), so its answer stands. Clusters are packed into groups of up to
+    ``GROUP_ROBOTS`` robots (one daqp call each), a larger cluster is a group of its own.
+    """
+    i, j = cons.i[rows], cons.j[rows]
+    pair = j >= 0
+    robots = np.unique(np.concatenate((i, j[pair])))
+    if robots.shape[0] <= GROUP_ROBOTS:
+        return [(rows, robots)] if fresh.any() else []
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(int(pair.sum())), (i[pair], j[pair])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    dirty = np.zeros(label.max() + 1, dtype=bool)
+    dirty[label[i[fresh]]] = True
+    size = np.bincount(label[robots], minlength=dirty.shape[0])
+    clusters = np.flatnonzero(dirty)
+    group = np.zeros(dirty.shape[0], dtype=np.intp)
+    group[clusters] = (np.cumsum(size[clusters]) - 1) // GROUP_ROBOTS  # whole clusters, in order
+    row_group = np.where(dirty[label[i]], group[label[i]], -1)
+    robot_group = np.where(dirty[label[robots]], group[label[robots]], -1)
+    order_rows, order_robots = np.argsort(row_group, kind="stable"), np.argsort(robot_group, kind="stable")
+    n_groups = int(group[clusters].max()) + 1 if clusters.shape[0] else 0
+    row_cut = np.searchsorted(row_group[order_rows], np.arange(n_groups + 1))
+    robot_cut = np.searchsorted(robot_group[order_robots], np.arange(n_groups + 1))
+    return [
+        (rows[order_rows[row_cut[g] : row_cut[g + 1]]], robots[order_robots[robot_cut[g] : robot_cut[g + 1]]])
+        for g in range(n_groups)
+        if row_cut[g + 1] > row_cut[g]
+    ]
+
+
+def _generate(cons, weights, reference, lb, ub, start, active, solver, penalty, tol):
+    """Constraint generation from the rows ``active``: the full QP's solution (N, 2), or None.
+
+    Each round solves the independent clusters that got new rows (warm-started daqp or the
+    configured backend), checks every row and adds the violated ones.
+    """
+    m, n = cons.c.shape[0], start.shape[0]
+    warm = _WarmStart(m, n) if penalty is None and kernels.ENABLED else None
+    if warm is not None and GUESS_PER_ROBOT:
+        warm.guess(cons, np.flatnonzero(active))
+    u, fresh = start.copy(), active.copy()
+    for _ in range(_MAX_ROUNDS):
+        rows = np.flatnonzero(active)
+        for group_rows, robots in _clusters(cons, rows, fresh[rows], n):
+            size = (group_rows.shape[0], 2 * robots.shape[0])
+            if warm is not None and choose_solver(solver, *size, warm=True) == "daqp":
+                if not warm.solve(cons, group_rows, robots, weights, reference, lb, ub, u):
+                    return None  # the restricted QP already fails: so does the full one
+                continue
+            x = _solve_rows(cons, group_rows, weights, reference, lb, ub, start, solver, penalty)
+            if x is None:
+                return None
+            u[robots] = x[robots]
+        fresh = (cons.residual(u) < -tol) & ~active
+        if not fresh.any():
+            return u
+        active |= fresh
+    # constraint generation did not settle: solve with every row
+    return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, penalty)
+
+
 def solve_cbf_qp(
     weights, reference, cons: PairConstraints, lb, ub, solver: str, relax_penalty: float, all_rows_below: int = 64
 ) -> QPResult:
@@ -264,25 +331,7 @@ def solve_cbf_qp(
         return QPResult(start, "optimal", 0.0)
     tol = FEASIBILITY_TOL * (1 + np.abs(cons.c).max())
     for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed")):
-        active = residual < 0.0
-        u = start
-        warm = _WarmStart(m, n) if penalty is None and kernels.ENABLED else None
-        if warm is not None and GUESS_PER_ROBOT:
-            warm.guess(cons, np.flatnonzero(active))
-        for _ in range(_MAX_ROUNDS):
-            rows = np.flatnonzero(active)
-            if warm is not None and choose_solver(solver, rows.shape[0], 2 * n, warm=True) == "daqp":
-                u = warm.solve(cons, rows, weights, reference, lb, ub, start)
-            else:
-                u = _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, penalty)
-            if u is None:
-                break  # the restricted QP already fails: so does the full one
-            missed = (cons.residual(u) < -tol) & ~active
-            if not missed.any():
-                break
-            active |= missed
-        else:  # constraint generation did not settle: solve with every row
-            u = _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, penalty)
+        u = _generate(cons, weights, reference, lb, ub, start, residual < 0.0, solver, penalty, tol)
         if u is not None:
             slack = 0.0 if penalty is None else float(max(0.0, -cons.residual(u).min()))
             return QPResult(u, status, slack)

@@ -428,3 +428,41 @@ def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
             np.testing.assert_allclose(ours.x, full.x, atol=1e-6, err_msg=layer)
             compared[layer] += 1
     assert compared == {"qp1": 4, "qp2": 4}
+
+
+def test_independent_clusters_solved_apart_give_the_full_qp(rng):
+    """150 robots on a jittered 1 m grid accelerating in random directions: the violated rows form many
+    small clusters, solved as separate groups; the answer is the full QP's (quadprog, every row)."""
+    import qpsolvers
+
+    from shields import qp
+    from shields.barriers import double_integrator_constraints, unicycle_constraints
+    from shields.unicycle import drop_redundant, input_bounds
+
+    if "quadprog" not in qpsolvers.available_solvers:
+        pytest.skip("quadprog (an exact active-set reference) not installed")
+    n, config = 150, ShieldConfig()
+    shield = CascadedCBFShield(config)
+    grid = np.stack(np.meshgrid(np.arange(15.0), np.arange(10.0)), axis=-1).reshape(-1, 2)
+    states = np.column_stack([grid + rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(0, 0.25, n), rng.uniform(-3, 3, n)])
+    angle = rng.uniform(-np.pi, np.pi, n)
+    u_nominal = config.a_max * np.column_stack([np.cos(angle), np.sin(angle)])
+    rows = shield._rows(states, None)
+    alpha_h = config.alpha_fn(rows.h)
+    lo, hi = input_bounds(states, config)
+    free = np.full((n, 2), np.inf)
+    u_fl = shield.filter(states, u_nominal)[1]["u_fl"]
+    problems = {
+        "qp1": (double_integrator_constraints(rows, alpha_h), u_nominal, -free, free),
+        "qp2": (drop_redundant(unicycle_constraints(rows, states, alpha_h), lo, hi), u_fl, lo, hi),
+    }
+    groups = {}
+    for layer, (cons, ref, lb, ub) in problems.items():
+        violated = np.flatnonzero(cons.residual(np.clip(ref, lb, ub)) < 0)
+        groups[layer] = len(qp._clusters(cons, violated, np.ones(violated.shape[0], dtype=bool), n))
+        ours = qp.solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "auto", config.relax_penalty)
+        full = qp.solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "quadprog", 1e6, all_rows_below=10**9)
+        assert ours.status == full.status == "optimal", layer
+        assert cons.residual(ours.x).min() >= -1e-6, layer
+        np.testing.assert_allclose(ours.x, full.x, atol=1e-6, err_msg=layer)
+    assert groups["qp1"] > 1, groups  # QP1's first round really was split into separate daqp calls
