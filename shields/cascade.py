@@ -216,7 +216,7 @@ class CascadedCBFShield:
         G = np.concatenate((G / scale, np.broadcast_to(box, (n, 4, 2))), axis=1)
         c = np.concatenate((c, box_c), axis=1)
         mask = np.concatenate((mask, np.ones((n, 4), dtype=bool)), axis=1)
-        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask)
+        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, least_violating=False)  # rounds 2-3 re-solve ~ok2
         u = np.clip(y / scale, lo, hi)
         qp2_status = "optimal"
         if not ok2.all():

@@ -29,15 +29,32 @@ import itertools
 
 import numpy as np
 
+from . import kernels
+
 _TOL = 1e-9  # row violation accepted in the enumeration
 
 
-def solve_planar_qps(reference, G, c, mask, rounds: int = 8):
+def solve_planar_qps(reference, G, c, mask, rounds: int = 8, least_violating: bool = True):
     """Solve N independent QPs  min |y - r|^2  s.t.  G_k . y + c_k >= 0 (k where mask), y in R^2.
 
     reference (N, 2), G (N, K, 2), c (N, K), mask (N, K) bool (padding rows False).
-    Returns y (N, 2) and feasible (N,) bool; an infeasible robot gets its least-violating candidate.
+    Returns y (N, 2) and feasible (N,) bool; an infeasible robot gets its least-violating candidate,
+    or, with ``least_violating=False`` (a caller that re-solves those robots), its reference.
     """
+    if kernels.ENABLED:  # exact incremental kernel; the enumeration only for infeasible robots
+        y, feasible = kernels.planar_qps(reference, G, c, mask, _TOL)
+        stuck = np.flatnonzero(~feasible)
+        if stuck.size and not least_violating:
+            y[stuck] = reference[stuck]
+        elif stuck.size:
+            args = (reference[stuck], G[stuck], c[stuck], mask[stuck])
+            y[stuck], feasible[stuck] = kernels.planar_enumerate(*args, _TOL)
+        return y, feasible
+    return _solve_by_enumeration(reference, G, c, mask, rounds)
+
+
+def _solve_by_enumeration(reference, G, c, mask, rounds):
+    """The numpy reference of ``solve_planar_qps``: constraint generation over ``_enumerate``."""
     n = reference.shape[0]
     value = np.einsum("nkd,nd->nk", G, reference) + c  # (N, K)
     active = mask & (value < 0)
@@ -95,7 +112,8 @@ def _enumerate(reference, G, c, active):
     violation = np.where(on[:, None, :], np.maximum(-values, 0.0), 0.0).max(axis=2)  # (n, C)
     violation = np.where(valid, violation, np.inf)
     distance = np.einsum("ncd,ncd->nc", candidates - reference[:, None, :], candidates - reference[:, None, :])
-    feasible_candidate = violation <= _TOL * (1 + np.abs(b).max(initial=0.0))
+    scale = np.where(on, np.abs(b), 0.0).max(axis=1, keepdims=True)  # per robot: no other robot loosens it
+    feasible_candidate = violation <= _TOL * (1 + scale)
     score = np.where(feasible_candidate, distance, np.inf)
     best = np.argmin(score, axis=1)
     feasible = feasible_candidate[np.arange(len(best)), best]

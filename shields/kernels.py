@@ -295,3 +295,114 @@ def warm_up() -> None:
     tightest_rows(rows_i, rows_j, np.argsort(h), 2)
     feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
     unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)
+
+
+@_jit
+def planar_qps(reference, G, c, mask, tol):
+    """``decentralized.solve_planar_qps`` for the feasible robots: min |y - r|^2 s.t. G_k . y + c_k >= 0.
+
+    Incremental: take the rows in order; when the optimum so far violates row k, the new optimum
+    lies on row k's line (the objective is strictly convex), so it is the clipped projection of r
+    onto that line, within the earlier rows: one 1-D interval per row, O(K^2) per robot instead of
+    the enumeration's O(K^3). Returns y (N, 2) and feasible (N,); an infeasible robot's y is
+    meaningless (the caller replaces it with the enumeration's least-violating candidate).
+    """
+    n, k_max = c.shape
+    y = reference.copy()
+    feasible = np.ones(n, dtype=np.bool_)
+    for r in range(n):
+        scale = 0.0
+        for k in range(k_max):
+            if mask[r, k]:
+                scale = max(scale, abs(c[r, k]))
+        eps = tol * (1 + scale)
+        yx, yy = reference[r, 0], reference[r, 1]
+        for k in range(k_max):
+            if not mask[r, k]:
+                continue
+            gx, gy = G[r, k, 0], G[r, k, 1]
+            if gx * yx + gy * yy + c[r, k] >= -eps:
+                continue
+            norm2 = gx * gx + gy * gy
+            if norm2 < 1e-300:  # 0 . y + c < 0: no input satisfies the row
+                feasible[r] = False
+                break
+            shift = (gx * reference[r, 0] + gy * reference[r, 1] + c[r, k]) / norm2
+            px, py = reference[r, 0] - shift * gx, reference[r, 1] - shift * gy  # r projected on the line
+            norm = math.sqrt(norm2)
+            dx, dy = -gy / norm, gx / norm  # along the line
+            lo, hi = -np.inf, np.inf
+            for m in range(k):
+                if not mask[r, m]:
+                    continue
+                s = G[r, m, 0] * dx + G[r, m, 1] * dy
+                v = G[r, m, 0] * px + G[r, m, 1] * py + c[r, m]
+                if abs(s) < 1e-12:
+                    if v < -eps:
+                        lo, hi = np.inf, -np.inf
+                        break
+                elif s > 0:
+                    lo = max(lo, -v / s)
+                else:
+                    hi = min(hi, -v / s)
+            if lo > hi + eps:
+                feasible[r] = False
+                break
+            t = min(max(0.0, lo), hi) if lo <= hi else 0.5 * (lo + hi)
+            yx, yy = px + t * dx, py + t * dy
+        y[r, 0], y[r, 1] = yx, yy
+    return y, feasible
+
+
+@_jit
+def _planar_candidate(G, c, mask, r, yx, yy, rx, ry, eps, best):
+    """Score candidate (yx, yy) of robot r against best = [violation, distance, x, y, feasible]."""
+    violation = 0.0
+    for k in range(c.shape[1]):
+        if mask[r, k]:
+            violation = max(violation, -(G[r, k, 0] * yx + G[r, k, 1] * yy + c[r, k]))
+    distance = (yx - rx) ** 2 + (yy - ry) ** 2
+    ok = violation <= eps
+    if ok:
+        better = best[4] == 0.0 or distance < best[1]
+    else:
+        better = best[4] == 0.0 and violation + 1e-12 * distance < best[0] + 1e-12 * best[1]
+    if better:
+        best[0], best[1], best[2], best[3], best[4] = violation, distance, yx, yy, 1.0 if ok else 0.0
+
+
+@_jit
+def planar_enumerate(reference, G, c, mask, tol):
+    """``decentralized._enumerate`` over every masked row: the closest feasible candidate (the reference,
+    its projection on each line, each crossing of two lines), else the least-violating one."""
+    n, k_max = c.shape
+    y = np.empty((n, 2))
+    feasible = np.empty(n, dtype=np.bool_)
+    best = np.empty(5)
+    for r in range(n):
+        scale = 0.0
+        for k in range(k_max):
+            if mask[r, k]:
+                scale = max(scale, abs(c[r, k]))
+        eps = tol * (1 + scale)
+        rx, ry = reference[r, 0], reference[r, 1]
+        best[0], best[1], best[4] = np.inf, np.inf, 0.0
+        _planar_candidate(G, c, mask, r, rx, ry, rx, ry, eps, best)
+        for p in range(k_max):
+            if not mask[r, p]:
+                continue
+            gx, gy = G[r, p, 0], G[r, p, 1]
+            norm2 = max(gx * gx + gy * gy, 1e-300)
+            shift = (gx * rx + gy * ry + c[r, p]) / norm2
+            _planar_candidate(G, c, mask, r, rx - shift * gx, ry - shift * gy, rx, ry, eps, best)
+            for q in range(p + 1, k_max):
+                if not mask[r, q]:
+                    continue
+                det = gx * G[r, q, 1] - gy * G[r, q, 0]
+                if abs(det) <= 1e-12:
+                    continue
+                vx = (-c[r, p] * G[r, q, 1] + c[r, q] * gy) / det  # g_p . v = -c_p, g_q . v = -c_q
+                vy = (-gx * c[r, q] + G[r, q, 0] * c[r, p]) / det
+                _planar_candidate(G, c, mask, r, vx, vy, rx, ry, eps, best)
+        y[r, 0], y[r, 1], feasible[r] = best[2], best[3], best[4] == 1.0
+    return y, feasible

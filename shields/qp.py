@@ -218,7 +218,8 @@ def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_pen
     """Solve the QP restricted to ``rows`` and the robots in them; the others keep ``start``."""
     robots = _robots_of(cons, rows)
     w, r = weights[robots].ravel(), reference[robots].ravel()
-    solver = choose_solver(solver, rows.shape[0], w.shape[0])
+    slacks = 0 if relax_penalty is None else rows.shape[0]  # the relaxed rung adds one variable per row
+    solver = choose_solver(solver, rows.shape[0], w.shape[0] + slacks)
     build = cons.dense if solver in qpsolvers.dense_solvers else cons.sparse
     A = build(rows, robots, reference.shape[0])
     x = _solve_matrix(A, cons.c[rows], w, r, lb[robots].ravel(), ub[robots].ravel(), solver, relax_penalty)

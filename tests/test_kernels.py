@@ -104,3 +104,29 @@ def test_dynamics_kernel_matches_the_numpy_step(monkeypatch):
     for w in (None, rng.uniform(-0.05, 0.05, (200, 4))):
         compiled, reference = both(monkeypatch, lambda w=w: dynamics.step(states, inputs, 0.02, w))
         np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-14)
+
+
+def test_planar_kernels_match_the_enumeration(monkeypatch):
+    """The incremental planar solver and the compiled enumeration against the numpy enumeration."""
+    from shields.decentralized import solve_planar_qps
+
+    rng = np.random.default_rng(11)
+    n, k = 300, 12
+    ref = rng.normal(size=(n, 2))
+    G = rng.normal(size=(n, k, 2))
+    c = rng.normal(size=(n, k)) + 0.7
+    mask = rng.random((n, k)) < 0.8
+    G[0, 0] = 0.0  # a degenerate row: 0 . y + c >= 0
+    (y_k, ok_k), (y_n, ok_n) = both(monkeypatch, lambda: solve_planar_qps(ref, G, c, mask))
+    np.testing.assert_array_equal(ok_k, ok_n)
+    assert 20 < (~ok_n).sum() < n - 20
+    np.testing.assert_allclose(y_k[ok_n], y_n[ok_n], atol=1e-8)
+
+    def worst(y):  # largest row violation per robot
+        return np.where(mask, np.maximum(-(np.einsum("nkd,nd->nk", G, y) + c), 0.0), 0.0).max(axis=1)
+
+    # infeasible robots: the least-violating candidate, over every row (the numpy path looks at generated rows)
+    assert np.all(worst(y_k)[~ok_n] <= worst(y_n)[~ok_n] + 1e-9)
+    y_skip, ok_skip = solve_planar_qps(ref, G, c, mask, least_violating=False)
+    np.testing.assert_array_equal(ok_skip, ok_n)
+    np.testing.assert_array_equal(y_skip[~ok_n], ref[~ok_n])
