@@ -21,7 +21,7 @@ from .config import ShieldConfig
 from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
-from .qp import solve_cbf_qp
+from .qp import _daqp_dense, solve_cbf_qp
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
@@ -35,6 +35,9 @@ def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.nd
     if not np.isfinite(array.sum()) and not np.isfinite(array).all():
         raise ValueError(f"{name} contains NaN or inf")
     return array
+
+
+SMALL_ROWS = 64  # fewer rows than this: each QP is one dense daqp problem (as in ``qp.solve_cbf_qp``)
 
 
 class CascadedCBFShield:
@@ -172,6 +175,9 @@ class CascadedCBFShield:
         bounds = input_bounds(states, cfg)
         if cfg.mode == "decentralized":
             return self._decentralized(states, u_nominal, rows, bounds, t0)
+        n = states.shape[0]
+        if kernels.ENABLED and len(rows) < SMALL_ROWS and n < cfg.dense_below and cfg.solver in ("auto", "daqp"):
+            return self._cascade_small(states, u_nominal, rows, bounds, t0)
         t_rows = time.perf_counter()
         if cfg.mode == "cascaded":
             qp1 = mass_point_qp(rows, u_nominal, cfg)
@@ -184,13 +190,66 @@ class CascadedCBFShield:
         t_fl = time.perf_counter()
         u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, bounds)
         t_qp2 = time.perf_counter()
+        return self._finish(
+            states,
+            rows,
+            bounds,
+            (u_nominal, u_qp1, u_fl, u),
+            (qp1_status, qp1_slack, qp2_status, qp2_slack),
+            (t0, t_rows, t_qp1, t_fl, t_qp2),
+        )
+
+    def _cascade_small(self, states, u_nominal, rows, bounds, t0):
+        """``_cascade`` for a small swarm: each QP is one dense daqp problem, built and checked by
+        kernels, with none of the generic path's layers in between. It returns what the generic path
+        returns (the same QPs, the same acceptance test); a layer whose exact solve fails continues
+        on the generic ladder from its relaxed rung.
+        """
+        cfg = self.config
+        n = states.shape[0]
+        c = rows.drift + cfg.alpha_fn(rows.h)
+        t_rows = time.perf_counter()
+        u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
+        if cfg.mode == "cascaded":
+            qp1_status = "optimal"
+            a = rows.gain * rows.normal
+            if kernels.pair_residual(rows.i, rows.j, a, -a, c, u_nominal).min(initial=0.0) < 0.0:
+                free = np.full(2 * n, np.inf)
+                x, _ = _daqp_dense(rows.i, rows.j, a, -a, c, np.ones(2 * n), u_nominal.ravel(), -free, free, n)
+                if x is not None:
+                    u_qp1 = x.reshape(n, 2)
+                else:  # the rest of the ladder, as the generic path walks it
+                    qp1 = mass_point_qp(rows, u_nominal, cfg, exact_failed=True)
+                    u_qp1 = u_nominal if qp1.x is None else qp1.x
+                    qp1_status, qp1_slack = qp1.status, qp1.max_slack
+        t_qp1 = time.perf_counter()
+        u_fl = feedback_linearize(states, u_qp1, cfg)
+        t_fl = time.perf_counter()
+        lo, hi = bounds
+        a, b = kernels.unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain)
+        u, qp2_status, qp2_slack = np.minimum(np.maximum(u_fl, lo), hi), "optimal", 0.0
+        if kernels.pair_residual(rows.i, rows.j, a, b, c, u).min(initial=0.0) < 0.0:
+            weights = np.tile(np.asarray(cfg.H, dtype=float), n)
+            x, _ = _daqp_dense(rows.i, rows.j, a, b, c, weights, u_fl.ravel(), lo.ravel(), hi.ravel(), n)
+            if x is not None:
+                u = x.reshape(n, 2)
+            else:
+                u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, bounds, exact_failed=True)
+        t_qp2 = time.perf_counter()
+        outputs, statuses = (u_nominal, u_qp1, u_fl, u), (qp1_status, qp1_slack, qp2_status, qp2_slack)
+        return self._finish(states, rows, bounds, outputs, statuses, (t0, t_rows, t_qp1, t_fl, t_qp2))
+
+    def _finish(self, states, rows, bounds, outputs, statuses, times) -> tuple[np.ndarray, dict]:
+        """The shielded input and ``info`` of a centralized call from each layer's output and status."""
+        cfg = self.config
+        u_nominal, u_qp1, u_fl, u = outputs
         # intervention is measured against what the unshielded robot would do: FL of the nominal,
         # saturated by its own actuators, so plain limit clipping does not count as the shield acting
         same = u_qp1 is u_nominal or np.array_equal(u_qp1, u_nominal)
         u_fl_nominal = u_fl if same else feedback_linearize(states, u_nominal, cfg)
         u_unshielded = clip_to_limits(states, u_fl_nominal, cfg, bounds)
-        info = self._info(rows, u, u_unshielded, qp1_status, qp1_slack, qp2_status, qp2_slack)
-        info.update(self._layer_outputs(u_nominal, u_qp1, u_fl, u, (t0, t_rows, t_qp1, t_fl, t_qp2)))
+        info = self._info(rows, u, u_unshielded, *statuses)
+        info.update(self._layer_outputs(u_nominal, u_qp1, u_fl, u, times))
         return u, info
 
     def _decentralized(self, states, u_nominal, rows, bounds, t0) -> tuple[np.ndarray, dict]:
@@ -282,8 +341,8 @@ class CascadedCBFShield:
         info.update(u_reference=u_reference, u_qp2=u, solve_time={"total": time.perf_counter() - t0})
         return u, info
 
-    def _qp2(self, rows, states, u_reference, bounds):
-        qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds)
+    def _qp2(self, rows, states, u_reference, bounds, exact_failed=False):
+        qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds, exact_failed)
         if qp2.x is None:
             return braking_input(states, self.config, bounds), "failed", qp2.max_slack
         return qp2.x, qp2.status, qp2.max_slack

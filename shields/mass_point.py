@@ -9,7 +9,7 @@ from .config import ShieldConfig
 from .qp import QPResult, solve_cbf_qp
 
 
-def mass_point_qp(rows: BarrierRows, u_nominal: np.ndarray, config: ShieldConfig) -> QPResult:
+def mass_point_qp(rows: BarrierRows, u_nominal: np.ndarray, config: ShieldConfig, exact_failed=False) -> QPResult:
     """min sum_i |u_i - u_NC_i|^2  s.t.  h_dot_ij + alpha(h_ij) >= 0 for every row (16).
 
     ``u_nominal`` is (N, 2); the result's ``x`` is the (N, 2) acceleration, or None when the
@@ -17,4 +17,7 @@ def mass_point_qp(rows: BarrierRows, u_nominal: np.ndarray, config: ShieldConfig
     """
     cons = double_integrator_constraints(rows, config.alpha_fn(rows.h))
     free = np.full(u_nominal.shape, np.inf)
-    return solve_cbf_qp(np.ones(u_nominal.shape), u_nominal, cons, -free, free, config.solver, config.relax_penalty)
+    weights = np.ones(u_nominal.shape)
+    return solve_cbf_qp(
+        weights, u_nominal, cons, -free, free, config.solver, config.relax_penalty, exact_failed=exact_failed
+    )

@@ -299,12 +299,21 @@ def _generate(cons, weights, reference, lb, ub, start, active, solver, penalty, 
 
 
 def solve_cbf_qp(
-    weights, reference, cons: PairConstraints, lb, ub, solver: str, relax_penalty: float, all_rows_below: int = 64
+    weights,
+    reference,
+    cons: PairConstraints,
+    lb,
+    ub,
+    solver: str,
+    relax_penalty: float,
+    all_rows_below: int = 64,
+    exact_failed: bool = False,
 ) -> QPResult:
     """Run the ladder for one QP; weights, reference, lb, ub (N, 2); returns x (N, 2) or None.
 
     A problem with fewer than ``all_rows_below`` rows is solved with every row as one dense QP;
-    a larger one by constraint generation from the violated rows.
+    a larger one by constraint generation from the violated rows. ``exact_failed``: the caller
+    already tried the exact rung (the shield's small path), so the ladder starts at "relaxed".
     """
     start = np.minimum(np.maximum(reference, lb), ub)  # optimum of the box-only problem, W being diagonal
     m, n = cons.c.shape[0], reference.shape[0]
@@ -315,8 +324,8 @@ def solve_cbf_qp(
             return QPResult(start, "optimal", 0.0)
         solver = choose_solver(solver, m, 2 * n)
         w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
-        rungs = ((None, "optimal"), (relax_penalty, "relaxed"))
-        if solver == "daqp" and kernels.ENABLED:
+        rungs = ((None, "optimal"), (relax_penalty, "relaxed"))[1 if exact_failed else 0 :]
+        if solver == "daqp" and kernels.ENABLED and not exact_failed:
             x, _ = _daqp_dense(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lo, hi, n)
             if x is not None:
                 return QPResult(x.reshape(n, 2), "optimal", 0.0)
@@ -331,7 +340,7 @@ def solve_cbf_qp(
     if residual.min() >= 0.0:
         return QPResult(start, "optimal", 0.0)
     tol = FEASIBILITY_TOL * (1 + np.abs(cons.c).max())
-    for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed")):
+    for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed"))[1 if exact_failed else 0 :]:
         u = _generate(cons, weights, reference, lb, ub, start, residual < 0.0, solver, penalty, tol)
         if u is not None:
             slack = 0.0 if penalty is None else float(max(0.0, -cons.residual(u).min()))

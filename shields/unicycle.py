@@ -55,11 +55,17 @@ def drop_redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> Pai
 
 
 def unicycle_qp(
-    rows: BarrierRows, states: np.ndarray, u_reference: np.ndarray, config: ShieldConfig, bounds=None
+    rows: BarrierRows,
+    states: np.ndarray,
+    u_reference: np.ndarray,
+    config: ShieldConfig,
+    bounds=None,
+    exact_failed=False,
 ) -> QPResult:
     """min sum_i (u_i - u_FL_i)^T H (u_i - u_FL_i)  s.t. the CBF rows with dynamics (11) and the box.
 
-    ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already.
+    ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already;
+    ``exact_failed`` starts the ladder at its relaxed rung (``qp.solve_cbf_qp``).
     """
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
     cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
@@ -67,7 +73,9 @@ def unicycle_qp(
         cons = drop_redundant(cons, lo, hi)
     weights = np.empty(u_reference.shape)
     weights[:, 0], weights[:, 1] = config.H
-    return solve_cbf_qp(weights, u_reference, cons, lo, hi, config.solver, config.relax_penalty)
+    return solve_cbf_qp(
+        weights, u_reference, cons, lo, hi, config.solver, config.relax_penalty, exact_failed=exact_failed
+    )
 
 
 def clip_to_limits(states: np.ndarray, u: np.ndarray, config: ShieldConfig, bounds=None) -> np.ndarray:
