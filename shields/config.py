@@ -53,7 +53,7 @@ class ShieldConfig:
     H: tuple[float, float] = (1.0, 1.0)
     """Diagonal weight of QP2's cost on the [a, omega] deviation (17) [-]."""
     solver: str = "auto"
-    """"auto" (daqp for small QPs, clarabel with sparse matrices for large ones, by measurement; see
+    """"auto" (daqp for small QPs, piqp (else clarabel) with sparse matrices for large ones, by measurement; see
     README "Speed") or any installed qpsolvers backend by name."""
     singular_speed: float = 0.05
     """Below this |v| [m/s] feedback linearization (10) is singular and (18)-(19) take over."""

@@ -31,12 +31,15 @@ from . import kernels
 from .barriers import PairConstraints
 
 FEASIBILITY_TOL = 1e-6  # accepted row / bound violation of a returned solution
-# solver="auto": a restricted QP with more rows x variables than this goes to clarabel with CSC
+# solver="auto": a restricted QP with more rows x variables than this goes to LARGE_SOLVER with CSC
 # matrices, smaller ones to daqp dense (measured crossover: ~40 robots, ~800 rows; README, "Speed")
 AUTO_SPARSE_ABOVE = 60_000
 AUTO_SPARSE_ABOVE_WARM = 200_000  # the same for warm-started daqp (N = 100 crossings: median 7.4 -> 5.2 ms)
 GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0: cold start)
 GROUP_ROBOTS = 64  # robots per daqp call when independent clusters are packed together
+# the backend "auto" sends large QPs to, with CSC matrices: piqp (sparse proximal interior point)
+# when installed, measured 5-10x faster than clarabel on 200-robot QP1s (README, "Speed"); else clarabel
+LARGE_SOLVER = "piqp" if "piqp" in qpsolvers.available_solvers else "clarabel"
 _MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row at once
 
 
@@ -180,11 +183,11 @@ def choose_solver(solver: str, n_rows: int, n_vars: int, warm: bool = False) -> 
     """The backend for one restricted QP: ``solver`` itself, or by size when it is "auto".
 
     ``warm``: daqp will be warm-started (constraint generation with kernels), which moves the
-    measured crossover to clarabel up to ``AUTO_SPARSE_ABOVE_WARM``.
+    measured crossover to ``LARGE_SOLVER`` up to ``AUTO_SPARSE_ABOVE_WARM``.
     """
     if solver != "auto":
         return solver
-    return "clarabel" if n_rows * n_vars > (AUTO_SPARSE_ABOVE_WARM if warm else AUTO_SPARSE_ABOVE) else "daqp"
+    return LARGE_SOLVER if n_rows * n_vars > (AUTO_SPARSE_ABOVE_WARM if warm else AUTO_SPARSE_ABOVE) else "daqp"
 
 
 def _solve_matrix(A, c, w, r, lo, hi, solver: str, relax_penalty: float | None) -> np.ndarray | None:
@@ -220,7 +223,8 @@ def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_pen
     w, r = weights[robots].ravel(), reference[robots].ravel()
     slacks = 0 if relax_penalty is None else rows.shape[0]  # the relaxed rung adds one variable per row
     solver = choose_solver(solver, rows.shape[0], w.shape[0] + slacks)
-    build = cons.dense if solver in qpsolvers.dense_solvers else cons.sparse
+    large = rows.shape[0] * w.shape[0] > AUTO_SPARSE_ABOVE and solver in qpsolvers.sparse_solvers
+    build = cons.dense if solver in qpsolvers.dense_solvers and not large else cons.sparse
     A = build(rows, robots, reference.shape[0])
     x = _solve_matrix(A, cons.c[rows], w, r, lb[robots].ravel(), ub[robots].ravel(), solver, relax_penalty)
     if x is None:

@@ -466,3 +466,36 @@ def test_independent_clusters_solved_apart_give_the_full_qp(rng):
         assert cons.residual(ours.x).min() >= -1e-6, layer
         np.testing.assert_allclose(ours.x, full.x, atol=1e-6, err_msg=layer)
     assert groups["qp1"] > 1, groups  # QP1's first round really was split into separate daqp calls
+
+
+def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkeypatch):
+    """100 robots all driven hard at the centre: QP1's first round is too large for dense daqp, so
+    "auto" hands it to the sparse backend (piqp, else clarabel); the answer is the full QP's."""
+    import qpsolvers
+
+    from shields import qp
+    from shields.barriers import double_integrator_constraints
+
+    n, config = 100, ShieldConfig()
+    states = random_states(rng, n, side=9.0, min_gap=0.5)
+    u_nominal = 20.0 * (states[:, :2].mean(0) - states[:, :2])
+    rows = CascadedCBFShield(config)._rows(states, None)
+    cons = double_integrator_constraints(rows, config.alpha_fn(rows.h))
+    violated = int((cons.residual(u_nominal) < 0).sum())
+    assert violated * 2 * n > qp.AUTO_SPARSE_ABOVE_WARM
+    used = []
+    real = qpsolvers.solve_problem
+
+    def spy(problem, solver, **kwargs):
+        used.append(solver)
+        return real(problem, solver=solver, **kwargs)
+
+    monkeypatch.setattr(qpsolvers, "solve_problem", spy)
+    free = np.full((n, 2), np.inf)
+    ours = qp.solve_cbf_qp(np.ones((n, 2)), u_nominal, cons, -free, free, "auto", config.relax_penalty)
+    assert qp.LARGE_SOLVER in used
+    full = qp.solve_cbf_qp(np.ones((n, 2)), u_nominal, cons, -free, free, "clarabel", 1e6, all_rows_below=10**9)
+    assert ours.status == full.status == "optimal"
+    assert cons.residual(ours.x).min() >= -1e-6 * (1 + np.abs(cons.c).max())
+    f_ours, f_full = (0.5 * np.sum((x - u_nominal) ** 2) for x in (ours.x, full.x))
+    assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full)
