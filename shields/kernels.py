@@ -97,6 +97,14 @@ def pair_residual(i, j, a, b, c, u):
 
 
 @_jit
+def _unicycle_row(out, r, nx, ny, state, gain, sign):
+    """out[r] = sign * gain [n . e, v n . e_perp] for one robot's state [x, y, v, phi]."""
+    c, s = math.cos(state[3]), math.sin(state[3])
+    out[r, 0] = sign * (gain * (nx * c + ny * s))
+    out[r, 1] = sign * (gain * state[2] * (ny * c - nx * s))
+
+
+@_jit
 def unicycle_coefficients(i, j, normal, states, gain):
     """The (a, b) of ``barriers.unicycle_constraints``: gain [n . e_k, v_k n . e_k_perp], b negated."""
     m = i.shape[0]
@@ -104,14 +112,8 @@ def unicycle_coefficients(i, j, normal, states, gain):
     b = np.empty((m, 2))
     for r in range(m):
         nx, ny = normal[r, 0], normal[r, 1]
-        k = i[r]
-        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
-        a[r, 0] = gain * (nx * c + ny * s)
-        a[r, 1] = gain * states[k, 2] * (ny * c - nx * s)
-        k = j[r] if j[r] >= 0 else 0
-        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
-        b[r, 0] = -(gain * (nx * c + ny * s))
-        b[r, 1] = -(gain * states[k, 2] * (ny * c - nx * s))
+        _unicycle_row(a, r, nx, ny, states[i[r]], gain, 1.0)
+        _unicycle_row(b, r, nx, ny, states[j[r] if j[r] >= 0 else 0], gain, -1.0)
     return a, b
 
 

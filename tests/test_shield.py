@@ -389,14 +389,30 @@ def test_validation_accepts_huge_finite_values_whose_sum_overflows():
         _checked("states", huge, 4)
 
 
+def _layer_problems(shield, states, u_nominal, cull=False):
+    """QP1 and QP2 of one filter call as (constraints, reference, lb, ub); QP2 culled as the shield does."""
+    from shields.barriers import double_integrator_constraints, unicycle_constraints
+    from shields.unicycle import drop_redundant, input_bounds
+
+    config, n = shield.config, states.shape[0]
+    rows = shield._rows(states, None)
+    alpha_h = config.alpha_fn(rows.h)
+    lo, hi = input_bounds(states, config)
+    free = np.full((n, 2), np.inf)
+    qp2 = unicycle_constraints(rows, states, alpha_h)
+    u_fl = shield.filter(states, u_nominal)[1]["u_fl"]
+    return {
+        "qp1": (double_integrator_constraints(rows, alpha_h), u_nominal, -free, free),
+        "qp2": (drop_redundant(qp2, lo, hi) if cull else qp2, u_fl, lo, hi),
+    }
+
+
 @pytest.mark.parametrize("n", [25, 40])
 def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
     """Many rows: warm-started daqp rounds over the violated rows give the full QP's answer (quadprog, every row)."""
     import qpsolvers
 
-    from shields.barriers import double_integrator_constraints, unicycle_constraints
     from shields.qp import solve_cbf_qp
-    from shields.unicycle import input_bounds
 
     if "quadprog" not in qpsolvers.available_solvers:
         pytest.skip("quadprog (an exact active-set reference) not installed")
@@ -406,15 +422,7 @@ def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
     for _ in range(40):
         states = random_states(rng, n, side=1.0 * np.sqrt(n), min_gap=0.4)
         u_nominal = 2.0 * (states[:, :2].mean(0) - states[:, :2])
-        rows = shield._rows(states, None)
-        alpha_h = config.alpha_fn(rows.h)
-        lo, hi = input_bounds(states, config)
-        free = np.full((n, 2), np.inf)
-        u_fl = shield.filter(states, u_nominal)[1]["u_fl"]
-        problems = {
-            "qp1": (double_integrator_constraints(rows, alpha_h), u_nominal, -free, free),
-            "qp2": (unicycle_constraints(rows, states, alpha_h), u_fl, lo, hi),
-        }
+        problems = _layer_problems(shield, states, u_nominal)
         for layer, (cons, ref, lb, ub) in problems.items():
             if compared[layer] == 4 or (cons.residual(np.clip(ref, lb, ub)) < 0).sum() <= 10:
                 continue  # constraint generation needs >= 64 rows (all pairs: 300+) and some violated
@@ -436,8 +444,6 @@ def test_independent_clusters_solved_apart_give_the_full_qp(rng):
     import qpsolvers
 
     from shields import qp
-    from shields.barriers import double_integrator_constraints, unicycle_constraints
-    from shields.unicycle import drop_redundant, input_bounds
 
     if "quadprog" not in qpsolvers.available_solvers:
         pytest.skip("quadprog (an exact active-set reference) not installed")
@@ -447,15 +453,7 @@ def test_independent_clusters_solved_apart_give_the_full_qp(rng):
     states = np.column_stack([grid + rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(0, 0.25, n), rng.uniform(-3, 3, n)])
     angle = rng.uniform(-np.pi, np.pi, n)
     u_nominal = config.a_max * np.column_stack([np.cos(angle), np.sin(angle)])
-    rows = shield._rows(states, None)
-    alpha_h = config.alpha_fn(rows.h)
-    lo, hi = input_bounds(states, config)
-    free = np.full((n, 2), np.inf)
-    u_fl = shield.filter(states, u_nominal)[1]["u_fl"]
-    problems = {
-        "qp1": (double_integrator_constraints(rows, alpha_h), u_nominal, -free, free),
-        "qp2": (drop_redundant(unicycle_constraints(rows, states, alpha_h), lo, hi), u_fl, lo, hi),
-    }
+    problems = _layer_problems(shield, states, u_nominal, cull=True)
     groups = {}
     for layer, (cons, ref, lb, ub) in problems.items():
         violated = np.flatnonzero(cons.residual(np.clip(ref, lb, ub)) < 0)
