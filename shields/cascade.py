@@ -40,6 +40,12 @@ def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.nd
 SMALL_ROWS = 64  # fewer rows than this: each QP is one dense daqp problem (as in ``qp.solve_cbf_qp``)
 
 
+def _distance(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Per-robot Euclidean distance (N,) between two input arrays (N, 2)."""
+    d = u - v
+    return np.hypot(d[:, 0], d[:, 1])
+
+
 class CascadedCBFShield:
     """Safety filter for a swarm of unicycles [x, y, v, phi] driven by Cartesian acceleration commands.
 
@@ -213,7 +219,7 @@ class CascadedCBFShield:
         if cfg.mode == "cascaded":
             qp1_status = "optimal"
             a = rows.gain * rows.normal
-            if kernels.pair_residual(rows.i, rows.j, a, -a, c, u_nominal).min(initial=0.0) < 0.0:
+            if kernels.any_violated(rows.i, rows.j, a, -a, c, u_nominal):
                 free = np.full(2 * n, np.inf)
                 x, _ = _daqp_dense(rows.i, rows.j, a, -a, c, np.ones(2 * n), u_nominal.ravel(), -free, free, n)
                 if x is not None:
@@ -228,7 +234,7 @@ class CascadedCBFShield:
         lo, hi = bounds
         a, b = kernels.unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain)
         u, qp2_status, qp2_slack = np.minimum(np.maximum(u_fl, lo), hi), "optimal", 0.0
-        if kernels.pair_residual(rows.i, rows.j, a, b, c, u).min(initial=0.0) < 0.0:
+        if kernels.any_violated(rows.i, rows.j, a, b, c, u):
             weights = np.tile(np.asarray(cfg.H, dtype=float), n)
             x, _ = _daqp_dense(rows.i, rows.j, a, b, c, weights, u_fl.ravel(), lo.ravel(), hi.ravel(), n)
             if x is not None:
@@ -245,7 +251,7 @@ class CascadedCBFShield:
         u_nominal, u_qp1, u_fl, u = outputs
         # intervention is measured against what the unshielded robot would do: FL of the nominal,
         # saturated by its own actuators, so plain limit clipping does not count as the shield acting
-        same = u_qp1 is u_nominal or np.array_equal(u_qp1, u_nominal)
+        same = u_qp1 is u_nominal or (u_qp1 == u_nominal).all()
         u_fl_nominal = u_fl if same else feedback_linearize(states, u_nominal, cfg)
         u_unshielded = clip_to_limits(states, u_fl_nominal, cfg, bounds)
         info = self._info(rows, u, u_unshielded, *statuses)
@@ -356,7 +362,7 @@ class CascadedCBFShield:
             "u_qp1": u_qp1,
             "u_fl": u_fl,
             "u_qp2": u,
-            "intervention_qp1": np.hypot(*(u_qp1 - u_nominal).T),
+            "intervention_qp1": _distance(u_qp1, u_nominal),
             "solve_time": {
                 "rows": t_rows - t0,
                 "qp1": t_qp1 - t_rows,
@@ -379,5 +385,5 @@ class CascadedCBFShield:
             "feasible": qp1_status in ("optimal", "skipped") and qp2_status == "optimal",
             "fallback": qp1_status in ("relaxed", "failed") or qp2_status in ("relaxed", "failed"),
             "braking_fallback": qp2_status == "failed",
-            "intervention": np.hypot(*(u - reference).T),
+            "intervention": _distance(u, reference),
         }

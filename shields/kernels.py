@@ -84,6 +84,18 @@ def pair_dense(i, j, a, b, n_robots):
 
 
 @_jit
+def any_violated(i, j, a, b, c, u):
+    """``(PairConstraints.residual(u) < 0).any()`` without the residual array."""
+    for r in range(i.shape[0]):
+        value = c[r] + a[r, 0] * u[i[r], 0] + a[r, 1] * u[i[r], 1]
+        if j[r] >= 0:
+            value += b[r, 0] * u[j[r], 0] + b[r, 1] * u[j[r], 1]
+        if value < 0.0:
+            return True
+    return False
+
+
+@_jit
 def pair_residual(i, j, a, b, c, u):
     """``PairConstraints.residual(u)``: c + a . u_i + b . u_j per row (M,)."""
     m = i.shape[0]
@@ -289,6 +301,7 @@ def warm_up() -> None:
     a, b = unicycle_coefficients(rows_i, rows_j, normal, states, 0.8)
     u = np.ones((2, 2))
     pair_residual(rows_i, rows_j, a, b, h, u)
+    any_violated(rows_i, rows_j, a, b, h, u)
     lo, hi = input_bounds(states, 1.0, 1.0, 6.0, 0.02)
     daqp_dense(rows_i, rows_j, a, b, h, np.ones(4), u.ravel(), lo.ravel(), hi.ravel(), 2, 1e30)
     pair_dense(rows_i, rows_j, a, b, 2)
