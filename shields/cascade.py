@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from functools import lru_cache
 
 import numpy as np
 
@@ -38,6 +39,18 @@ def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.nd
 
 
 SMALL_ROWS = 64  # fewer rows than this: each QP is one dense daqp problem (as in ``qp.solve_cbf_qp``)
+
+
+@lru_cache(maxsize=64)
+def _unbounded(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """QP1's unit weights and infinite bounds over 2n variables (shared between calls, never written)."""
+    return np.ones(2 * n), np.full(2 * n, -np.inf), np.full(2 * n, np.inf)
+
+
+@lru_cache(maxsize=64)
+def _weights(H: tuple[float, float], n: int) -> np.ndarray:
+    """QP2's weights [H_a, H_omega] per robot over 2n variables (shared between calls, never written)."""
+    return np.tile(np.asarray(H, dtype=float), n)
 
 
 def _distance(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -220,8 +233,8 @@ class CascadedCBFShield:
             qp1_status = "optimal"
             a = rows.gain * rows.normal
             if kernels.any_violated(rows.i, rows.j, a, -a, c, u_nominal):
-                free = np.full(2 * n, np.inf)
-                x, _ = _daqp_dense(rows.i, rows.j, a, -a, c, np.ones(2 * n), u_nominal.ravel(), -free, free, n)
+                ones, low, high = _unbounded(n)
+                x, _ = _daqp_dense(rows.i, rows.j, a, -a, c, ones, u_nominal.ravel(), low, high, n)
                 if x is not None:
                     u_qp1 = x.reshape(n, 2)
                 else:  # the rest of the ladder, as the generic path walks it
@@ -235,7 +248,7 @@ class CascadedCBFShield:
         a, b = kernels.unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain)
         u, qp2_status, qp2_slack = np.minimum(np.maximum(u_fl, lo), hi), "optimal", 0.0
         if kernels.any_violated(rows.i, rows.j, a, b, c, u):
-            weights = np.tile(np.asarray(cfg.H, dtype=float), n)
+            weights = _weights(tuple(cfg.H), n)
             x, _ = _daqp_dense(rows.i, rows.j, a, b, c, weights, u_fl.ravel(), lo.ravel(), hi.ravel(), n)
             if x is not None:
                 u = x.reshape(n, 2)
