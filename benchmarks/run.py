@@ -2,7 +2,8 @@
 
 Suites, each a Markdown file in benchmarks/results/: shield_speed (one filter call per layer),
 solvers (every qpsolvers backend on QP1/QP2), profile (N = 6 under cProfile), robotarium (vs the
-Robotarium unicycle barrier certificate, N = 6, 20, 100), scale (N = 10 ... 1000 at 1 robot / m^2),
+Robotarium unicycle barrier certificate, N = 6, 20, 100), scale (N = 10 ... 1000 at 1 robot / m^2, and
+modes.md: decentralized against centralized cascaded at N = 100 and 1000),
 env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6). Then
 summary.md: the issue's targets beside the measured ratios. Tables go to stdout, progress to stderr.
 Reference tools are optional (``pip install robotarium-python-simulator mpe2`` and ``vmas``);
@@ -73,6 +74,17 @@ def summary(found: dict) -> str:
                 "yes" if growth <= scale.GROWTH_TARGET else "**no**",
             ]
         )
+    for r in found.get("modes", []):
+        if r.n == 1000:
+            ratio = r.median["decentralized"] / r.median["cascaded"]
+            rows.append(
+                [
+                    "decentralized call vs centralized cascaded, N = 1000 (issue 7)",
+                    "<= 1x",
+                    f"{ratio:.2f}x ({r.median['decentralized'] * 1e3:,.1f} ms vs {r.median['cascaded'] * 1e3:,.1f} ms)",
+                    "yes" if ratio <= 1.0 else "**no**",
+                ]
+            )
     env_rows = found.get("env_throughput", [])
     mpe = next((r["rate"] for r in env_rows if r["env"].startswith("MPE2")), None)
     ours = next((r for r in env_rows if r["env"].startswith("safe_swarm") and r["shield"] == "cascaded"), None)
@@ -137,6 +149,10 @@ def main(argv: list[str] | None = None) -> None:
         title = "Shield call vs the Robotarium unicycle barrier certificate"
         write("robotarium.md", title, robotarium.table(found["robotarium"]), quick)
     if "scale" in only:
+        found["modes"] = scale.compare_modes(quick)
+        write(
+            "modes.md", "Decentralized against centralized cascaded, one call", scale.modes_table(found["modes"]), quick
+        )
         found["scale"] = scale.run(quick)
         title = "Scale: N = 10 ... 1000 robots at 1 robot / m^2, per layer"
         write("scale.md", title, scale.table(found["scale"]), quick)

@@ -91,6 +91,58 @@ def run(quick: bool = False, mode: str = "cascaded") -> list[ScaleResult]:
     ]
 
 
+@dataclass(frozen=True)
+class ModeComparison:
+    n: int
+    calls: int  # per mode
+    median: dict[str, float]  # mode -> median call [s]
+
+
+def compare_modes(quick: bool = False, sizes=(100, 1000), modes=("cascaded", "decentralized")):
+    """Issue 7's check: one decentralized call against one centralized cascaded call on the same states,
+    alternating per state (same scenes as ``run``)."""
+    seeds = (0,) if quick else (0, 1, 2)
+    rounds = 2 if quick else 5
+    shields = {m: CascadedCBFShield(ShieldConfig(mode=m)) for m in modes}
+    results = []
+    for n in sizes:
+        scenes = [scene(n, s, ShieldConfig()) for s in seeds]
+        times = {m: [] for m in modes}
+        for states, u in scenes:  # warm-up
+            for shield in shields.values():
+                shield.filter(states, u)
+        progress(f"modes N={n}: {len(scenes)} scenes x {rounds} rounds, {', '.join(modes)} alternating")
+        for _ in range(rounds):
+            for states, u in scenes:
+                for m, shield in shields.items():
+                    gc.disable()
+                    try:
+                        t0 = time.perf_counter()
+                        shield.filter(states, u)
+                        times[m].append(time.perf_counter() - t0)
+                    finally:
+                        gc.enable()
+        results.append(ModeComparison(n, len(times[modes[0]]), {m: float(np.median(t)) for m, t in times.items()}))
+    return results
+
+
+def modes_table(results: list[ModeComparison]) -> str:
+    header = ["N", "calls each", "cascaded (centralized) [ms]", "decentralized [ms]", "decentralized / cascaded"]
+    body = [
+        [r.n, r.calls, _ms(r.median["cascaded"]), _ms(r.median["decentralized"]),
+         f"{r.median['decentralized'] / r.median['cascaded']:.2f}"]
+        for r in results
+    ]  # fmt: skip
+    return "\n".join(
+        [
+            markdown_table(header, body),
+            "",
+            "Target (issue 7): one decentralized step at N = 1000 no slower than the centralized cascaded "
+            "step, same states, same run. Scenes of `scale.run`; `communication_radius` 5 m (default).",
+        ]
+    )
+
+
 def _ms(seconds: float) -> str:
     return f"{seconds * 1e3:,.2f}"
 

@@ -144,6 +144,9 @@ def shares(cons, n_robots: int, communication: np.ndarray | None = None, split: 
     """
     robot = cons.j >= 0
     keep = np.ones(cons.c.shape[0], dtype=bool) if communication is None else (communication | ~robot)
+    if kernels.ENABLED:
+        w = np.full(cons.c.shape[0], 0.5) if split is None else np.ascontiguousarray(split, dtype=float)
+        return kernels.shares(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots)
     owner = np.concatenate((cons.i[keep], cons.j[keep & robot]))
     coeff = np.concatenate((cons.a[keep], cons.b[keep & robot]))
     w = np.full(cons.c.shape[0], 0.5) if split is None else split

@@ -307,6 +307,10 @@ def warm_up() -> None:
     pair_dense(rows_i, rows_j, a, b, 2)
     max_violation(rows_i, rows_j, a, b, h, u.ravel(), lo.ravel(), hi.ravel())
     accept(rows_i, rows_j, a, b, h, u.ravel(), lo.ravel(), hi.ravel(), 1e-6)
+    keep = np.ones(2, dtype=np.bool_)
+    G, c, mask = shares(rows_i, rows_j, a, b, h, keep, np.full(2, 0.5), 2)
+    planar_qps(u, G, c, mask, 1e-9)
+    planar_enumerate(u, G, c, mask, 1e-9)
     tightest_rows(rows_i, rows_j, np.argsort(h), 2)
     feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
     unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)
@@ -421,3 +425,42 @@ def planar_enumerate(reference, G, c, mask, tol):
                 _planar_candidate(G, c, mask, r, vx, vy, rx, ry, eps, best)
         y[r, 0], y[r, 1], feasible[r] = best[2], best[3], best[4] == 1.0
     return y, feasible
+
+
+@_jit
+def shares(i, j, a, b, c, keep, w, n_robots):
+    """``decentralized.shares``: pair rows split into per-robot rows (G (N, K, 2), c (N, K), mask (N, K)).
+
+    Robot i gets w c + a . u_i >= 0 (all of c for an obstacle row, j < 0), robot j gets
+    (1 - w) c + b . u_j >= 0; each robot's rows in the numpy order: first those where it is i, then
+    those where it is j, each in row order.
+    """
+    m = i.shape[0]
+    count = np.zeros(n_robots, dtype=np.int64)
+    for r in range(m):
+        if keep[r]:
+            count[i[r]] += 1
+            if j[r] >= 0:
+                count[j[r]] += 1
+    k = 1
+    for q in range(n_robots):
+        k = max(k, count[q])
+    G = np.zeros((n_robots, k, 2))
+    out = np.zeros((n_robots, k))
+    mask = np.zeros((n_robots, k), dtype=np.bool_)
+    fill = np.zeros(n_robots, dtype=np.int64)
+    for r in range(m):
+        if keep[r]:
+            q, s = i[r], fill[i[r]]
+            G[q, s, 0], G[q, s, 1] = a[r, 0], a[r, 1]
+            out[q, s] = (w[r] if j[r] >= 0 else 1.0) * c[r]
+            mask[q, s] = True
+            fill[q] += 1
+    for r in range(m):
+        if keep[r] and j[r] >= 0:
+            q, s = j[r], fill[j[r]]
+            G[q, s, 0], G[q, s, 1] = b[r, 0], b[r, 1]
+            out[q, s] = (1.0 - w[r]) * c[r]
+            mask[q, s] = True
+            fill[q] += 1
+    return G, out, mask

@@ -130,3 +130,18 @@ def test_planar_kernels_match_the_enumeration(monkeypatch):
     y_skip, ok_skip = solve_planar_qps(ref, G, c, mask, least_violating=False)
     np.testing.assert_array_equal(ok_skip, ok_n)
     np.testing.assert_array_equal(y_skip[~ok_n], ref[~ok_n])
+
+
+def test_shares_kernel_matches_numpy(monkeypatch):
+    from shields.decentralized import shares
+
+    rng = np.random.default_rng(5)
+    m, n = 400, 40
+    i = rng.integers(0, n, m)
+    j = np.where(rng.random(m) < 0.2, -1, (i + rng.integers(1, n, m)) % n)
+    cons = PairConstraints(i, j, rng.normal(size=(m, 2)), rng.normal(size=(m, 2)), rng.normal(size=m))
+    seen = rng.random(m) < 0.7
+    for split in (None, rng.random(m)):
+        got, ref = both(monkeypatch, lambda s=split: shares(cons, n, seen, s))
+        for a, b in zip(got, ref, strict=True):
+            np.testing.assert_array_equal(a, b)
