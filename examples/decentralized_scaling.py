@@ -2,25 +2,42 @@
 
 For N robots, three variants: centralized cascaded, decentralized, decentralized + right-hand
 detours. Writes docs/decentralized.md and docs/decentralized.json.
+
+Missing rows can be added without rerunning everything: ``--variants`` picks variants, ``--merge``
+replaces rows of the same (scene, robots, variant) in the existing files and keeps the others, and
+``--max-wall SECONDS`` stops an episode that runs longer than that (its row says where it stopped).
 """
 
 import argparse
+import json
+import subprocess
+import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+import shields
+from safe_swarm_env import dynamics
 from safe_swarm_env.paper import write_json
-from safe_swarm_env.rollout import rollout, scenario_policy
+from safe_swarm_env.rollout import measure, scenario_policy
 from safe_swarm_env.scenarios import make_scenario
-from shields import ShieldConfig
+from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig
 
-VARIANTS = (
-    ("cascaded", "cascaded", False),
-    ("decentralized", "decentralized", False),
-    ("decentralized + detours", "decentralized", True),
-)
+VARIANTS = {  # key: (label, shield mode, resolve deadlocks)
+    "cascaded": ("cascaded", "cascaded", False),
+    "decentralized": ("decentralized", "decentralized", False),
+    "detours": ("decentralized + detours", "decentralized", True),
+}
+LABELS = [label for label, _, _ in VARIANTS.values()]
+HEADER = [
+    "| scene | robots | variant | robots home | all home at [s] | min distance [m] | median step [ms] |",
+    "|---|---:|---|---:|---:|---:|---:|",
+]
+
+
+DEFAULT_SECONDS = 40.0  # [s] episode length of the table's rows; others say theirs
 
 
 @dataclass(frozen=True)
@@ -32,46 +49,153 @@ class ScaleRow:
     finish_time: float  # [s] last robot home, inf if not all
     min_distance: float  # [m]
     median_step_ms: float
-    wall_s: float
+    wall_s: float | None  # None: not recorded (row parsed back from the markdown table)
+    seconds: float = 40.0  # [s] episode length asked for (DEFAULT_SECONDS)
+    stopped_at: float | None = None  # [s] simulated time reached when the wall budget stopped the episode
+    commit: str | None = None  # git commit of the code measured, '+dirty' if shields/ or safe_swarm_env/ differ
 
 
-def run(scene: str, n: int, shield: str, resolve: bool, seconds: float, seed: int):
+def code_version() -> str | None:
+    root = Path(shields.__file__).resolve().parents[1]  # the checkout the shield is imported from
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "shields", "safe_swarm_env"], cwd=root, capture_output=True, text=True
+        )
+    except OSError:
+        return None
+    if head.returncode:
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def run(scene, n, shield, resolve, seconds, seed, max_wall=None, progress=200, tag=""):
+    """``rollout``'s loop (same scene, shield, policy and dynamics), with a wall budget and progress."""
     scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
+    config = ShieldConfig()
+    if scenario.safe_distance is not None:
+        config = replace(config, safe_distance=scenario.safe_distance)
+    config = replace(config, mode=shield)
+    filt = CascadedCBFShield(config)
+    if resolve:
+        filt = DeadlockResolver(filt)
+    obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
+    policy = scenario_policy(scenario)
+    steps = int(seconds / config.dt)
+
+    def at_home(states):
+        return (np.linalg.norm(states[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(states[:, 2]) < 0.05)
+
+    states = scenario.states.copy()
     start = time.perf_counter()
-    traj = rollout(
-        scenario, scenario_policy(scenario), ShieldConfig(), shield, int(seconds / 0.02), resolve_deadlocks=resolve
-    )
+    dmin = measure(states, obstacles, config)[1]
+    home = at_home(states)
+    finish = 0.0 if home.all() else float("inf")
+    times, stopped_at = [], None
+    for k in range(1, steps + 1):
+        u, info = filt.filter(states, policy(states), obstacles)
+        states = dynamics.step(states, u, config.dt)
+        times.append(info["solve_time"]["total"])
+        dmin = min(dmin, measure(states, obstacles, config)[1])
+        home = at_home(states)
+        if home.all() and not np.isfinite(finish):
+            finish = round(k * config.dt, 6)
+        wall = time.perf_counter() - start
+        if progress and k % progress == 0:
+            print(
+                f"  {tag} t = {k * config.dt:.1f} s, wall {wall:.0f} s, home {home.sum()}/{n}, min {dmin:.3f} m",
+                file=sys.stderr,
+                flush=True,
+            )
+        if max_wall is not None and wall > max_wall and k < steps:
+            stopped_at = round(k * config.dt, 6)
+            break
     wall = time.perf_counter() - start
-    err = np.linalg.norm(traj.states[:, :, :2] - scenario.goals, axis=2)
-    home = (err < 0.1) & (np.abs(traj.states[:, :, 2]) < 0.05)
-    all_home = home.all(axis=1)
-    finish = float(np.argmax(all_home) * traj.dt) if all_home.any() else float("inf")
-    return home[-1].mean(), finish, traj.min_distance.min(), np.median(traj.solve_time) * 1e3, wall
+    return home.mean(), finish, dmin, np.median(times) * 1e3, wall, stopped_at
+
+
+def table_line(row: ScaleRow) -> str:
+    done = f"{row.finish_time:.1f}" if np.isfinite(row.finish_time) else "-"
+    if row.stopped_at is not None:
+        done += f" (stopped at {row.stopped_at:.1f} s of {row.seconds:g}, wall budget)"
+    elif row.seconds != DEFAULT_SECONDS:
+        done += f" ({row.seconds:g} s episode)"
+    return (
+        f"| {row.scene} | {row.n_agents} | {row.variant} | {row.home_fraction:.0%} | {done} "
+        f"| {row.min_distance:.3f} | {row.median_step_ms:.{2 if row.median_step_ms < 1 else 1}f} |"
+    )
+
+
+def load_rows(out: Path) -> list:
+    """Rows of out/decentralized.json, else parsed back from out/decentralized.md's table (rounded)."""
+    if (out / "decentralized.json").exists():
+        return [ScaleRow(**r) for r in json.loads((out / "decentralized.json").read_text())]
+    if not (out / "decentralized.md").exists():
+        return []
+    rows = []
+    for line in (out / "decentralized.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 7 or not cells[1].isdigit():
+            continue
+        scene, n, variant, home, done, dmin, step_ms = cells
+        stopped = done.split("stopped at ")[1].split(" s")[0] if "stopped at" in done else None
+        finish = done.split()[0]
+        rows.append(
+            ScaleRow(
+                scene,
+                int(n),
+                variant,
+                float(home.rstrip("%")) / 100,
+                float("inf") if finish == "-" else float(finish),
+                float(dmin),
+                float(step_ms),
+                None,
+                stopped_at=None if stopped is None else float(stopped),
+            )
+        )
+    return rows
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 20, 50, 100, 200])
     parser.add_argument("--scenes", nargs="+", default=["antipodal", "crossing"])
-    parser.add_argument("--seconds", type=float, default=40.0)
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--seconds", type=float, default=DEFAULT_SECONDS)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-wall", type=float, default=None, help="stop an episode after this many seconds")
+    parser.add_argument("--merge", action="store_true", help="keep existing rows of other (scene, N, variant)")
+    parser.add_argument("--progress", type=int, default=200, help="progress line every that many steps (0: none)")
     parser.add_argument("--out", type=Path, default=Path("docs"))
     args = parser.parse_args()
+    commit = code_version()
+    print(f"code: {commit}", file=sys.stderr, flush=True)
     rows = []
-    lines = [
-        "| scene | robots | variant | robots home | all home at [s] | min distance [m] | median step [ms] |",
-        "|---|---:|---|---:|---:|---:|---:|",
-    ]
     for scene in args.scenes:
         for n in args.sizes:
-            for label, shield, resolve in VARIANTS:
-                home, finish, dmin, step_ms, wall = run(scene, n, shield, resolve, args.seconds, args.seed)
-                rows.append(ScaleRow(scene, n, label, home, finish, dmin, step_ms, wall))
-                done = f"{finish:.1f}" if np.isfinite(finish) else "-"
-                lines.append(f"| {scene} | {n} | {label} | {home:.0%} | {done} | {dmin:.3f} | {step_ms:.1f} |")
-                print(lines[-1], f"({wall:.0f} s)", flush=True)
+            for key in args.variants:
+                label, shield, resolve = VARIANTS[key]
+                tag = f"{scene} N={n} {label}:"
+                home, finish, dmin, step_ms, wall, stopped = run(
+                    scene, n, shield, resolve, args.seconds, args.seed, args.max_wall, args.progress, tag
+                )
+                rows.append(ScaleRow(scene, n, label, home, finish, dmin, step_ms, wall, args.seconds, stopped, commit))
+                print(table_line(rows[-1]), f"({wall:.0f} s)", flush=True)
+    if args.merge:
+        new = {(r.scene, r.n_agents, r.variant) for r in rows}
+        rows += [r for r in load_rows(args.out) if (r.scene, r.n_agents, r.variant) not in new]
+    rows.sort(key=lambda r: (r.scene, r.n_agents, LABELS.index(r.variant) if r.variant in LABELS else len(LABELS)))
+    intro = [
+        "# Decentralized shield and deadlock resolution",
+        "",
+        "`python examples/decentralized_scaling.py` (40 s episodes, seed 0; a robot is home within 0.1 m of its",
+        "goal and at rest; a row stopped by `--max-wall` says where, and its other columns cover that time only).",
+        "",
+    ]
+    commits = sorted({r.commit or "unrecorded" for r in rows})
+    intro += [f"Measured at commit {', '.join(commits)} (per row in decentralized.json).", ""]
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "decentralized.md").write_text("\n".join(lines) + "\n")
+    (args.out / "decentralized.md").write_text("\n".join(intro + HEADER + [table_line(r) for r in rows]) + "\n")
     write_json(args.out / "decentralized.json", rows)
 
 
