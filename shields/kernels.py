@@ -84,13 +84,19 @@ def pair_dense(i, j, a, b, n_robots):
 
 
 @_jit
+def _row_value(i, j, a, b, c, u, r):
+    """Row r of ``PairConstraints.residual``: c + a . u_i + b . u_j, u (N, 2)."""
+    value = c[r] + a[r, 0] * u[i[r], 0] + a[r, 1] * u[i[r], 1]
+    if j[r] >= 0:
+        value += b[r, 0] * u[j[r], 0] + b[r, 1] * u[j[r], 1]
+    return value
+
+
+@_jit
 def any_violated(i, j, a, b, c, u):
     """``(PairConstraints.residual(u) < 0).any()`` without the residual array."""
     for r in range(i.shape[0]):
-        value = c[r] + a[r, 0] * u[i[r], 0] + a[r, 1] * u[i[r], 1]
-        if j[r] >= 0:
-            value += b[r, 0] * u[j[r], 0] + b[r, 1] * u[j[r], 1]
-        if value < 0.0:
+        if _row_value(i, j, a, b, c, u, r) < 0.0:
             return True
     return False
 
@@ -98,13 +104,9 @@ def any_violated(i, j, a, b, c, u):
 @_jit
 def pair_residual(i, j, a, b, c, u):
     """``PairConstraints.residual(u)``: c + a . u_i + b . u_j per row (M,)."""
-    m = i.shape[0]
-    out = np.empty(m)
-    for r in range(m):
-        value = c[r] + a[r, 0] * u[i[r], 0] + a[r, 1] * u[i[r], 1]
-        if j[r] >= 0:
-            value += b[r, 0] * u[j[r], 0] + b[r, 1] * u[j[r], 1]
-        out[r] = value
+    out = np.empty(i.shape[0])
+    for r in range(i.shape[0]):
+        out[r] = _row_value(i, j, a, b, c, u, r)
     return out
 
 
@@ -235,11 +237,9 @@ def tightest_rows(i, j, order, per_robot):
 def max_violation(i, j, a, b, c, x, lb, ub):
     """Largest row or bound violation of the flat solution x (2N,), 0 when feasible (``qp._violation``)."""
     worst = 0.0
+    u = x.reshape(-1, 2)
     for r in range(i.shape[0]):
-        value = c[r] + a[r, 0] * x[2 * i[r]] + a[r, 1] * x[2 * i[r] + 1]
-        if j[r] >= 0:
-            value += b[r, 0] * x[2 * j[r]] + b[r, 1] * x[2 * j[r] + 1]
-        worst = max(worst, -value)
+        worst = max(worst, -_row_value(i, j, a, b, c, u, r))
     for k in range(x.shape[0]):
         worst = max(worst, lb[k] - x[k], x[k] - ub[k])
     return worst

@@ -217,9 +217,10 @@ def _solve_matrix(A, c, w, r, lo, hi, solver: str, relax_penalty: float | None) 
     return None if xs is None else np.clip(xs[:n], lo, hi)
 
 
-def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_penalty):
-    """Solve the QP restricted to ``rows`` and the robots in them; the others keep ``start``."""
-    robots = _robots_of(cons, rows)
+def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_penalty, robots=None):
+    """Solve the QP restricted to ``rows`` and the robots in them (``robots``, when the caller has them);
+    the others keep ``start``."""
+    robots = _robots_of(cons, rows) if robots is None else robots
     w, r = weights[robots].ravel(), reference[robots].ravel()
     slacks = 0 if relax_penalty is None else rows.shape[0]  # the relaxed rung adds one variable per row
     solver = choose_solver(solver, rows.shape[0], w.shape[0] + slacks)
@@ -290,7 +291,7 @@ def _generate(cons, weights, reference, lb, ub, start, active, solver, penalty, 
                 if not warm.solve(cons, group_rows, robots, weights, reference, lb, ub, u):
                     return None  # the restricted QP already fails: so does the full one
                 continue
-            x = _solve_rows(cons, group_rows, weights, reference, lb, ub, start, solver, penalty)
+            x = _solve_rows(cons, group_rows, weights, reference, lb, ub, start, solver, penalty, robots)
             if x is None:
                 return None
             u[robots] = x[robots]
