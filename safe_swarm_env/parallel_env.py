@@ -205,7 +205,9 @@ class SafeSwarmParallelEnv(ParallelEnv):
 
     **Shield hook**: ``command_filter`` is the callable the env applies each step (see
     ``CommandFilter``); ``shields.ShieldWrapper`` installs a shield there in an env built with
-    ``shield="none"``.
+    ``shield="none"``. When it is a method of an object with ``reset()`` (a ``CascadedCBFShield``,
+    whose warm-start memory spans steps, or a ``DeadlockResolver``), ``reset`` calls that too, so
+    an episode never depends on the one before it.
 
     **Rendering**: ``"rgb_array"``: ``render()`` returns a (400, 640, 3) uint8 frame of robots with
     heading and safety radius D_s/2, obstacles, formation edges, goals, trails and a panel of the
@@ -305,6 +307,9 @@ class SafeSwarmParallelEnv(ParallelEnv):
         self._obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
         self._prepare_graph(scenario)
         self._applied = np.zeros((self.n, 2))
+        reset_filter = getattr(getattr(self.command_filter, "__self__", None), "reset", None)
+        if callable(reset_filter):
+            reset_filter()
         self.steps = 0
         self.agents = self.possible_agents[:]
         self._live = set(self.agents)

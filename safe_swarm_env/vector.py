@@ -104,6 +104,8 @@ class SwarmVecEnv(VecEnv):
         return self._seeds
 
     def reset(self) -> np.ndarray:
+        if self._shield is not None:
+            self._shield.reset()  # its warm-start memory spans steps, never episodes of a full reset
         for b in range(self.n_swarms):
             self._reset_swarm(b, self._swarm_seeds[b], self._options[b * self.n_agents])
         self._swarm_seeds = [None] * self.n_swarms

@@ -217,6 +217,10 @@ class PairConstraints:
         out[robot] += self.b[robot, 0] * u[jr, 0] + self.b[robot, 1] * u[jr, 1]
         return out
 
+    def take(self, rows: np.ndarray) -> PairConstraints:
+        """The rows selected by a mask or index array, as their own constraints."""
+        return PairConstraints(self.i[rows], self.j[rows], self.a[rows], self.b[rows], self.c[rows])
+
     def dense(self, rows: np.ndarray | None = None, robots: np.ndarray | None = None, n_robots: int = 0) -> np.ndarray:
         """The chosen rows (default all) as a dense matrix over the chosen robots' inputs.
 

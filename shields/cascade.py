@@ -22,7 +22,7 @@ from .config import ShieldConfig
 from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
-from .qp import _daqp_dense, solve_cbf_qp
+from .qp import ActiveSetMemory, daqp_remembered, row_keys, solve_cbf_qp
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
@@ -71,7 +71,19 @@ class CascadedCBFShield:
 
     def __init__(self, config: ShieldConfig | None = None) -> None:
         self.config = config if config is not None else ShieldConfig()
+        # QP1's and QP2's active sets of the last call, the next call's first guess (ShieldConfig.warm_start)
+        self._memory = (ActiveSetMemory(), ActiveSetMemory()) if self.config.warm_start else (None, None)
         kernels.warm_up()
+
+    def reset(self) -> None:
+        """Forget the active sets kept for warm starts: the next call solves as the first one did."""
+        for memory in self._memory:
+            if memory is not None:
+                memory.clear()
+
+    def _keys(self, rows, n: int):
+        """``qp.row_keys`` of the rows when the shield warm-starts, else None."""
+        return row_keys(rows.i, rows.j, n) if self.config.warm_start else None
 
     def interaction_radius(self, states: np.ndarray) -> float:
         """Distance beyond which a pair row holds for every admissible input, so QP2 cannot need it.
@@ -198,8 +210,9 @@ class CascadedCBFShield:
         if kernels.ENABLED and len(rows) < SMALL_ROWS and n < cfg.dense_below and cfg.solver in ("auto", "daqp"):
             return self._cascade_small(states, u_nominal, rows, bounds, t0)
         t_rows = time.perf_counter()
+        keys = self._keys(rows, n)
         if cfg.mode == "cascaded":
-            qp1 = mass_point_qp(rows, u_nominal, cfg)
+            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=self._memory[0], keys=keys)
             u_qp1 = u_nominal if qp1.x is None else qp1.x
             qp1_status, qp1_slack = qp1.status, qp1.max_slack
         else:
@@ -207,7 +220,7 @@ class CascadedCBFShield:
         t_qp1 = time.perf_counter()
         u_fl = feedback_linearize(states, u_qp1, cfg)
         t_fl = time.perf_counter()
-        u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, bounds)
+        u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, bounds, keys=keys)
         t_qp2 = time.perf_counter()
         return self._finish(
             states,
@@ -228,13 +241,15 @@ class CascadedCBFShield:
         n = states.shape[0]
         c = rows.drift + cfg.alpha_fn(rows.h)
         t_rows = time.perf_counter()
+        keys = self._keys(rows, n)
+        memory1, memory2 = self._memory
         u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
         if cfg.mode == "cascaded":
             qp1_status = "optimal"
             a = rows.gain * rows.normal
             if kernels.any_violated(rows.i, rows.j, a, -a, c, u_nominal):
                 ones, low, high = _unbounded(n)
-                x, _ = _daqp_dense(rows.i, rows.j, a, -a, c, ones, u_nominal.ravel(), low, high, n)
+                x = daqp_remembered(rows.i, rows.j, a, -a, c, ones, u_nominal.ravel(), low, high, n, memory1, keys)
                 if x is not None:
                     u_qp1 = x.reshape(n, 2)
                 else:  # the rest of the ladder, as the generic path walks it
@@ -249,7 +264,9 @@ class CascadedCBFShield:
         u, qp2_status, qp2_slack = np.minimum(np.maximum(u_fl, lo), hi), "optimal", 0.0
         if kernels.any_violated(rows.i, rows.j, a, b, c, u):
             weights = _weights(tuple(cfg.H), n)
-            x, _ = _daqp_dense(rows.i, rows.j, a, b, c, weights, u_fl.ravel(), lo.ravel(), hi.ravel(), n)
+            x = daqp_remembered(
+                rows.i, rows.j, a, b, c, weights, u_fl.ravel(), lo.ravel(), hi.ravel(), n, memory2, keys
+            )
             if x is not None:
                 u = x.reshape(n, 2)
             else:
@@ -360,8 +377,9 @@ class CascadedCBFShield:
         info.update(u_reference=u_reference, u_qp2=u, solve_time={"total": time.perf_counter() - t0})
         return u, info
 
-    def _qp2(self, rows, states, u_reference, bounds, exact_failed=False):
-        qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds, exact_failed)
+    def _qp2(self, rows, states, u_reference, bounds, exact_failed=False, keys=None):
+        memory = self._memory[1] if keys is not None else None
+        qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds, exact_failed, memory, keys)
         if qp2.x is None:
             return braking_input(states, self.config, bounds), "failed", qp2.max_slack
         return qp2.x, qp2.status, qp2.max_slack

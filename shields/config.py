@@ -65,6 +65,10 @@ class ShieldConfig:
     """Weight of the squared slack in the relaxed QP, the first fallback rung [-]."""
     dense_below: int = 64
     """Swarms smaller than this use every pair; larger ones search neighbours with a k-d tree."""
+    warm_start: bool = True
+    """Start each call's QPs from the active sets of the shield's previous call (consecutive control steps of
+    one swarm pose nearly the same QPs): the same optima in fewer daqp iterations. ``False``: every call is
+    independent of the ones before. ``CascadedCBFShield.reset()`` forgets the sets (the envs call it on reset)."""
 
     def __post_init__(self) -> None:
         positive = {
@@ -95,6 +99,8 @@ class ShieldConfig:
             raise ValueError(f"ShieldConfig.alpha_exponent must be a positive odd integer, got {p!r}")
         if len(self.H) != 2 or not all(math.isfinite(w) and w > 0 for w in self.H):
             raise ValueError(f"ShieldConfig.H must be two finite positive weights, got {self.H!r}")
+        if not isinstance(self.warm_start, bool):
+            raise ValueError(f"ShieldConfig.warm_start must be True or False, got {self.warm_start!r}")
         if not isinstance(self.dense_below, int) or self.dense_below < 2:
             raise ValueError(f"ShieldConfig.dense_below must be an integer >= 2, got {self.dense_below!r}")
         if self.align_tolerance >= math.pi / 2:

@@ -42,22 +42,24 @@ def headway_rows(states, obstacles, i, j, oi, oc, safe_distance, headway, eps_di
     h = np.empty(m)
     drift = np.empty(m)
     normal = np.empty((m, 2))
+    n = states.shape[0]
+    vx, vy = np.empty(n), np.empty(n)  # Cartesian velocities, one cos and sin per robot
+    for k in range(n):
+        vx[k], vy[k] = states[k, 2] * math.cos(states[k, 3]), states[k, 2] * math.sin(states[k, 3])
     for r in range(m):
         a = i[r] if r < m_pairs else oi[r - m_pairs]
-        va = states[a, 2]
-        vxa, vya = va * math.cos(states[a, 3]), va * math.sin(states[a, 3])
+        vxa, vya = vx[a], vy[a]
         if r < m_pairs:
             b = j[r]
-            vb = states[b, 2]
             dx, dy = states[a, 0] - states[b, 0], states[a, 1] - states[b, 1]
-            dvx, dvy = vxa - vb * math.cos(states[b, 3]), vya - vb * math.sin(states[b, 3])
+            dvx, dvy = vxa - vx[b], vya - vy[b]
             keep = safe_distance
         else:
             o = oc[r - m_pairs]
             dx, dy = states[a, 0] - obstacles[o, 0], states[a, 1] - obstacles[o, 1]
             dvx, dvy = vxa, vya
             keep = safe_distance / 2 + obstacles[o, 2]
-        dist = math.hypot(dx, dy)
+        dist = math.sqrt(dx * dx + dy * dy)  # hypot's overflow guard costs ~2x here; |dp| is far from overflow
         if dist < eps_distance:
             dist, nx, ny = eps_distance, 1.0, 0.0
         else:
@@ -84,21 +86,16 @@ def pair_dense(i, j, a, b, n_robots):
 
 
 @_jit
-def _row_value(i, j, a, b, c, u, r):
-    """Row r of ``PairConstraints.residual``: c + a . u_i + b . u_j, u (N, 2)."""
-    value = c[r] + a[r, 0] * u[i[r], 0] + a[r, 1] * u[i[r], 1]
-    if j[r] >= 0:
-        value += b[r, 0] * u[j[r], 0] + b[r, 1] * u[j[r], 1]
+def _row_value(c, a0, a1, b0, b1, ui0, ui1, uj0, uj1, pair):
+    """One row of ``PairConstraints.residual``: c + a . u_i (+ b . u_j for a robot pair).
+
+    Scalars in, not the arrays and a row index: a helper taking arrays is not hoisted by LLVM and
+    made every row kernel about 5x slower (measured, 190 rows: 7.4 us against 1.3 us).
+    """
+    value = c + a0 * ui0 + a1 * ui1
+    if pair:
+        value += b0 * uj0 + b1 * uj1
     return value
-
-
-@_jit
-def any_violated(i, j, a, b, c, u):
-    """``(PairConstraints.residual(u) < 0).any()`` without the residual array."""
-    for r in range(i.shape[0]):
-        if _row_value(i, j, a, b, c, u, r) < 0.0:
-            return True
-    return False
 
 
 @_jit
@@ -106,28 +103,42 @@ def pair_residual(i, j, a, b, c, u):
     """``PairConstraints.residual(u)``: c + a . u_i + b . u_j per row (M,)."""
     out = np.empty(i.shape[0])
     for r in range(i.shape[0]):
-        out[r] = _row_value(i, j, a, b, c, u, r)
+        p, q = i[r], max(j[r], 0)
+        out[r] = _row_value(c[r], a[r, 0], a[r, 1], b[r, 0], b[r, 1], u[p, 0], u[p, 1], u[q, 0], u[q, 1], j[r] >= 0)
     return out
 
 
 @_jit
-def _unicycle_row(out, r, nx, ny, state, gain, sign):
-    """out[r] = sign * gain [n . e, v n . e_perp] for one robot's state [x, y, v, phi]."""
-    c, s = math.cos(state[3]), math.sin(state[3])
-    out[r, 0] = sign * (gain * (nx * c + ny * s))
-    out[r, 1] = sign * (gain * state[2] * (ny * c - nx * s))
+def any_violated(i, j, a, b, c, u):
+    """``(PairConstraints.residual(u) < 0).any()``, stopping at the first violated row."""
+    for r in range(i.shape[0]):
+        p, q = i[r], max(j[r], 0)
+        if _row_value(c[r], a[r, 0], a[r, 1], b[r, 0], b[r, 1], u[p, 0], u[p, 1], u[q, 0], u[q, 1], j[r] >= 0) < 0.0:
+            return True
+    return False
+
+
+@_jit
+def _unicycle_row(nx, ny, x, y, v, gain):
+    """gain [n . e, v n . e_perp] for one robot of heading (x, y) = (cos phi, sin phi) and speed v."""
+    return gain * (nx * x + ny * y), gain * v * (ny * x - nx * y)
 
 
 @_jit
 def unicycle_coefficients(i, j, normal, states, gain):
     """The (a, b) of ``barriers.unicycle_constraints``: gain [n . e_k, v_k n . e_k_perp], b negated."""
-    m = i.shape[0]
+    m, n = i.shape[0], states.shape[0]
     a = np.empty((m, 2))
     b = np.empty((m, 2))
+    cos, sin = np.empty(n), np.empty(n)  # one cos and sin per robot, not per row
+    for k in range(n):
+        cos[k], sin[k] = math.cos(states[k, 3]), math.sin(states[k, 3])
     for r in range(m):
         nx, ny = normal[r, 0], normal[r, 1]
-        _unicycle_row(a, r, nx, ny, states[i[r]], gain, 1.0)
-        _unicycle_row(b, r, nx, ny, states[j[r] if j[r] >= 0 else 0], gain, -1.0)
+        p, q = i[r], max(j[r], 0)
+        a0, a1 = _unicycle_row(nx, ny, cos[p], sin[p], states[p, 2], gain)
+        b0, b1 = _unicycle_row(nx, ny, cos[q], sin[q], states[q, 2], gain)
+        a[r, 0], a[r, 1], b[r, 0], b[r, 1] = a0, a1, -b0, -b1
     return a, b
 
 
@@ -198,18 +209,15 @@ def daqp_dense(i, j, a, b, c, w, r, lb, ub, n_robots, infinity):
 def accept(i, j, a, b, c, x, lb, ub, tol_rel):
     """A backend's flat answer x (2N,) checked and clipped (``qp._solve_matrix``'s acceptance test).
 
-    Returns (ok, x clipped to [lb, ub]): ok when x is finite and violates no row or bound by more
-    than tol_rel * (1 + max |c|).
+    Returns (ok, x clipped to [lb, ub]): ok when x is finite and its ``max_violation`` is at most
+    tol_rel (row r violated by at most tol_rel (1 + |c_r|)).
     """
-    scale = 0.0
-    for r in range(c.shape[0]):
-        scale = max(scale, abs(c[r]))
     out = np.empty(x.shape[0])
     for k in range(x.shape[0]):
         if not np.isfinite(x[k]):
             return False, out
         out[k] = min(max(x[k], lb[k]), ub[k])
-    return max_violation(i, j, a, b, c, x, lb, ub) <= tol_rel * (1 + scale), out
+    return max_violation(i, j, a, b, c, x, lb, ub) <= tol_rel, out
 
 
 @_jit
@@ -234,14 +242,123 @@ def tightest_rows(i, j, order, per_robot):
 
 
 @_jit
-def max_violation(i, j, a, b, c, x, lb, ub):
-    """Largest row or bound violation of the flat solution x (2N,), 0 when feasible (``qp._violation``)."""
-    worst = 0.0
-    u = x.reshape(-1, 2)
+def row_keys(i, j, n_robots):
+    """``qp.row_keys``: one stable key per row, i N + j for a robot pair, N^2 + k for the k-th obstacle row."""
+    out = np.empty(i.shape[0], dtype=np.int64)
+    k = 0
     for r in range(i.shape[0]):
-        worst = max(worst, -_row_value(i, j, a, b, c, u, r))
+        if j[r] >= 0:
+            out[r] = i[r] * n_robots + j[r]
+        else:
+            out[r] = n_robots * n_robots + k
+            k += 1
+    return out
+
+
+@_jit
+def recall_flags(keys, stored_keys, stored_flags):
+    """``qp.ActiveSetMemory.recall``'s lookup: the stored flag of each key (0 where not stored).
+
+    ``stored_keys`` is sorted; one binary search per row.
+    """
+    out = np.zeros(keys.shape[0], dtype=np.int32)
+    if stored_keys.shape[0] == 0:
+        return out
+    pos = np.searchsorted(stored_keys, keys)
+    for r in range(keys.shape[0]):
+        p = pos[r]
+        if p < stored_keys.shape[0] and stored_keys[p] == keys[r]:
+            out[r] = stored_flags[p]
+    return out
+
+
+@_jit
+def sense_flags(lam, upper, lower):
+    """``qp._WarmStart.flags``: daqp's sense flag per multiplier, ``upper`` for lam > 0, ``lower`` for lam < 0."""
+    out = np.zeros(lam.shape[0], dtype=np.int32)
+    for k in range(lam.shape[0]):
+        if lam[k] > 0:
+            out[k] = upper
+        elif lam[k] < 0:
+            out[k] = lower
+    return out
+
+
+@_jit
+def active_keys(keys, flags):
+    """``qp.ActiveSetMemory.store``'s selection: the keys of the rows with a flag, sorted, and their flags."""
+    active = np.flatnonzero(flags)
+    order = np.argsort(keys[active])
+    chosen = active[order]
+    return keys[chosen], flags[chosen].astype(np.int32)
+
+
+@_jit
+def redundant_rows(i, j, a, b, c, lo, hi):
+    """``unicycle.redundant``: rows with c + min over the box of a . u_i + b . u_j >= 0 (M,) bool."""
+    out = np.empty(i.shape[0], dtype=np.bool_)
+    for r in range(i.shape[0]):
+        p = i[r]
+        worst = c[r]
+        for k in range(2):
+            worst += min(a[r, k] * lo[p, k], a[r, k] * hi[p, k])
+        q = j[r]
+        if q >= 0:
+            for k in range(2):
+                worst += min(b[r, k] * lo[q, k], b[r, k] * hi[q, k])
+        out[r] = worst >= 0.0
+    return out
+
+
+@_jit
+def components(i, j, n):
+    """Connected-component label (N,) of the graph with edges (i, j), j >= 0 (union-find, path halving).
+
+    Labels are numbered in order of each component's smallest robot, as scipy's
+    ``connected_components`` numbers them.
+    """
+    parent = np.arange(n)
+    for r in range(i.shape[0]):
+        if j[r] < 0:
+            continue
+        p, q = i[r], j[r]
+        while parent[p] != p:
+            parent[p] = parent[parent[p]]
+            p = parent[p]
+        while parent[q] != q:
+            parent[q] = parent[parent[q]]
+            q = parent[q]
+        if p != q:
+            parent[max(p, q)] = min(p, q)
+    label = np.empty(n, dtype=np.int64)
+    count = 0
+    for k in range(n):  # a root is the smallest robot of its component, so it is met first
+        root = k
+        while parent[root] != root:
+            root = parent[root]
+        if root == k:
+            label[k] = count
+            count += 1
+        else:
+            label[k] = label[root]
+    return label
+
+
+@_jit
+def max_violation(i, j, a, b, c, x, lb, ub):
+    """Largest scaled row or bound violation of the flat solution x (2N,), 0 when feasible (``qp._violation``).
+
+    Row r's violation is divided by 1 + |c_r|, a bound's by 1 + |bound|: each against its own size.
+    """
+    worst = 0.0
+    residual = pair_residual(i, j, a, b, c, x.reshape(-1, 2))
+    for r in range(residual.shape[0]):
+        worst = max(worst, -residual[r] / (1.0 + abs(c[r])))
     for k in range(x.shape[0]):
-        worst = max(worst, lb[k] - x[k], x[k] - ub[k])
+        if np.isfinite(lb[k]):
+            worst = max(worst, (lb[k] - x[k]) / (1.0 + abs(lb[k])))
+        if np.isfinite(ub[k]):
+            worst = max(worst, (x[k] - ub[k]) / (1.0 + abs(ub[k])))
     return worst
 
 
@@ -312,6 +429,11 @@ def warm_up() -> None:
     planar_qps(u, G, c, mask, 1e-9)
     planar_enumerate(u, G, c, mask, 1e-9)
     tightest_rows(rows_i, rows_j, np.argsort(h), 2)
+    keys = row_keys(rows_i, rows_j, 2)
+    recall_flags(keys, keys, np.ones(2, dtype=np.int32))
+    active_keys(keys, sense_flags(h, 1, 3))
+    redundant_rows(rows_i, rows_j, a, b, h, lo, hi)
+    components(rows_i, rows_j, 2)
     feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
     unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)
 

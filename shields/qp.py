@@ -30,11 +30,14 @@ import qpsolvers
 from . import kernels
 from .barriers import PairConstraints
 
-FEASIBILITY_TOL = 1e-6  # accepted row / bound violation of a returned solution
+FEASIBILITY_TOL = 1e-6  # accepted violation of a returned solution, row r's relative to 1 + |c_r| (``_violation``)
 # solver="auto": a restricted QP with more rows x variables than this goes to LARGE_SOLVER with CSC
 # matrices, smaller ones to daqp dense (measured crossover: ~40 robots, ~800 rows; README, "Speed")
 AUTO_SPARSE_ABOVE = 60_000
 AUTO_SPARSE_ABOVE_WARM = 200_000  # the same for warm-started daqp (N = 100 crossings: median 7.4 -> 5.2 ms)
+# with a remembered active set (ActiveSetMemory), a QP with fewer rows x robots than this is solved with
+# every row in one warm-started daqp call instead of by constraint generation
+WARM_ALL_ROWS_BELOW = int(__import__("os").environ.get("WARM_ALL", "20000"))
 GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0: cold start)
 GROUP_ROBOTS = 64  # robots per daqp call when independent clusters are packed together
 # the backend "auto" sends large QPs to, with CSC matrices: piqp (sparse proximal interior point)
@@ -79,18 +82,95 @@ def _daqp_dense(i, j, a, b, c, w, r, lo, hi, n: int, sense=None):
     import daqp
 
     H, f, A, upper, lower = kernels.daqp_dense(i, j, a, b, c, w, r, lo, hi, n, 1e30)
-    if sense is None:
-        sense = np.zeros(upper.shape[0], dtype=np.intc)  # daqp writes it
-    try:
-        x, _, exitflag, info = daqp.solve(H, f, A, upper, lower, sense)
-    except Exception:  # any backend failure is a rung of the ladder, never a crash
-        return None, None
-    if exitflag <= 0 or not isinstance(x, np.ndarray) or x.shape != f.shape:
-        return None, None
-    ok, x = kernels.accept(i, j, a, b, c, x, lo, hi, FEASIBILITY_TOL)
-    if not ok:
-        return None, None
-    return x, info.get("lam") if isinstance(info, dict) else None
+    warm = sense is not None and bool(sense.any())
+    for guess in (sense, None) if warm else (None,):  # a failed warm start is retried cold
+        if guess is None:
+            guess = np.zeros(upper.shape[0], dtype=np.intc)  # daqp writes it
+        try:
+            x, _, exitflag, info = daqp.solve(H, f, A, upper, lower, guess)
+        except Exception:  # any backend failure is a rung of the ladder, never a crash
+            continue
+        if exitflag <= 0 or not isinstance(x, np.ndarray) or x.shape != f.shape:
+            continue
+        ok, x = kernels.accept(i, j, a, b, c, x, lo, hi, FEASIBILITY_TOL)
+        if ok:
+            return x, info.get("lam") if isinstance(info, dict) else None
+    return None, None
+
+
+def row_keys(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
+    """A key per row (M,) that names the same row in every call on the same swarm.
+
+    i N + j for the robot pair (i, j); N^2 + k for the k-th obstacle row. Obstacle rows follow the
+    pairs, every robot against every obstacle in a fixed order, so k names the same (robot,
+    obstacle) in every call with the same N and obstacles.
+    """
+    if kernels.ENABLED:
+        return kernels.row_keys(i, j, n)
+    obstacle = j < 0
+    keys = i.astype(np.int64) * n + j
+    keys[obstacle] = n * n + np.arange(int(obstacle.sum()))
+    return keys
+
+
+class ActiveSetMemory:
+    """One layer's active set from its last exact daqp solve, kept to warm-start the next call.
+
+    A control loop poses nearly the same QP at consecutive steps, so the rows and bounds that
+    held with equality at the last optimum are a near-exact guess of the next optimum's. Rows are
+    matched by ``row_keys``, so a row that left or joined the neighbour set is simply not
+    guessed. The guess only seeds daqp's working set: daqp drops a wrong guess, a failed warm
+    solve is retried cold, and the answer is the same QP optimum a cold start returns.
+    """
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        self.n = -1  # swarm size of the stored set; -1: nothing stored
+        self.keys = np.zeros(0, dtype=np.int64)  # sorted keys of the active rows
+        self.flags = np.zeros(0, dtype=np.intc)  # their daqp sense flags
+        self.bounds = np.zeros(0, dtype=np.intc)  # (2N,) sense flags of the input bounds
+
+    def recall(self, keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Sense flags (rows (M,), bounds (2N,)) of the rows ``keys`` for a swarm of n robots, or None."""
+        if self.n != n:
+            return None
+        if kernels.ENABLED:
+            rows = kernels.recall_flags(keys, self.keys, self.flags)
+        else:
+            pos = np.minimum(np.searchsorted(self.keys, keys), max(self.keys.shape[0] - 1, 0))
+            hit = self.keys[pos] == keys if self.keys.shape[0] else np.zeros(keys.shape[0], dtype=bool)
+            rows = np.where(hit, self.flags[pos] if self.keys.shape[0] else 0, 0)
+        return rows.astype(np.intc, copy=False), self.bounds.copy()
+
+    def store(self, keys: np.ndarray, n: int, rows: np.ndarray, bounds: np.ndarray) -> None:
+        """Keep the flags ``rows`` (M,) of the rows ``keys`` and ``bounds`` (2N,) of a solve on n robots."""
+        if kernels.ENABLED:
+            self.keys, self.flags = kernels.active_keys(keys, rows)
+        else:
+            active = np.flatnonzero(rows)
+            order = np.argsort(keys[active])
+            self.keys, self.flags = keys[active][order], rows[active][order].astype(np.intc)
+        self.n, self.bounds = n, np.array(bounds, dtype=np.intc)
+
+
+def daqp_remembered(i, j, a, b, c, w, r, lo, hi, n: int, memory: ActiveSetMemory | None, keys, recalled=None):
+    """``_daqp_dense`` over every row, warm-started from ``memory`` (when given), which then holds
+    this solve's active set (or nothing, when the solve failed). ``recalled``: what the caller
+    already took from memory. Returns flat x or None.
+    """
+    if memory is None:
+        return _daqp_dense(i, j, a, b, c, w, r, lo, hi, n)[0]
+    if recalled is None:
+        recalled = memory.recall(keys, n)
+    sense = None if recalled is None else np.concatenate((recalled[1], recalled[0]))
+    x, lam = _daqp_dense(i, j, a, b, c, w, r, lo, hi, n, sense)
+    if x is not None and lam is not None and lam.shape[0] == 2 * n + c.shape[0]:
+        memory.store(keys, n, _WarmStart.flags(lam[2 * n :]), _WarmStart.flags(lam[: 2 * n]))
+    else:
+        memory.clear()
+    return x
 
 
 class _WarmStart:
@@ -101,9 +181,9 @@ class _WarmStart:
     set; daqp drops any guess that is wrong, so the answer is the same as a cold start's.
     """
 
-    def __init__(self, m: int, n: int) -> None:
-        self.rows = np.zeros(m, dtype=np.intc)
-        self.bounds = np.zeros(2 * n, dtype=np.intc)
+    def __init__(self, m: int, n: int, recalled: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.rows = np.zeros(m, dtype=np.intc) if recalled is None else recalled[0].copy()
+        self.bounds = np.zeros(2 * n, dtype=np.intc) if recalled is None else recalled[1].copy()
 
     def guess(self, cons: PairConstraints, rows: np.ndarray, per_robot: int = GUESS_PER_ROBOT) -> None:
         """Seed the first round: each robot's ``per_robot`` tightest rows (smallest c) taken as active.
@@ -117,6 +197,9 @@ class _WarmStart:
 
     @staticmethod
     def flags(lam: np.ndarray) -> np.ndarray:
+        """daqp's sense flag per multiplier: active at the upper bound (lam > 0), the lower one (lam < 0), or not."""
+        if kernels.ENABLED:
+            return kernels.sense_flags(lam, _DAQP_ACTIVE_UPPER, _DAQP_ACTIVE_LOWER)
         return np.where(lam < 0, _DAQP_ACTIVE_LOWER, np.where(lam > 0, _DAQP_ACTIVE_UPPER, 0)).astype(np.intc)
 
     def solve(self, cons: PairConstraints, rows, robots, weights, reference, lb, ub, out) -> bool:
@@ -167,10 +250,19 @@ def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
 
 
 def _violation(x, A, c, lb, ub) -> float:
-    """Largest row or bound violation of x (0 when feasible)."""
-    worst = float(-(A @ x + c).min()) if A.shape[0] else 0.0
-    if np.isfinite(lb).any() or np.isfinite(ub).any():  # QP1 has no bounds to check
-        worst = max(worst, float((lb - x).max()), float((x - ub).max()))
+    """Largest scaled row or bound violation of x, 0 when feasible (``kernels.max_violation``).
+
+    Each row is measured against its own size, -(A x + c)_r / (1 + |c_r|), and each bound against
+    1 + |bound|: one row with a huge c (two robots almost on top of each other) must not loosen
+    the test of every other row.
+    """
+    rows = A @ x + c if A.shape[0] else c
+    worst = float((-rows / (1 + np.abs(c))).max(initial=0.0))
+    with np.errstate(invalid="ignore"):  # an infinite bound never binds: inf / inf -> nan, masked below
+        for excess, bound in ((lb - x, lb), (x - ub, ub)):
+            finite = np.isfinite(bound)
+            if finite.any():
+                worst = max(worst, float((excess[finite] / (1 + np.abs(bound[finite]))).max()))
     return max(0.0, worst)
 
 
@@ -202,7 +294,7 @@ def _solve_matrix(A, c, w, r, lo, hi, solver: str, relax_penalty: float | None) 
     if relax_penalty is None:
         P = sparse.diags(w, format="csc") if use_sparse else np.diag(w)
         x = backend_solve(P, -w * r, -A, c, lo, hi, solver)
-        if x is None or _violation(x, A, c, lo, hi) > FEASIBILITY_TOL * (1 + np.abs(c).max()):
+        if x is None or _violation(x, A, c, lo, hi) > FEASIBILITY_TOL:
             return None
         return np.clip(x, lo, hi)
     diag = np.concatenate((w, np.full(m, relax_penalty)))
@@ -235,6 +327,22 @@ def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_pen
     return u
 
 
+def components(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
+    """Connected-component label (N,) of each robot in the graph whose edges are the robot pairs (i, j).
+
+    scipy's ``connected_components``, or the union-find kernel that gives the same labels: scipy's
+    call costs about 0.4 ms at N = 100, mostly building the sparse graph.
+    """
+    if kernels.ENABLED:
+        return kernels.components(i, j, n)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pair = j >= 0
+    graph = coo_matrix((np.ones(int(pair.sum())), (i[pair], j[pair])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
 def _clusters(cons: PairConstraints, rows: np.ndarray, fresh: np.ndarray, n: int):
     """The independent sub-QPs among ``rows`` that hold a ``fresh`` row, packed into groups: [(rows, robots)].
 
@@ -248,11 +356,7 @@ def _clusters(cons: PairConstraints, rows: np.ndarray, fresh: np.ndarray, n: int
     robots = np.unique(np.concatenate((i, j[pair])))
     if robots.shape[0] <= GROUP_ROBOTS:
         return [(rows, robots)] if fresh.any() else []
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    graph = coo_matrix((np.ones(int(pair.sum())), (i[pair], j[pair])), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
+    label = components(i, j, n)
     dirty = np.zeros(label.max() + 1, dtype=bool)
     dirty[label[i[fresh]]] = True
     size = np.bincount(label[robots], minlength=dirty.shape[0])
@@ -272,16 +376,25 @@ def _clusters(cons: PairConstraints, rows: np.ndarray, fresh: np.ndarray, n: int
     ]
 
 
-def _generate(cons, weights, reference, lb, ub, start, active, solver, penalty, tol):
-    """Constraint generation from the rows ``active``: the full QP's solution (N, 2), or None.
+def _generate(cons, weights, reference, lb, ub, start, active, solver, penalty, tol, recalled=None):
+    """Constraint generation from the rows ``active``: the full QP's solution (N, 2) or None, and daqp's flags.
 
     Each round solves the independent clusters that got new rows (warm-started daqp or the
-    configured backend), checks every row and adds the violated ones.
+    configured backend), checks every row and adds the violated ones. ``recalled``: sense flags
+    (rows, bounds) of the last call's active set (``ActiveSetMemory``); when it holds rows, they
+    are the first round and daqp's first guess. The second value is the final ``_WarmStart``
+    (None when daqp did not run).
     """
     m, n = cons.c.shape[0], start.shape[0]
-    warm = _WarmStart(m, n) if penalty is None and kernels.ENABLED else None
-    if warm is not None and GUESS_PER_ROBOT:
-        warm.guess(cons, np.flatnonzero(active))
+    warm = None
+    if penalty is None and kernels.ENABLED:
+        if recalled is not None and recalled[0].any():
+            warm = _WarmStart(m, n, recalled)
+            active = warm.rows != 0
+        else:
+            warm = _WarmStart(m, n)
+            if GUESS_PER_ROBOT:
+                warm.guess(cons, np.flatnonzero(active))
     u, fresh = start.copy(), active.copy()
     for _ in range(_MAX_ROUNDS):
         rows = np.flatnonzero(active)
@@ -289,18 +402,18 @@ def _generate(cons, weights, reference, lb, ub, start, active, solver, penalty, 
             size = (group_rows.shape[0], 2 * robots.shape[0])
             if warm is not None and choose_solver(solver, *size, warm=True) == "daqp":
                 if not warm.solve(cons, group_rows, robots, weights, reference, lb, ub, u):
-                    return None  # the restricted QP already fails: so does the full one
+                    return None, None  # the restricted QP already fails: so does the full one
                 continue
             x = _solve_rows(cons, group_rows, weights, reference, lb, ub, start, solver, penalty, robots)
             if x is None:
-                return None
+                return None, None
             u[robots] = x[robots]
         fresh = (cons.residual(u) < -tol) & ~active
         if not fresh.any():
-            return u
+            return u, warm
         active |= fresh
     # constraint generation did not settle: solve with every row
-    return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, penalty)
+    return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, penalty), None
 
 
 def solve_cbf_qp(
@@ -313,28 +426,39 @@ def solve_cbf_qp(
     relax_penalty: float,
     all_rows_below: int = 64,
     exact_failed: bool = False,
+    memory: ActiveSetMemory | None = None,
+    keys: np.ndarray | None = None,
 ) -> QPResult:
     """Run the ladder for one QP; weights, reference, lb, ub (N, 2); returns x (N, 2) or None.
 
     A problem with fewer than ``all_rows_below`` rows is solved with every row as one dense QP;
     a larger one by constraint generation from the violated rows. ``exact_failed``: the caller
     already tried the exact rung (the shield's small path), so the ladder starts at "relaxed".
+    ``memory``: warm-start daqp from the active set it holds and store this solve's there
+    (``keys``: ``row_keys`` of ``cons``, computed when None). The shortcut leaves it as it was; a
+    solve that does not end in exact daqp empties it.
     """
     start = np.minimum(np.maximum(reference, lb), ub)  # optimum of the box-only problem, W being diagonal
     m, n = cons.c.shape[0], reference.shape[0]
+    recalled = None
+    if memory is not None:
+        keys = row_keys(cons.i, cons.j, n) if keys is None else keys
+        recalled = memory.recall(keys, n)
     if m == 0:
         return QPResult(start, "optimal", 0.0)
-    if m < all_rows_below:
+    if m < all_rows_below or (recalled is not None and recalled[0].any() and m * n < WARM_ALL_ROWS_BELOW):
         if cons.residual(start).min() >= 0.0:
             return QPResult(start, "optimal", 0.0)
         solver = choose_solver(solver, m, 2 * n)
         w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
         rungs = ((None, "optimal"), (relax_penalty, "relaxed"))[1 if exact_failed else 0 :]
         if solver == "daqp" and kernels.ENABLED and not exact_failed:
-            x, _ = _daqp_dense(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lo, hi, n)
+            x = daqp_remembered(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lo, hi, n, memory, keys, recalled)
             if x is not None:
                 return QPResult(x.reshape(n, 2), "optimal", 0.0)
             rungs = rungs[1:]
+        if memory is not None:
+            memory.clear()
         A = cons.dense(n_robots=n)  # (m, 2N)
         for penalty, status in rungs:
             x = _solve_matrix(A, cons.c, w, r, lo, hi, solver, penalty)
@@ -344,10 +468,14 @@ def solve_cbf_qp(
     residual = cons.residual(start)
     if residual.min() >= 0.0:
         return QPResult(start, "optimal", 0.0)
-    tol = FEASIBILITY_TOL * (1 + np.abs(cons.c).max())
+    tol = FEASIBILITY_TOL * (1 + np.abs(cons.c))  # per row, as in ``_violation``
+    if memory is not None:
+        memory.clear()  # refilled below by an exact daqp solve
     for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed"))[1 if exact_failed else 0 :]:
-        u = _generate(cons, weights, reference, lb, ub, start, residual < 0.0, solver, penalty, tol)
+        u, warm = _generate(cons, weights, reference, lb, ub, start, residual < 0.0, solver, penalty, tol, recalled)
         if u is not None:
+            if memory is not None and warm is not None:
+                memory.store(keys, n, warm.rows, warm.bounds)
             slack = 0.0 if penalty is None else float(max(0.0, -cons.residual(u).min()))
             return QPResult(u, status, slack)
     return QPResult(None, "failed", float("inf"))

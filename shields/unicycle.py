@@ -36,22 +36,28 @@ def braking_input(states: np.ndarray, config: ShieldConfig, bounds=None) -> np.n
     return np.column_stack([a, np.zeros_like(a)])
 
 
-def drop_redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> PairConstraints:
-    """Drop the rows that hold for every input in the box: they cannot bind, so QP2's answer is unchanged.
+def redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Mask (M,) of the rows that hold for every input in the box: they cannot bind, so QP2 does not need them.
 
     A row c + a . u_i + b . u_j >= 0 holds for all lo <= u <= hi iff c + min_box(a . u_i) + min_box(b . u_j) >= 0,
     with min_box(a . u) = sum_k min(a_k lo_k, a_k hi_k): the box bounds each robot's relative acceleration.
     """
+
+    if kernels.ENABLED:
+        return kernels.redundant_rows(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
 
     def least(coeff, k):
         return np.minimum(coeff * lo[k], coeff * hi[k]).sum(axis=1)
 
     robot = cons.j >= 0
     worst = cons.c + least(cons.a, cons.i) + np.where(robot, least(cons.b, np.maximum(cons.j, 0)), 0.0)
-    keep = worst < 0.0
-    if keep.all():
-        return cons
-    return PairConstraints(cons.i[keep], cons.j[keep], cons.a[keep], cons.b[keep], cons.c[keep])
+    return worst >= 0.0
+
+
+def drop_redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> PairConstraints:
+    """``cons`` without its ``redundant`` rows: QP2's answer is unchanged."""
+    keep = ~redundant(cons, lo, hi)
+    return cons if keep.all() else cons.take(keep)
 
 
 def unicycle_qp(
@@ -61,20 +67,35 @@ def unicycle_qp(
     config: ShieldConfig,
     bounds=None,
     exact_failed=False,
+    memory=None,
+    keys=None,
 ) -> QPResult:
     """min sum_i (u_i - u_FL_i)^T H (u_i - u_FL_i)  s.t. the CBF rows with dynamics (11) and the box.
 
     ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already;
-    ``exact_failed`` starts the ladder at its relaxed rung (``qp.solve_cbf_qp``).
+    ``exact_failed`` starts the ladder at its relaxed rung (``qp.solve_cbf_qp``); ``memory``,
+    ``keys``: warm start across calls (``qp.ActiveSetMemory``, ``qp.row_keys`` of ``rows``).
     """
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
     cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
     if cons.c.shape[0] >= 64:  # worth it where rows are many; a handful cost less to keep
-        cons = drop_redundant(cons, lo, hi)
+        keep = ~redundant(cons, lo, hi)
+        if not keep.all():
+            cons = cons.take(keep)
+            keys = None if keys is None else keys[keep]
     weights = np.empty(u_reference.shape)
     weights[:, 0], weights[:, 1] = config.H
     return solve_cbf_qp(
-        weights, u_reference, cons, lo, hi, config.solver, config.relax_penalty, exact_failed=exact_failed
+        weights,
+        u_reference,
+        cons,
+        lo,
+        hi,
+        config.solver,
+        config.relax_penalty,
+        exact_failed=exact_failed,
+        memory=memory,
+        keys=keys,
     )
 
 

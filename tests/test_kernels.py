@@ -6,6 +6,7 @@ import pytest
 from shields import CascadedCBFShield, ShieldConfig, kernels
 from shields.barriers import PairConstraints, _all_pairs, headway_rows_of_states, unicycle_constraints
 from shields.linearization import feedback_linearize
+from shields.qp import _violation
 from shields.unicycle import input_bounds
 
 pytestmark = pytest.mark.skipif(kernels.numba is None, reason="numba not installed: the numpy path is the only one")
@@ -64,14 +65,21 @@ def test_every_kernel_matches_its_numpy_reference(monkeypatch, seed):
     np.testing.assert_array_equal(hi_k, hi_n)
 
 
-def test_violation_kernel_is_the_largest_row_or_bound_violation():
+def test_violation_kernel_is_the_largest_row_or_bound_violation_each_against_its_own_size():
     cons = PairConstraints(
         np.array([0, 1]), np.array([1, -1]), np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([[-1.0, 0.0], [0, 0]]),
         np.array([0.5, -2.0]),
     )  # fmt: skip
     x = np.array([0.0, 0.0, 1.0, 1.5])  # row 0: 0.5 - 1 = -0.5; row 1: -2 + 1.5 = -0.5; x_3 above ub by 0.7
     lb, ub = np.full(4, -1.0), np.array([1.0, 1.0, 1.0, 0.8])
-    assert kernels.max_violation(cons.i, cons.j, cons.a, cons.b, cons.c, x, lb, ub) == pytest.approx(0.7)
+    # scaled: row 0 by 1 + 0.5, row 1 by 1 + 2, the bound by 1 + 0.8
+    worst = kernels.max_violation(cons.i, cons.j, cons.a, cons.b, cons.c, x, lb, ub)
+    assert worst == pytest.approx(0.7 / 1.8)
+    A = cons.dense(n_robots=2)
+    assert _violation(x, A, cons.c, lb, ub) == pytest.approx(worst)
+    x[3] = 1.1  # now row 0 is the worst (row 1: 0.9 / 3, the bound: 0.3 / 1.8)
+    assert kernels.max_violation(cons.i, cons.j, cons.a, cons.b, cons.c, x, lb, ub) == pytest.approx(0.5 / 1.5)
+    assert _violation(x, A, cons.c, lb, ub) == pytest.approx(0.5 / 1.5)
     assert (
         kernels.max_violation(cons.i, cons.j, cons.a, cons.b, cons.c, np.array([1.0, 0, 0, 2.0]), lb - 9, ub + 9) == 0
     )
@@ -145,3 +153,44 @@ def test_shares_kernel_matches_numpy(monkeypatch):
         got, ref = both(monkeypatch, lambda s=split: shares(cons, n, seen, s))
         for a, b in zip(got, ref, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_warm_start_and_cluster_kernels_match_numpy(monkeypatch):
+    """Row keys, memory lookup and storage, daqp's sense flags, the box-redundancy mask and the
+    connected components of the row graph, compiled against numpy (and scipy for the components)."""
+    from shields import qp
+    from shields.unicycle import redundant
+
+    rng = np.random.default_rng(3)
+    m, n = 500, 60
+    pairs = rng.choice(n * (n - 1) // 2, 420, replace=False)  # distinct robot pairs, then 80 obstacle rows
+    i = np.concatenate((_all_pairs(n)[0][pairs], rng.integers(0, n, 80)))
+    j = np.concatenate((_all_pairs(n)[1][pairs], np.full(80, -1)))
+    cons = PairConstraints(i, j, rng.normal(size=(m, 2)), rng.normal(size=(m, 2)), rng.normal(size=m) * 3)
+    keys_k, keys_n = both(monkeypatch, lambda: qp.row_keys(i, j, n))
+    np.testing.assert_array_equal(keys_k, keys_n)
+    lam = np.where(rng.random(m) < 0.3, rng.normal(size=m), 0.0)
+    flags_k, flags_n = both(monkeypatch, lambda: qp._WarmStart.flags(lam))
+    np.testing.assert_array_equal(flags_k, flags_n)
+    assert set(np.unique(flags_n)) == {0, 1, 3}
+    bounds = np.zeros(2 * n, dtype=np.intc)
+
+    def stored_then_recalled():
+        memory = qp.ActiveSetMemory()
+        memory.store(keys_n, n, flags_n, bounds)
+        shuffled = rng.permutation(m)[: m // 2]  # another call's rows: a subset, in another order
+        return memory.keys, memory.flags, memory.recall(keys_n[shuffled], n)[0], flags_n[shuffled]
+
+    (stored_k, sflags_k, got_k, want_k), (stored_n, sflags_n, got_n, want_n) = both(monkeypatch, stored_then_recalled)
+    np.testing.assert_array_equal(stored_k, stored_n)
+    np.testing.assert_array_equal(sflags_k, sflags_n)
+    np.testing.assert_array_equal(got_k, want_k)
+    np.testing.assert_array_equal(got_n, want_n)
+    lo, hi = -rng.uniform(0.5, 2, (n, 2)), rng.uniform(0.5, 2, (n, 2))
+    mask_k, mask_n = both(monkeypatch, lambda: redundant(cons, lo, hi))
+    np.testing.assert_array_equal(mask_k, mask_n)
+    assert 0 < mask_n.sum() < m
+    sparse = np.flatnonzero(rng.random(m) < 0.02)  # few edges: many components
+    labels_k, labels_n = both(monkeypatch, lambda: qp.components(i[sparse], j[sparse], n))
+    np.testing.assert_array_equal(labels_k, labels_n)
+    assert labels_n.max() > 5

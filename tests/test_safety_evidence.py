@@ -195,9 +195,9 @@ def test_exact_rung_failing_falls_to_the_relaxed_rung(monkeypatch):
 
 def test_qp1_failing_alone_leaves_qp2_to_keep_safety(monkeypatch):
     """QP1 passes its reference on when its ladder fails; QP2 still enforces every row."""
-    from shields import cascade, mass_point
+    from shields import mass_point, qp
 
-    real, real_small = mass_point.solve_cbf_qp, cascade._daqp_dense
+    real, real_small = mass_point.solve_cbf_qp, qp._daqp_dense
 
     def broken_backend(weights, reference, cons, lb, ub, solver, relax_penalty, **kwargs):
         return real(weights, reference, cons, lb, ub, "no-such-backend", relax_penalty, **kwargs)
@@ -206,7 +206,7 @@ def test_qp1_failing_alone_leaves_qp2_to_keep_safety(monkeypatch):
         return (None, None) if np.all(np.isneginf(lo)) else real_small(i, j, a, b, c, w, r, lo, hi, n, sense)
 
     monkeypatch.setattr(mass_point, "solve_cbf_qp", broken_backend)  # the ladder (generic path)
-    monkeypatch.setattr(cascade, "_daqp_dense", small_qp1_fails)  # the small path's exact solve
+    monkeypatch.setattr(qp, "_daqp_dense", small_qp1_fails)  # the small path's exact solve
     config, scenario, policy = _crowd()
     states = scenario.states
     u, info = CascadedCBFShield(config).filter(states, policy(states), scenario.obstacles)

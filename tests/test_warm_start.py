@@ -1,0 +1,154 @@
+"""Warm starts across calls (ShieldConfig.warm_start): the same answers as independent calls, fewer daqp iterations."""
+
+from dataclasses import replace
+
+import daqp
+import numpy as np
+import pytest
+
+from safe_swarm_env.rollout import rollout, scenario_policy
+from safe_swarm_env.scenarios import make_scenario
+from shields import CascadedCBFShield, ShieldConfig, qp
+from shields.barriers import PairConstraints
+
+
+def _trajectory(name, n, steps, seed=0):
+    """States and unbounded PD nominals of a cascaded rollout: consecutive control steps."""
+    config = ShieldConfig(warm_start=False)
+    scenario = make_scenario(name, np.random.default_rng(seed), n)
+    traj = rollout(scenario, scenario_policy(scenario), config, "cascaded", steps=steps)
+    obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
+    return traj, obstacles
+
+
+def _count_iterations(monkeypatch):
+    """Spy on daqp: the iterations of every call, appended to the returned list."""
+    counts = []
+    real = daqp.solve
+
+    def spy(H, f, A, upper, lower, sense, *args, **kwargs):
+        x, fval, exitflag, info = real(H, f, A, upper, lower, sense, *args, **kwargs)
+        counts.append(info["iterations"])
+        return x, fval, exitflag, info
+
+    monkeypatch.setattr(daqp, "solve", spy)
+    return counts
+
+
+@pytest.mark.parametrize(
+    "name, n, steps",
+    [("antipodal", 6, 200), ("antipodal", 20, 160), ("random", 8, 120), ("antipodal", 80, 50)],
+)
+def test_warm_started_calls_give_the_independent_calls_answers(monkeypatch, name, n, steps):
+    """Along a rollout (small path, constraint generation with all pairs, obstacles, k-d tree
+    neighbours), a shield carrying its active sets returns what a fresh shield returns per call,
+    with the same statuses, in fewer daqp iterations. The independent calls use daqp for every
+    QP (exact, like the warm path; "auto" would give N = 80's first rounds to piqp, whose
+    interior-point answers were up to 1.6e-3 off the exact optimum there)."""
+    traj, obstacles = _trajectory(name, n, steps)
+    cold = CascadedCBFShield(ShieldConfig(warm_start=False, solver="daqp"))
+    warm = CascadedCBFShield(ShieldConfig())
+    counts = _count_iterations(monkeypatch)
+    iterations = {"cold": 0, "warm": 0}
+    for t in range(steps):
+        results = {}
+        for label, shield in (("cold", cold), ("warm", warm)):
+            del counts[:]
+            results[label] = shield.filter(traj.states[t], traj.nominal[t], obstacles)
+            iterations[label] += sum(counts)
+        (u_cold, info_cold), (u_warm, info_warm) = results["cold"], results["warm"]
+        assert info_warm["qp1_status"] == info_cold["qp1_status"] and info_warm["qp2_status"] == info_cold["qp2_status"]
+        np.testing.assert_allclose(info_warm["u_qp1"], info_cold["u_qp1"], atol=1e-6, err_msg=f"step {t}")
+        np.testing.assert_allclose(u_warm, u_cold, atol=1e-6, err_msg=f"step {t}")
+    assert iterations["warm"] < iterations["cold"], iterations
+
+
+def test_a_wrong_remembered_set_changes_nothing(monkeypatch):
+    """Memory that flags every row and bound active (or the wrong side of each bound), or whose warm
+    solves all fail, still gives the cold answer: daqp drops wrong guesses, a failed warm solve is
+    retried cold."""
+    traj, _ = _trajectory("antipodal", 20, 120)
+    t = 100
+    states, u_nominal = traj.states[t], traj.nominal[t]
+    reference, info_ref = CascadedCBFShield(ShieldConfig(warm_start=False)).filter(states, u_nominal)
+    shield = CascadedCBFShield(ShieldConfig())
+    rows = shield._rows(states, None)
+    keys = qp.row_keys(rows.i, rows.j, 20)
+    for flag in (qp._DAQP_ACTIVE_UPPER, qp._DAQP_ACTIVE_LOWER):
+        for memory in shield._memory:
+            memory.store(keys, 20, np.full(keys.shape[0], flag, dtype=np.intc), np.full(40, flag, dtype=np.intc))
+        u, info = shield.filter(states, u_nominal)
+        assert info["qp1_status"] == info_ref["qp1_status"] and info["qp2_status"] == info_ref["qp2_status"]
+        np.testing.assert_allclose(u, reference, atol=1e-6)
+    real = daqp.solve
+
+    def warm_fails(H, f, A, upper, lower, sense, *args, **kwargs):
+        if np.any(sense):
+            return np.full(f.shape[0], np.nan), 0.0, -1, {"lam": np.zeros(upper.shape[0])}
+        return real(H, f, A, upper, lower, sense, *args, **kwargs)
+
+    shield.filter(states, u_nominal)  # memory now holds the true active sets
+    monkeypatch.setattr(daqp, "solve", warm_fails)
+    u, info = shield.filter(states, u_nominal)
+    assert info["qp1_status"] == "optimal" and info["qp2_status"] == info_ref["qp2_status"]
+    np.testing.assert_allclose(u, reference, atol=1e-6)
+
+
+def test_memory_belongs_to_one_swarm_size_and_reset_forgets_it():
+    traj, _ = _trajectory("antipodal", 20, 110)
+    shield = CascadedCBFShield(ShieldConfig())
+    shield.filter(traj.states[100], traj.nominal[100])
+    memory1, memory2 = shield._memory
+    assert memory1.n == 20 and memory1.keys.shape[0] > 0
+    assert memory1.recall(np.arange(5), 19) is None  # another swarm size: no guess
+    u6, _ = shield.filter(traj.states[100][:6], traj.nominal[100][:6])  # a 6-robot call in between
+    u6_cold, _ = CascadedCBFShield(ShieldConfig(warm_start=False)).filter(traj.states[100][:6], traj.nominal[100][:6])
+    np.testing.assert_allclose(u6, u6_cold, atol=1e-6)
+    shield.reset()
+    assert memory1.n == memory2.n == -1 and memory1.keys.shape[0] == 0
+    assert CascadedCBFShield(ShieldConfig(warm_start=False))._memory == (None, None)
+
+
+def test_env_episodes_with_the_same_seed_are_identical_after_a_warm_episode():
+    """reset() clears the shield's memory: an episode does not depend on the one before it."""
+    from safe_swarm_env import parallel_env
+
+    env = parallel_env(n_agents=6, scenario="antipodal", max_steps=60)
+    actions = {a: np.array([0.8, -0.3], dtype=np.float32) for a in env.possible_agents}
+
+    def episode():
+        env.reset(seed=4)
+        out = []
+        for _ in range(40):
+            obs, *_ = env.step(actions)
+            out.append(np.stack([obs[a] for a in env.possible_agents]))
+        return np.stack(out)
+
+    first = episode()
+    env.reset(seed=9)
+    for _ in range(15):
+        env.step(actions)
+    np.testing.assert_array_equal(episode(), first)
+
+
+def test_one_huge_row_does_not_loosen_the_test_of_the_others():
+    """A row with c = 1e7 (two robots almost on top of each other) once scaled the feasibility
+    tolerance of every row by 1 + max |c|, so constraint generation accepted a row violated by 0.5.
+    Each row is now checked against 1 + |c_r|, on the generation and the one-QP paths."""
+    n = 3
+    cons = PairConstraints(
+        np.array([0, 2]), np.array([1, -1]), np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([[-1.0, 0.0], [0.0, 0.0]]),
+        np.array([1e7, -0.5]),
+    )  # fmt: skip
+    reference, free, weights = np.zeros((n, 2)), np.full((n, 2), np.inf), np.ones((n, 2))
+    for all_rows_below in (0, 64):  # generation; one dense QP
+        for solver in ("auto", "clarabel"):
+            result = qp.solve_cbf_qp(weights, reference, cons, -free, free, solver, 1e6, all_rows_below=all_rows_below)
+            assert result.status == "optimal"
+            assert cons.residual(result.x)[1] >= -1e-6, (all_rows_below, solver)
+            np.testing.assert_allclose(result.x[2], [0.5, 0.0], atol=1e-6)
+
+
+def test_warm_start_is_a_bool():
+    with pytest.raises(ValueError, match="warm_start"):
+        replace(ShieldConfig(), warm_start=1)
