@@ -22,7 +22,7 @@ from .config import ShieldConfig
 from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
-from .qp import ActiveSetMemory, daqp_remembered, row_keys, solve_cbf_qp
+from .qp import WARM_ALL_ROWS_BELOW, ActiveSetMemory, daqp_remembered, row_keys, solve_cbf_qp
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
@@ -207,7 +207,7 @@ class CascadedCBFShield:
         if cfg.mode == "decentralized":
             return self._decentralized(states, u_nominal, rows, bounds, t0)
         n = states.shape[0]
-        if kernels.ENABLED and len(rows) < SMALL_ROWS and n < cfg.dense_below and cfg.solver in ("auto", "daqp"):
+        if kernels.ENABLED and n < cfg.dense_below and cfg.solver in ("auto", "daqp") and self._small(len(rows), n):
             return self._cascade_small(states, u_nominal, rows, bounds, t0)
         t_rows = time.perf_counter()
         keys = self._keys(rows, n)
@@ -230,6 +230,14 @@ class CascadedCBFShield:
             (qp1_status, qp1_slack, qp2_status, qp2_slack),
             (t0, t_rows, t_qp1, t_fl, t_qp2),
         )
+
+    def _small(self, m: int, n: int) -> bool:
+        """Whether every QP of this call is one dense daqp problem: few rows, or (as in ``qp.solve_cbf_qp``)
+        few enough rows x robots while the shield remembers an active set to start from."""
+        if m < SMALL_ROWS:
+            return True
+        memory = self._memory[0] if self.config.mode == "cascaded" else self._memory[1]
+        return memory is not None and memory.n == n and m * n < WARM_ALL_ROWS_BELOW
 
     def _cascade_small(self, states, u_nominal, rows, bounds, t0):
         """``_cascade`` for a small swarm: each QP is one dense daqp problem, built and checked by

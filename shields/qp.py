@@ -36,8 +36,9 @@ FEASIBILITY_TOL = 1e-6  # accepted violation of a returned solution, row r's rel
 AUTO_SPARSE_ABOVE = 60_000
 AUTO_SPARSE_ABOVE_WARM = 200_000  # the same for warm-started daqp (N = 100 crossings: median 7.4 -> 5.2 ms)
 # with a remembered active set (ActiveSetMemory), a QP with fewer rows x robots than this is solved with
-# every row in one warm-started daqp call instead of by constraint generation
-WARM_ALL_ROWS_BELOW = int(__import__("os").environ.get("WARM_ALL", "20000"))
+# every row in one warm-started daqp call instead of by constraint generation (measured on antipodal
+# rollouts, median call: N = 20 (190 rows) 236 -> 176 us; N = 30 (435 rows) 330 -> 359 us, so not there)
+WARM_ALL_ROWS_BELOW = 8_000
 GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0: cold start)
 GROUP_ROBOTS = 64  # robots per daqp call when independent clusters are packed together
 # the backend "auto" sends large QPs to, with CSC matrices: piqp (sparse proximal interior point)
