@@ -117,6 +117,16 @@ NOMINALS = {
 
 
 @dataclass(frozen=True)
+class Window:
+    """Consecutive rollout states, as a control loop meets them: step 0 primes the shield, 1.. are timed."""
+
+    states: np.ndarray  # (L + 1, N, 4)
+    u_nominal: np.ndarray  # (L + 1, N, 2)
+    obstacles: np.ndarray | None
+    source: str  # "<scenario> seed <s> steps <t0>-<t1>"
+
+
+@dataclass(frozen=True)
 class Pool:
     """Active samples of one swarm size and how often the rollout states needed a solver at all."""
 
@@ -125,6 +135,11 @@ class Pool:
     checked: int  # rollout states examined
     active: int  # of which QP1 or QP2 (cascaded) hit the solver
     nominal: str = "pd"  # a key of NOMINALS
+    windows: tuple[Window, ...] = ()  # consecutive states that start at some of the samples
+
+
+# windows per pool and timed steps per window (full run; --quick takes a quarter of the windows)
+WINDOWS = {6: (8, 25), 20: (8, 25), 100: (4, 10)}
 
 
 def sample_pool(n: int, size: int, quick: bool = False, nominal: str = "pd") -> Pool:
@@ -140,7 +155,7 @@ def sample_pool(n: int, size: int, quick: bool = False, nominal: str = "pd") -> 
         steps, seeds = (_QUICK_STEPS_SATURATED if saturated else _QUICK_STEPS)[n], seeds[:1]
     config = ShieldConfig()
     shield = CascadedCBFShield(config)
-    active, checked = [], 0
+    active, checked, where = [], 0, []
     for name in names:
         for seed in seeds:
             scenario = make_scenario(name, np.random.default_rng(seed), n)
@@ -155,10 +170,19 @@ def sample_pool(n: int, size: int, quick: bool = False, nominal: str = "pd") -> 
                 checked += 1
                 if any(p.uses_solver for p in layer_problems(shield, sample).values()):
                     active.append(sample)
+                    where.append((traj, obstacles, f"{name} seed {seed}", t))
     if not active:
         raise RuntimeError(f"no rollout state at N={n} made a QP active; the benchmark would time shortcuts only")
     keep = np.unique(np.linspace(0, len(active) - 1, min(size, len(active))).round().astype(int))
-    return Pool(n, [active[k] for k in keep], checked, len(active), nominal)
+    count, length = WINDOWS[n]
+    count = max(1, count // 4) if quick else count
+    windows = []
+    for k in keep[:: max(1, len(keep) // count)][:count]:  # windows start at evenly spread samples
+        traj, obstacles, source, t = where[k]
+        t0 = max(min(t, steps - length) - 1, 0)  # the priming step, then `length` timed ones
+        span = slice(t0, t0 + length + 1)
+        windows.append(Window(traj.states[span], traj.nominal[span], obstacles, f"{source} steps {t0}-{t0 + length}"))
+    return Pool(n, [active[k] for k in keep], checked, len(active), nominal, tuple(windows))
 
 
 def percentiles(values) -> tuple[float, float]:

@@ -16,7 +16,7 @@ from .common import Pool, markdown_table, progress
 
 def profile(pool: Pool, calls: int) -> pstats.Stats:
     """Profile ``calls`` filter calls cycling over the pool's states."""
-    shield = CascadedCBFShield(ShieldConfig(mode="cascaded"))
+    shield = CascadedCBFShield(ShieldConfig(mode="cascaded", warm_start=False))
     samples = pool.samples
     for s in samples:  # warm-up outside the profile
         shield.filter(s.states, s.u_nominal, s.obstacles)

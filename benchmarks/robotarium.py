@@ -39,9 +39,12 @@ def robotarium_available() -> bool:
 class Comparison:
     n: int
     nominal: str  # a key of common.NOMINALS
-    calls: int  # timed calls per contender
-    ours: dict[str, float]  # mode -> median call [s]
-    robotarium: float  # median call [s]
+    calls: int  # timed calls per contender, independent calls
+    ours: dict[str, float]  # mode -> median independent call [s] (warm_start=False: nothing carried over)
+    robotarium: float  # median call [s], same states
+    loop_calls: int = 0  # timed calls per contender in the control loop
+    loop: dict[str, float] | None = None  # mode -> median call [s] on consecutive states, warm-started
+    loop_robotarium: float = float("nan")  # median call [s] on the same consecutive states
 
 
 def _robotarium_inputs(states: np.ndarray, u_nominal: np.ndarray, dt: float, si_to_uni):
@@ -52,41 +55,75 @@ def _robotarium_inputs(states: np.ndarray, u_nominal: np.ndarray, dt: float, si_
     return poses, si_to_uni(velocity, poses)
 
 
-def compare(pool: Pool, repeats: int) -> Comparison:
+def compare(pool: Pool, repeats: int, loop_repeats: int = 1) -> Comparison:
+    """Independent calls on the pool's samples, then a control loop over its windows, alternating
+    ours and Robotarium's per state.
+
+    Independent calls use ``warm_start=False``, so repeating a state cannot warm-start from itself.
+    In the loop each window is run in order by a warm-starting shield, reset and primed with the
+    step before the window (as the loop's previous call would have), ``loop_repeats`` times.
+    """
     from rps.utilities.barrier_certificates import create_unicycle_barrier_certificate
     from rps.utilities.transformations import create_si_to_uni_mapping
 
     config = ShieldConfig()
-    shields = {mode: CascadedCBFShield(ShieldConfig(mode=mode)) for mode in MODES}
+    cold = {mode: CascadedCBFShield(ShieldConfig(mode=mode, warm_start=False)) for mode in MODES}
+    warm = {mode: CascadedCBFShield(ShieldConfig(mode=mode)) for mode in MODES}
     # safety_radius: centre distance D_s, as ours; the certificate adds its projection distance itself
     certificate = create_unicycle_barrier_certificate(
         safety_radius=config.safe_distance, projection_distance=PROJECTION_DISTANCE
     )
     si_to_uni, _ = create_si_to_uni_mapping(projection_distance=PROJECTION_DISTANCE)
+
+    def theirs(states, u_nominal):
+        poses, dxu = _robotarium_inputs(states, u_nominal, config.dt, si_to_uni)
+        return lambda: certificate(dxu.copy(), poses)
+
+    def timed(calls, times):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - t0)
+
     times: dict[str, list[float]] = {**{m: [] for m in MODES}, "robotarium": []}
     for sample in pool.samples:
-        poses, dxu = _robotarium_inputs(sample.states, sample.u_nominal, config.dt, si_to_uni)
         calls = {
-            **{m: (lambda s=shields[m], x=sample: s.filter(x.states, x.u_nominal, x.obstacles)) for m in MODES},
-            "robotarium": lambda p=poses, d=dxu: certificate(d.copy(), p),
+            **{m: (lambda s=cold[m], x=sample: s.filter(x.states, x.u_nominal, x.obstacles)) for m in MODES},
+            "robotarium": theirs(sample.states, sample.u_nominal),
         }
         for call in calls.values():  # warm-up
             call()
         gc.disable()
         try:
             for _ in range(repeats):
-                for name, call in calls.items():
-                    t0 = time.perf_counter()
-                    call()
-                    times[name].append(time.perf_counter() - t0)
+                timed(calls, times)
         finally:
             gc.enable()
+    loop: dict[str, list[float]] = {**{m: [] for m in MODES}, "robotarium": []}
+    for window in pool.windows:
+        certificates = [theirs(s, u) for s, u in zip(window.states[1:], window.u_nominal[1:], strict=True)]
+        for _ in range(loop_repeats):
+            for shield in warm.values():
+                shield.reset()
+                shield.filter(window.states[0], window.u_nominal[0], window.obstacles)  # the loop's previous call
+            gc.disable()
+            try:
+                for t, certificate_call in enumerate(certificates, start=1):
+                    x, u, o = window.states[t], window.u_nominal[t], window.obstacles
+                    calls = {m: (lambda s=warm[m], x=x, u=u, o=o: s.filter(x, u, o)) for m in MODES}
+                    calls["robotarium"] = certificate_call
+                    timed(calls, loop)
+            finally:
+                gc.enable()
     return Comparison(
         pool.n,
         pool.nominal,
         len(times["robotarium"]),
         {m: float(np.median(times[m])) for m in MODES},
         float(np.median(times["robotarium"])),
+        len(loop["robotarium"]),
+        {m: float(np.median(loop[m])) for m in MODES} if loop["robotarium"] else None,
+        float(np.median(loop["robotarium"])) if loop["robotarium"] else float("nan"),
     )
 
 
@@ -99,9 +136,14 @@ def run(pool_sets: list[dict[int, Pool]], quick: bool = False) -> list[Compariso
     for pools in pool_sets:
         for n in SIZES:
             repeats = {6: 40, 20: 15, 100: 2}[n] // (4 if quick else 1) or 1
+            loop_repeats = {6: 8, 20: 4, 100: 1}[n] // (4 if quick else 1) or 1
             pool = pools[n]
-            progress(f"robotarium N={n} ({pool.nominal}): {len(pool.samples)} states x {repeats} alternating calls")
-            results.append(compare(pool, repeats))
+            steps = sum(w.states.shape[0] - 1 for w in pool.windows)
+            progress(
+                f"robotarium N={n} ({pool.nominal}): {len(pool.samples)} states x {repeats} alternating calls, "
+                f"then a control loop over {len(pool.windows)} windows ({steps} steps) x {loop_repeats}"
+            )
+            results.append(compare(pool, repeats, loop_repeats))
     return results
 
 
@@ -115,7 +157,7 @@ def table(results: list[Comparison]) -> str:
     header = [
         "N",
         "nominal",
-        "calls each",
+        "calls",
         "Robotarium [ms]",
         "ours cascaded [ms]",
         "ours fl_qp2 [ms]",
@@ -126,28 +168,39 @@ def table(results: list[Comparison]) -> str:
     ]
     body = []
     for r in results:
-        up = {m: r.robotarium / r.ours[m] for m in MODES}
-        target = TARGETS.get(r.n)
-        body.append(
-            [
-                r.n,
-                f"`{r.nominal}`",
-                r.calls,
-                _ms(r.robotarium),
-                _ms(r.ours["cascaded"]),
-                _ms(r.ours["fl_qp2"]),
-                f"{up['cascaded']:.1f}x",
-                f"{up['fl_qp2']:.1f}x",
-                f">= {target:.0f}x" if target else "-",
-                ("yes" if up["cascaded"] >= target else "**no**") if target else "-",
-            ]
-        )
+        for label, calls, theirs, ours in (
+            ("control loop", r.loop_calls, r.loop_robotarium, r.loop),
+            ("independent calls", r.calls, r.robotarium, r.ours),
+        ):
+            if ours is None:
+                continue
+            up = {m: theirs / ours[m] for m in MODES}
+            target = TARGETS.get(r.n)
+            body.append(
+                [
+                    r.n,
+                    f"`{r.nominal}`, {label}",
+                    calls,
+                    _ms(theirs),
+                    _ms(ours["cascaded"]),
+                    _ms(ours["fl_qp2"]),
+                    f"{up['cascaded']:.1f}x",
+                    f"{up['fl_qp2']:.1f}x",
+                    f">= {target:.0f}x" if target else "-",
+                    ("yes" if up["cascaded"] >= target else "**no**") if target else "-",
+                ]
+            )
     return "\n".join(
         [
             markdown_table(header, body),
             "",
             "Medians of the wall time around one call, alternating ours and Robotarium's on the same rollout "
-            "states (`common.sample_pool`: states where our QPs are active). Robotarium: "
+            "states (`common.sample_pool`: states where our QPs are active). **Control loop**: consecutive "
+            "states (`common.Window`), each window run in order by a shield with the default "
+            "`warm_start=True`, which starts each QP from the active set of its previous call, as it does "
+            "inside a control loop; the shield is reset and primed with the step before the window. "
+            "**Independent calls**: single states spread over the rollouts, `warm_start=False`, so nothing "
+            "carries over between calls. Robotarium's certificate keeps no state between calls. Robotarium: "
             "`create_unicycle_barrier_certificate(safety_radius=D_s, projection_distance=0.05)`, pairs only; "
             "ours: `CascadedCBFShield(ShieldConfig(mode=...)).filter` with default `solver='auto'`, pairs and "
             "the scene's obstacles, two QPs for `cascaded`. Nominal policies of the rollouts (the Robotarium "

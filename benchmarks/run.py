@@ -52,16 +52,22 @@ def summary(found: dict) -> str:
     """The issue's targets beside this run's ratios (only the suites that ran)."""
     rows = []
     for r in found.get("robotarium", []):
-        up = r.robotarium / r.ours["cascaded"]
         target = robotarium.TARGETS[r.n]
-        rows.append(
-            [
-                f"shield call vs Robotarium, N = {r.n}, nominal `{r.nominal}`",
-                f">= {target:.0f}x",
-                f"{up:.1f}x ({r.robotarium * 1e3:,.2f} ms vs {r.ours['cascaded'] * 1e3:,.3f} ms)",
-                "yes" if up >= target else "**no**",
-            ]
-        )
+        for label, theirs, ours in (
+            ("control loop", r.loop_robotarium, r.loop),
+            ("independent calls", r.robotarium, r.ours),
+        ):
+            if ours is None:
+                continue
+            up = theirs / ours["cascaded"]
+            rows.append(
+                [
+                    f"shield call vs Robotarium, N = {r.n}, nominal `{r.nominal}`, {label}",
+                    f">= {target:.0f}x",
+                    f"{up:.1f}x ({theirs * 1e3:,.2f} ms vs {ours['cascaded'] * 1e3:,.3f} ms)",
+                    "yes" if up >= target else "**no**",
+                ]
+            )
     by_n = {r.n: r for r in found.get("scale", [])}
     if 100 in by_n and 1000 in by_n:
         t100, t1000 = by_n[100].times["call"][0], by_n[1000].times["call"][0]

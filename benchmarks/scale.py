@@ -54,7 +54,7 @@ def run(quick: bool = False, mode: str = "cascaded") -> list[ScaleResult]:
     sizes = QUICK_SIZES if quick else SIZES
     seeds = (0,) if quick else (0, 1, 2)
     rounds = 2 if quick else 5
-    shield = CascadedCBFShield(ShieldConfig(mode=mode))
+    shield = CascadedCBFShield(ShieldConfig(mode=mode, warm_start=False))  # independent calls: a repeat is not warm
     scenes = {n: [scene(n, s, shield.config) for s in seeds] for n in sizes}
     samples = {n: {c: [] for c in COLUMNS} for n in sizes}
     rows = {n: [] for n in sizes}
@@ -103,7 +103,7 @@ def compare_modes(quick: bool = False, sizes=(100, 1000), modes=("cascaded", "de
     alternating per state (same scenes as ``run``)."""
     seeds = (0,) if quick else (0, 1, 2)
     rounds = 2 if quick else 5
-    shields = {m: CascadedCBFShield(ShieldConfig(mode=m)) for m in modes}
+    shields = {m: CascadedCBFShield(ShieldConfig(mode=m, warm_start=False)) for m in modes}
     results = []
     for n in sizes:
         scenes = [scene(n, s, ShieldConfig()) for s in seeds]

@@ -32,7 +32,7 @@ class SpeedResult:
 
 def time_filter(pool: Pool, mode: str, repeats: int, solver: str = "auto") -> SpeedResult:
     """``repeats`` timed calls per sample after one warm-up call; garbage collection off while timing."""
-    shield = CascadedCBFShield(ShieldConfig(mode=mode, solver=solver))
+    shield = CascadedCBFShield(ShieldConfig(mode=mode, solver=solver, warm_start=False))  # independent calls
     samples = {c: [] for c in COLUMNS}
     hits = {"qp1": 0, "qp2": 0}
     n_rows = []

@@ -82,8 +82,12 @@ class CascadedCBFShield:
                 memory.clear()
 
     def _keys(self, rows, n: int):
-        """``qp.row_keys`` of the rows when the shield warm-starts, else None."""
-        return row_keys(rows.i, rows.j, n) if self.config.warm_start else None
+        """``qp.row_keys`` of the rows when the shield warm-starts this call, else None.
+
+        Not below ``SMALL_ROWS`` rows: there daqp needs a few iterations from a cold start, and
+        keeping the memory cost more than it saved (measured at N = 6: 56 -> 73 us per call).
+        """
+        return row_keys(rows.i, rows.j, n) if self.config.warm_start and len(rows) >= SMALL_ROWS else None
 
     def interaction_radius(self, states: np.ndarray) -> float:
         """Distance beyond which a pair row holds for every admissible input, so QP2 cannot need it.
@@ -212,7 +216,8 @@ class CascadedCBFShield:
         t_rows = time.perf_counter()
         keys = self._keys(rows, n)
         if cfg.mode == "cascaded":
-            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=self._memory[0], keys=keys)
+            memory = self._memory[0] if keys is not None else None
+            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=memory, keys=keys)
             u_qp1 = u_nominal if qp1.x is None else qp1.x
             qp1_status, qp1_slack = qp1.status, qp1.max_slack
         else:
@@ -250,7 +255,7 @@ class CascadedCBFShield:
         c = rows.drift + cfg.alpha_fn(rows.h)
         t_rows = time.perf_counter()
         keys = self._keys(rows, n)
-        memory1, memory2 = self._memory
+        memory1, memory2 = self._memory if keys is not None else (None, None)
         u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
         if cfg.mode == "cascaded":
             qp1_status = "optimal"

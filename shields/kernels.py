@@ -345,6 +345,109 @@ def components(i, j, n):
 
 
 @_jit
+def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel):
+    """The optimum of a guessed active set, and whether it is the QP's: a KKT test, not a solver.
+
+    QP: min 1/2 sum_k w_k (x_k - r_k)^2  s.t.  c + a . x_i + b . x_j >= 0 per row, lb <= x <= ub
+    (x = u.ravel(), as ``daqp_dense`` poses it). The guess (daqp's sense flags of the last call):
+    rows with a flag hold with equality, variables with a bound flag sit at that bound (3: lower,
+    1: upper). With those fixed, x = x0 + W^-1 A^T lam where (A W^-1 A^T) lam = -(c + A x0) over
+    the free variables, solved by Cholesky. x is the QP's optimum when the KKT conditions hold:
+    every row multiplier and bound multiplier has the right sign (within 1e-9 of its scale), and
+    ``max_violation(x) <= tol_rel`` (the acceptance test of every backend answer). Returns
+    (ok, x (2N,) clipped to the box, row flags of the rows that bind); ok False for a wrong guess,
+    a singular Gram matrix or more guessed rows than free variables (the caller then asks daqp).
+    """
+    nv, m = w.shape[0], c.shape[0]
+    x = r.copy()
+    free = np.ones(nv, dtype=np.bool_)
+    n_free = nv
+    for v in range(nv):
+        if bound_flags[v] == 3:
+            x[v], free[v] = lb[v], False
+        elif bound_flags[v] == 1:
+            x[v], free[v] = ub[v], False
+        n_free -= 0 if free[v] else 1
+    active = np.flatnonzero(row_flags)
+    k = active.shape[0]
+    flags = np.zeros(m, dtype=np.int32)
+    if k > n_free:
+        return False, x, flags
+    # each active row's (up to) 4 entries: variable index and coefficient, -1 where absent
+    var = np.full((k, 4), -1, dtype=np.int64)
+    coef = np.zeros((k, 4))
+    rhs = np.empty(k)
+    for p in range(k):
+        row = active[p]
+        value = c[row]
+        for d in range(2):
+            var[p, d], coef[p, d] = 2 * i[row] + d, a[row, d]
+            value += a[row, d] * x[2 * i[row] + d]
+            if j[row] >= 0:
+                var[p, 2 + d], coef[p, 2 + d] = 2 * j[row] + d, b[row, d]
+                value += b[row, d] * x[2 * j[row] + d]
+        rhs[p] = -value
+    gram = np.zeros((k, k))
+    for p in range(k):
+        for q in range(p + 1):
+            total = 0.0
+            for s in range(4):
+                v = var[p, s]
+                if v < 0 or not free[v]:
+                    continue
+                for t in range(4):
+                    if var[q, t] == v:
+                        total += coef[p, s] * coef[q, t] / w[v]
+            gram[p, q] = total
+    for p in range(k):  # Cholesky, lower triangle in place
+        for q in range(p):
+            total = gram[p, q]
+            for s in range(q):
+                total -= gram[p, s] * gram[q, s]
+            gram[p, q] = total / gram[q, q]
+        total = gram[p, p]
+        for s in range(p):
+            total -= gram[p, s] * gram[p, s]
+        if total <= 1e-12 * (1.0 + abs(gram[p, p])):
+            return False, x, flags
+        gram[p, p] = math.sqrt(total)
+    lam = rhs.copy()
+    for p in range(k):  # L y = rhs
+        for s in range(p):
+            lam[p] -= gram[p, s] * lam[s]
+        lam[p] /= gram[p, p]
+    for p in range(k - 1, -1, -1):  # L^T lam = y
+        for s in range(p + 1, k):
+            lam[p] -= gram[s, p] * lam[s]
+        lam[p] /= gram[p, p]
+    scale = 1.0
+    for p in range(k):
+        scale = max(scale, abs(lam[p]))
+    pull = np.zeros(nv)  # A^T lam
+    for p in range(k):
+        if lam[p] < -1e-9 * scale:
+            return False, x, flags
+        for s in range(4):
+            if var[p, s] >= 0:
+                pull[var[p, s]] += coef[p, s] * lam[p]
+    for v in range(nv):
+        if free[v]:
+            x[v] = r[v] + pull[v] / w[v]
+        else:  # the bound's multiplier: w (x - r) - (A^T lam)_v, >= 0 at a lower bound, <= 0 at an upper one
+            mu = w[v] * (x[v] - r[v]) - pull[v]
+            if (bound_flags[v] == 3 and mu < -1e-9 * scale) or (bound_flags[v] == 1 and mu > 1e-9 * scale):
+                return False, x, flags
+    if max_violation(i, j, a, b, c, x, lb, ub) > tol_rel:
+        return False, x, flags
+    for p in range(k):
+        if lam[p] > 0.0:
+            flags[active[p]] = 3  # daqp's ACTIVE | LOWER: the row's lower bound -c binds
+    for v in range(nv):
+        x[v] = min(max(x[v], lb[v]), ub[v])
+    return True, x, flags
+
+
+@_jit
 def max_violation(i, j, a, b, c, x, lb, ub):
     """Largest scaled row or bound violation of the flat solution x (2N,), 0 when feasible (``qp._violation``).
 
@@ -434,6 +537,20 @@ def warm_up() -> None:
     active_keys(keys, sense_flags(h, 1, 3))
     redundant_rows(rows_i, rows_j, a, b, h, lo, hi)
     components(rows_i, rows_j, 2)
+    certify(
+        rows_i,
+        rows_j,
+        a,
+        b,
+        h,
+        np.ones(4),
+        u.ravel(),
+        lo.ravel(),
+        hi.ravel(),
+        np.ones(2, dtype=np.int32),
+        np.zeros(4, dtype=np.int32),
+        1e-6,
+    )
     feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
     unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)
 

@@ -160,11 +160,21 @@ def daqp_remembered(i, j, a, b, c, w, r, lo, hi, n: int, memory: ActiveSetMemory
     """``_daqp_dense`` over every row, warm-started from ``memory`` (when given), which then holds
     this solve's active set (or nothing, when the solve failed). ``recalled``: what the caller
     already took from memory. Returns flat x or None.
+
+    Before daqp, ``kernels.certify`` tests whether the remembered active set is still the optimum's
+    (the KKT conditions of the QP with those rows and bounds held with equality): consecutive
+    control steps mostly keep it, and the test costs a few microseconds where daqp's set-up of
+    the dense problem costs some 30 (N = 20, 190 rows).
     """
     if memory is None:
         return _daqp_dense(i, j, a, b, c, w, r, lo, hi, n)[0]
     if recalled is None:
         recalled = memory.recall(keys, n)
+    if recalled is not None and kernels.ENABLED:  # the remembered set is often still exact: test it first
+        ok, x, flags = kernels.certify(i, j, a, b, c, w, r, lo, hi, recalled[0], recalled[1], FEASIBILITY_TOL)
+        if ok:
+            memory.store(keys, n, flags, recalled[1])
+            return x
     sense = None if recalled is None else np.concatenate((recalled[1], recalled[0]))
     x, lam = _daqp_dense(i, j, a, b, c, w, r, lo, hi, n, sense)
     if x is not None and lam is not None and lam.shape[0] == 2 * n + c.shape[0]:

@@ -37,10 +37,10 @@ def _count_iterations(monkeypatch):
 
 @pytest.mark.parametrize(
     "name, n, steps",
-    [("antipodal", 6, 200), ("antipodal", 20, 160), ("random", 8, 120), ("antipodal", 80, 50)],
+    [("antipodal", 12, 200), ("antipodal", 20, 160), ("random", 14, 120), ("antipodal", 80, 50)],
 )
 def test_warm_started_calls_give_the_independent_calls_answers(monkeypatch, name, n, steps):
-    """Along a rollout (small path, constraint generation with all pairs, obstacles, k-d tree
+    """Along a rollout (one dense QP per layer, constraint generation with all pairs, obstacles, k-d tree
     neighbours), a shield carrying its active sets returns what a fresh shield returns per call,
     with the same statuses, in fewer daqp iterations. The independent calls use daqp for every
     QP (exact, like the warm path; "auto" would give N = 80's first rounds to piqp, whose
@@ -94,6 +94,15 @@ def test_a_wrong_remembered_set_changes_nothing(monkeypatch):
     np.testing.assert_allclose(u, reference, atol=1e-6)
 
 
+def test_tiny_qps_are_not_warm_started():
+    """Below 64 rows daqp needs a few iterations cold, and the memory cost more than it saved."""
+    traj, _ = _trajectory("antipodal", 6, 150)
+    shield = CascadedCBFShield(ShieldConfig())
+    for t in range(150):
+        _, info = shield.filter(traj.states[t], traj.nominal[t])
+    assert info["qp1_status"] == "optimal" and all(memory.n == -1 for memory in shield._memory)
+
+
 def test_memory_belongs_to_one_swarm_size_and_reset_forgets_it():
     traj, _ = _trajectory("antipodal", 20, 110)
     shield = CascadedCBFShield(ShieldConfig())
@@ -101,9 +110,12 @@ def test_memory_belongs_to_one_swarm_size_and_reset_forgets_it():
     memory1, memory2 = shield._memory
     assert memory1.n == 20 and memory1.keys.shape[0] > 0
     assert memory1.recall(np.arange(5), 19) is None  # another swarm size: no guess
-    u6, _ = shield.filter(traj.states[100][:6], traj.nominal[100][:6])  # a 6-robot call in between
-    u6_cold, _ = CascadedCBFShield(ShieldConfig(warm_start=False)).filter(traj.states[100][:6], traj.nominal[100][:6])
-    np.testing.assert_allclose(u6, u6_cold, atol=1e-6)
+    part = slice(0, 14)  # a 14-robot call in between (91 rows: warm-started when remembered)
+    u14, _ = shield.filter(traj.states[100][part], traj.nominal[100][part])
+    cold = CascadedCBFShield(ShieldConfig(warm_start=False))
+    np.testing.assert_allclose(u14, cold.filter(traj.states[100][part], traj.nominal[100][part])[0], atol=1e-6)
+    u20, _ = shield.filter(traj.states[101], traj.nominal[101])  # back to 20: the 14-robot set is not guessed
+    np.testing.assert_allclose(u20, cold.filter(traj.states[101], traj.nominal[101])[0], atol=1e-6)
     shield.reset()
     assert memory1.n == memory2.n == -1 and memory1.keys.shape[0] == 0
     assert CascadedCBFShield(ShieldConfig(warm_start=False))._memory == (None, None)
@@ -152,3 +164,54 @@ def test_one_huge_row_does_not_loosen_the_test_of_the_others():
 def test_warm_start_is_a_bool():
     with pytest.raises(ValueError, match="warm_start"):
         replace(ShieldConfig(), warm_start=1)
+
+
+@pytest.mark.parametrize("layer", ["qp1", "qp2"])
+def test_certificate_accepts_the_true_active_set_and_rejects_wrong_ones(layer):
+    """kernels.certify against daqp on QP1 and QP2 (bounds included) of rollout states: given daqp's own
+    active set it returns daqp's optimum; missing a binding row, or guessing a row that should be
+    free, it refuses, so the caller asks daqp."""
+    from shields import kernels
+    from shields.barriers import double_integrator_constraints, unicycle_constraints
+    from shields.linearization import feedback_linearize
+    from shields.unicycle import input_bounds
+
+    if not kernels.ENABLED:
+        pytest.skip("the certificate is a compiled kernel")
+    traj, _ = _trajectory("antipodal", 20, 160)
+    config = ShieldConfig()
+    shield = CascadedCBFShield(ShieldConfig(warm_start=False))
+    checked = bounded = 0
+    for t in range(40, 160, 2):
+        states, u_nominal = traj.states[t], traj.nominal[t]
+        rows = shield._rows(states, None)
+        alpha_h = config.alpha_fn(rows.h)
+        if layer == "qp1":
+            cons, ref = double_integrator_constraints(rows, alpha_h), u_nominal
+            lo, hi, w = np.full((20, 2), -np.inf), np.full((20, 2), np.inf), np.ones(40)
+        else:  # QP2 of mode fl_qp2 (the FL of the nominal): rows bind there, after QP1 they seldom do
+            cons = unicycle_constraints(rows, states, alpha_h)
+            ref = feedback_linearize(states, u_nominal, config)
+            (lo, hi), w = input_bounds(states, config), np.tile(config.H, 20)
+        args = (cons.i, cons.j, cons.a, cons.b, cons.c, w, ref.ravel(), lo.ravel(), hi.ravel())
+        x, lam = qp._daqp_dense(*args, 20)
+        if x is None or not np.any(lam[40:]):
+            continue
+        rows_flags, bound_flags = qp._WarmStart.flags(lam[40:]), qp._WarmStart.flags(lam[:40])
+        ok, x_cert, flags = kernels.certify(*args, rows_flags, bound_flags, qp.FEASIBILITY_TOL)
+        assert ok, t
+        np.testing.assert_allclose(x_cert, x, atol=1e-9)
+        np.testing.assert_array_equal(flags != 0, rows_flags != 0)
+        missing = rows_flags.copy()
+        missing[np.argmax(np.abs(lam[40:]))] = 0  # the row with the largest multiplier left out
+        assert not kernels.certify(*args, missing, bound_flags, qp.FEASIBILITY_TOL)[0], t
+        extra = rows_flags.copy()
+        extra[np.argmax(cons.residual(x.reshape(20, 2)))] = 3  # the slackest row forced to equality
+        assert not kernels.certify(*args, extra, bound_flags, qp.FEASIBILITY_TOL)[0], t
+        if bound_flags.any():  # a bound held at the optimum: freeing it must be refused too
+            freed = bound_flags.copy()
+            freed[np.flatnonzero(bound_flags)[0]] = 0
+            assert not kernels.certify(*args, rows_flags, freed, qp.FEASIBILITY_TOL)[0], t
+            bounded += 1
+        checked += 1
+    assert checked >= 5 and (layer == "qp1" or bounded >= 3), (checked, bounded)

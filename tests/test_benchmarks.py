@@ -1,0 +1,40 @@
+"""A seeded slice of the benchmark suite: its control-loop windows are real consecutive states, and
+the Robotarium comparison and summary report both of its measurements."""
+
+import numpy as np
+import pytest
+
+from benchmarks import robotarium, run
+from benchmarks.common import sample_pool
+from safe_swarm_env import dynamics
+from shields import CascadedCBFShield, ShieldConfig
+
+
+@pytest.fixture(scope="module")
+def pool():
+    return sample_pool(6, 4, quick=True)
+
+
+def test_windows_are_consecutive_closed_loop_states(pool):
+    """Each window replays its rollout: the cascaded shield on step t and the exact dynamics give step t + 1."""
+    assert pool.windows and len(pool.samples) == 4
+    config = ShieldConfig()
+    shield = CascadedCBFShield(ShieldConfig(warm_start=False))
+    for window in pool.windows:
+        assert window.states.shape[0] == window.u_nominal.shape[0] == 25 + 1
+        for t in range(window.states.shape[0] - 1):
+            u, _ = shield.filter(window.states[t], window.u_nominal[t], window.obstacles)
+            np.testing.assert_allclose(dynamics.step(window.states[t], u, config.dt), window.states[t + 1], atol=1e-9)
+
+
+def test_robotarium_comparison_reports_loop_and_independent_calls(pool):
+    if not robotarium.robotarium_available():
+        pytest.skip("robotarium-python-simulator not installed (the bench extra)")
+    result = robotarium.compare(pool, repeats=1, loop_repeats=1)
+    assert result.calls == len(pool.samples)
+    assert result.loop_calls == sum(w.states.shape[0] - 1 for w in pool.windows)
+    for value in (result.robotarium, result.loop_robotarium, *result.ours.values(), *result.loop.values()):
+        assert np.isfinite(value) and value > 0
+    text = run.summary({"robotarium": [result]})
+    assert "N = 6, nominal `pd`, control loop" in text and "N = 6, nominal `pd`, independent calls" in text
+    assert "control loop" in robotarium.table([result]) and "independent calls" in robotarium.table([result])
