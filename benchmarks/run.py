@@ -1,9 +1,9 @@
 """One entry point: ``python -m benchmarks.run [--quick] [--only SUITE ...]`` writes every table.
 
 Suites, each a Markdown file in benchmarks/results/: shield_speed (one filter call per layer),
-solvers (every qpsolvers backend on QP1/QP2), profile (N = 6 under cProfile), robotarium (vs the
-Robotarium unicycle barrier certificate, N = 6, 20, 100), scale (N = 10 ... 1000 at 1 robot / m^2, and
-modes.md: decentralized against centralized cascaded at N = 100 and 1000),
+solvers (every qpsolvers backend on QP1/QP2), profile (cProfile: N = 6, and N = 20 and 100 in the
+control loop), robotarium (vs the Robotarium unicycle barrier certificate, N = 6, 20, 100), scale
+(N = 10 ... 1000 at 1 robot / m^2, and modes.md: decentralized against centralized cascaded at N = 100 and 1000),
 env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6). Then
 summary.md: the issue's targets beside the measured ratios. Tables go to stdout, progress to stderr.
 Reference tools are optional (``pip install robotarium-python-simulator mpe2`` and ``vmas``);
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
         backends = solvers.run(pools, quick)
         write("solvers.md", "QP backends on the shield's QP1 and QP2", solvers.table(backends), quick)
     if "profile" in only:
-        write("profile.md", "Profile: cascaded filter at N = 6", profile_shield.run(pools[6], quick), quick)
+        write("profile.md", "Profile: cascaded filter calls", profile_shield.run(pools, quick), quick)
     if "robotarium" in only:
         saturated = {n: sample_pool(n, sizes[n], quick, nominal="pd_saturated") for n in SIZES}
         found["robotarium"] = robotarium.run([pools, saturated], quick)
