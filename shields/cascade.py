@@ -55,6 +55,8 @@ def _weights(H: tuple[float, float], n: int) -> np.ndarray:
 
 def _distance(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Per-robot Euclidean distance (N,) between two input arrays (N, 2)."""
+    if kernels.ENABLED:
+        return kernels.row_distance(u, v)
     d = u - v
     return np.hypot(d[:, 0], d[:, 1])
 
@@ -421,7 +423,9 @@ class CascadedCBFShield:
         return {
             "min_barrier": float(rows.h.min(initial=np.inf)),
             "barrier_values": rows.h,
-            "barrier_pairs": np.column_stack((rows.i, rows.j)),
+            "barrier_pairs": kernels.pair_columns(rows.i, rows.j)
+            if kernels.ENABLED
+            else np.column_stack((rows.i, rows.j)),
             "qp1_status": qp1_status,
             "qp2_status": qp2_status,
             "qp1_slack": qp1_slack,

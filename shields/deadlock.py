@@ -54,7 +54,9 @@ class DeadlockResolver:
         return self.shield.config
 
     def reset(self) -> None:
+        """Clear the stall and detour timers, and the wrapped shield's warm-start memory."""
         self._stalled = self._detour = None
+        self.shield.reset()
 
     def filter(self, states, u_nominal, obstacles=None) -> tuple[np.ndarray, dict]:
         states = np.asarray(states, dtype=float)

@@ -387,39 +387,65 @@ def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel):
                 var[p, 2 + d], coef[p, 2 + d] = 2 * j[row] + d, b[row, d]
                 value += b[row, d] * x[2 * j[row] + d]
         rhs[p] = -value
-    gram = np.zeros((k, k))
+    # Gram matrix A W^-1 A^T over the free variables: two rows meet only at a robot they share, so
+    # it is summed robot by robot over the (row, slot) entries of each robot (counting sort)
+    n_robots = nv // 2
+    start = np.zeros(n_robots + 1, dtype=np.int64)
     for p in range(k):
-        for q in range(p + 1):
-            total = 0.0
-            for s in range(4):
-                v = var[p, s]
-                if v < 0 or not free[v]:
-                    continue
-                for t in range(4):
-                    if var[q, t] == v:
-                        total += coef[p, s] * coef[q, t] / w[v]
-            gram[p, q] = total
-    for p in range(k):  # Cholesky, lower triangle in place
+        for s in (0, 2):
+            if var[p, s] >= 0:
+                start[var[p, s] // 2 + 1] += 1
+    for robot in range(n_robots):
+        start[robot + 1] += start[robot]
+    fill = start[:-1].copy()
+    entry_row = np.empty(start[n_robots], dtype=np.int64)
+    entry_slot = np.empty(start[n_robots], dtype=np.int64)
+    for p in range(k):
+        for s in (0, 2):
+            if var[p, s] >= 0:
+                robot = var[p, s] // 2
+                entry_row[fill[robot]], entry_slot[fill[robot]] = p, s
+                fill[robot] += 1
+    gram = np.zeros((k, k))
+    for robot in range(n_robots):
+        for e in range(start[robot], start[robot + 1]):
+            p, s = entry_row[e], entry_slot[e]
+            for f in range(start[robot], e + 1):
+                q, t = entry_row[f], entry_slot[f]
+                total = 0.0
+                for d in range(2):
+                    v = 2 * robot + d
+                    if free[v]:
+                        total += coef[p, s + d] * coef[q, t + d] / w[v]
+                gram[max(p, q), min(p, q)] += total
+    first = np.empty(k, dtype=np.int64)  # each row's first non-zero column: Cholesky keeps this envelope
+    for p in range(k):
+        first[p] = p
         for q in range(p):
+            if gram[p, q] != 0.0:
+                first[p] = q
+                break
+    for p in range(k):  # Cholesky, lower triangle in place, inside the envelope
+        for q in range(first[p], p):
             total = gram[p, q]
-            for s in range(q):
+            for s in range(max(first[p], first[q]), q):
                 total -= gram[p, s] * gram[q, s]
             gram[p, q] = total / gram[q, q]
         total = gram[p, p]
-        for s in range(p):
+        for s in range(first[p], p):
             total -= gram[p, s] * gram[p, s]
         if total <= 1e-12 * (1.0 + abs(gram[p, p])):
             return False, x, flags
         gram[p, p] = math.sqrt(total)
     lam = rhs.copy()
     for p in range(k):  # L y = rhs
-        for s in range(p):
+        for s in range(first[p], p):
             lam[p] -= gram[p, s] * lam[s]
         lam[p] /= gram[p, p]
     for p in range(k - 1, -1, -1):  # L^T lam = y
-        for s in range(p + 1, k):
-            lam[p] -= gram[s, p] * lam[s]
         lam[p] /= gram[p, p]
+        for s in range(first[p], p):
+            lam[s] -= gram[p, s] * lam[p]
     scale = 1.0
     for p in range(k):
         scale = max(scale, abs(lam[p]))
@@ -445,6 +471,24 @@ def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel):
     for v in range(nv):
         x[v] = min(max(x[v], lb[v]), ub[v])
     return True, x, flags
+
+
+@_jit
+def row_distance(u, v):
+    """``cascade._distance``: per-robot Euclidean distance (N,) between two input arrays (N, 2)."""
+    out = np.empty(u.shape[0])
+    for k in range(u.shape[0]):
+        out[k] = math.sqrt((u[k, 0] - v[k, 0]) ** 2 + (u[k, 1] - v[k, 1]) ** 2)
+    return out
+
+
+@_jit
+def pair_columns(i, j):
+    """``np.column_stack((i, j))`` (M, 2) of two index arrays."""
+    out = np.empty((i.shape[0], 2), dtype=np.int64)
+    for r in range(i.shape[0]):
+        out[r, 0], out[r, 1] = i[r], j[r]
+    return out
 
 
 @_jit
@@ -537,6 +581,8 @@ def warm_up() -> None:
     active_keys(keys, sense_flags(h, 1, 3))
     redundant_rows(rows_i, rows_j, a, b, h, lo, hi)
     components(rows_i, rows_j, 2)
+    row_distance(u, u)
+    pair_columns(rows_i, rows_j)
     certify(
         rows_i,
         rows_j,

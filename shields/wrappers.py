@@ -39,6 +39,10 @@ class ShieldedPolicy:
     def config(self) -> ShieldConfig:
         return self.shield.config
 
+    def reset(self) -> None:
+        """Forget the shield's warm-start memory (``CascadedCBFShield.reset``), e.g. between episodes."""
+        self.shield.reset()
+
     def __call__(self, states: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:
         obstacles = obstacles if obstacles is not None else self.obstacles
         u, self.last_info = self.shield.filter(states, self.policy(states), obstacles)

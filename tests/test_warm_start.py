@@ -215,3 +215,17 @@ def test_certificate_accepts_the_true_active_set_and_rejects_wrong_ones(layer):
             bounded += 1
         checked += 1
     assert checked >= 5 and (layer == "qp1" or bounded >= 3), (checked, bounded)
+
+
+def test_wrappers_reset_the_shield_they_hold():
+    from shields import DeadlockResolver, ShieldedPolicy
+
+    traj, _ = _trajectory("antipodal", 20, 110)
+    resolver = DeadlockResolver(CascadedCBFShield(ShieldConfig()))
+    policy = ShieldedPolicy(lambda states: traj.nominal[100])
+    resolver.filter(traj.states[100], traj.nominal[100])
+    policy(traj.states[100])
+    assert resolver.shield._memory[0].n == 20 and policy.shield._memory[0].n == 20
+    resolver.reset()
+    policy.reset()
+    assert resolver.shield._memory[0].n == -1 and policy.shield._memory[0].n == -1
