@@ -345,18 +345,12 @@ def components(i, j, n):
 
 
 @_jit
-def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel):
-    """The optimum of a guessed active set, and whether it is the QP's: a KKT test, not a solver.
-
-    QP: min 1/2 sum_k w_k (x_k - r_k)^2  s.t.  c + a . x_i + b . x_j >= 0 per row, lb <= x <= ub
-    (x = u.ravel(), as ``daqp_dense`` poses it). The guess (daqp's sense flags of the last call):
-    rows with a flag hold with equality, variables with a bound flag sit at that bound (3: lower,
-    1: upper). With those fixed, x = x0 + W^-1 A^T lam where (A W^-1 A^T) lam = -(c + A x0) over
-    the free variables, solved by Cholesky. x is the QP's optimum when the KKT conditions hold:
-    every row multiplier and bound multiplier has the right sign (within 1e-9 of its scale), and
-    ``max_violation(x) <= tol_rel`` (the acceptance test of every backend answer). Returns
-    (ok, x (2N,) clipped to the box, row flags of the rows that bind); ok False for a wrong guess,
-    a singular Gram matrix or more guessed rows than free variables (the caller then asks daqp).
+def _equality_point(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags):
+    """``certify``'s step: the optimum with the flagged rows held with equality and the flagged variables
+    at their bounds (3: lower, 1: upper). x = x0 + W^-1 A^T lam over the free variables, with
+    (A W^-1 A^T) lam = -(c + A x0) solved by Cholesky. Returns (solved, x, row multipliers (M,),
+    bound multipliers (2N,): w (x - r) - (A^T lam)_v, 0 for a free variable, and the multipliers' scale);
+    solved False for a singular Gram matrix or more rows than free variables.
     """
     nv, m = w.shape[0], c.shape[0]
     x = r.copy()
@@ -370,9 +364,9 @@ def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel):
         n_free -= 0 if free[v] else 1
     active = np.flatnonzero(row_flags)
     k = active.shape[0]
-    flags = np.zeros(m, dtype=np.int32)
+    lam_rows, mu = np.zeros(m), np.zeros(nv)
     if k > n_free:
-        return False, x, flags
+        return False, x, lam_rows, mu, 1.0
     # each active row's (up to) 4 entries: variable index and coefficient, -1 where absent
     var = np.full((k, 4), -1, dtype=np.int64)
     coef = np.zeros((k, 4))
@@ -435,7 +429,7 @@ def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel):
         for s in range(first[p], p):
             total -= gram[p, s] * gram[p, s]
         if total <= 1e-12 * (1.0 + abs(gram[p, p])):
-            return False, x, flags
+            return False, x, lam_rows, mu, 1.0
         gram[p, p] = math.sqrt(total)
     lam = rhs.copy()
     for p in range(k):  # L y = rhs
@@ -451,26 +445,65 @@ def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel):
         scale = max(scale, abs(lam[p]))
     pull = np.zeros(nv)  # A^T lam
     for p in range(k):
-        if lam[p] < -1e-9 * scale:
-            return False, x, flags
+        lam_rows[active[p]] = lam[p]
         for s in range(4):
             if var[p, s] >= 0:
                 pull[var[p, s]] += coef[p, s] * lam[p]
     for v in range(nv):
         if free[v]:
             x[v] = r[v] + pull[v] / w[v]
-        else:  # the bound's multiplier: w (x - r) - (A^T lam)_v, >= 0 at a lower bound, <= 0 at an upper one
-            mu = w[v] * (x[v] - r[v]) - pull[v]
-            if (bound_flags[v] == 3 and mu < -1e-9 * scale) or (bound_flags[v] == 1 and mu > 1e-9 * scale):
-                return False, x, flags
-    if max_violation(i, j, a, b, c, x, lb, ub) > tol_rel:
-        return False, x, flags
-    for p in range(k):
-        if lam[p] > 0.0:
-            flags[active[p]] = 3  # daqp's ACTIVE | LOWER: the row's lower bound -c binds
-    for v in range(nv):
-        x[v] = min(max(x[v], lb[v]), ub[v])
-    return True, x, flags
+        else:
+            mu[v] = w[v] * (x[v] - r[v]) - pull[v]
+    return True, x, lam_rows, mu, scale
+
+
+@_jit
+def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel, repairs):
+    """The optimum of a guessed active set, and whether it is the QP's: a KKT test with at most
+    ``repairs`` corrections of the guess, never a replacement for the solver.
+
+    QP: min 1/2 sum_k w_k (x_k - r_k)^2  s.t.  c + a . x_i + b . x_j >= 0 per row, lb <= x <= ub
+    (x = u.ravel(), as ``daqp_dense`` poses it). The guess (daqp's sense flags of the last call):
+    rows with a flag hold with equality, variables with a bound flag sit at their bound (3: lower,
+    1: upper). ``_equality_point`` gives that set's optimum; it is the QP's optimum when the KKT
+    conditions hold: every row and bound multiplier has the right sign (within 1e-9 of their
+    scale) and ``max_violation(x) <= tol_rel`` (the acceptance test of every backend answer).
+    Consecutive control steps mostly change the set by a row or a bound, so a failed test is
+    corrected up to ``repairs`` times: first every wrong-sign row or bound is released, else every
+    violated row or bound is added. Returns (ok, x (2N,) clipped to the box, row flags, bound
+    flags); ok False means the caller asks daqp.
+    """
+    m, nv = c.shape[0], w.shape[0]
+    rows, bounds = row_flags.copy(), bound_flags.copy()
+    for _ in range(repairs + 1):
+        solved, x, lam, mu, scale = _equality_point(i, j, a, b, c, w, r, lb, ub, rows, bounds)
+        if not solved:
+            break
+        wrong = False
+        for row in range(m):
+            if rows[row] != 0 and lam[row] < -1e-9 * scale:
+                rows[row], wrong = 0, True
+        for v in range(nv):
+            if (bounds[v] == 3 and mu[v] < -1e-9 * scale) or (bounds[v] == 1 and mu[v] > 1e-9 * scale):
+                bounds[v], wrong = 0, True
+        if wrong:
+            continue
+        if max_violation(i, j, a, b, c, x, lb, ub) <= tol_rel:
+            for row in range(m):
+                rows[row] = 3 if lam[row] > 0.0 else 0  # daqp's ACTIVE | LOWER: the row's lower bound -c binds
+            for v in range(nv):
+                x[v] = min(max(x[v], lb[v]), ub[v])
+            return True, x, rows, bounds
+        residual = pair_residual(i, j, a, b, c, x.reshape(-1, 2))
+        for row in range(m):
+            if -residual[row] / (1.0 + abs(c[row])) > tol_rel:
+                rows[row] = 3
+        for v in range(nv):
+            if np.isfinite(lb[v]) and (lb[v] - x[v]) / (1.0 + abs(lb[v])) > tol_rel:
+                bounds[v] = 3
+            elif np.isfinite(ub[v]) and (x[v] - ub[v]) / (1.0 + abs(ub[v])) > tol_rel:
+                bounds[v] = 1
+    return False, r.copy(), rows, bounds
 
 
 @_jit
@@ -583,20 +616,8 @@ def warm_up() -> None:
     components(rows_i, rows_j, 2)
     row_distance(u, u)
     pair_columns(rows_i, rows_j)
-    certify(
-        rows_i,
-        rows_j,
-        a,
-        b,
-        h,
-        np.ones(4),
-        u.ravel(),
-        lo.ravel(),
-        hi.ravel(),
-        np.ones(2, dtype=np.int32),
-        np.zeros(4, dtype=np.int32),
-        1e-6,
-    )
+    flags, box = np.ones(2, dtype=np.int32), np.zeros(4, dtype=np.int32)
+    certify(rows_i, rows_j, a, b, h, np.ones(4), u.ravel(), lo.ravel(), hi.ravel(), flags, box, 1e-6, 2)
     feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
     unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)
 

@@ -39,6 +39,9 @@ AUTO_SPARSE_ABOVE_WARM = 200_000  # the same for warm-started daqp (N = 100 cros
 # every row in one warm-started daqp call instead of by constraint generation (measured on antipodal
 # rollouts, median call: N = 20 (190 rows) 236 -> 176 us; N = 30 (435 rows) 330 -> 359 us, so not there)
 WARM_ALL_ROWS_BELOW = 8_000
+# corrections of a remembered active set that fails its KKT test before daqp is asked (kernels.certify);
+# measured on the N = 20 control-loop windows, median call: 0 -> 98 us, 1 -> 69, 2 -> 65, 3 -> 66
+CERTIFY_REPAIRS = 2
 GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0: cold start)
 GROUP_ROBOTS = 64  # robots per daqp call when independent clusters are packed together
 # the backend "auto" sends large QPs to, with CSC matrices: piqp (sparse proximal interior point)
@@ -162,18 +165,21 @@ def daqp_remembered(i, j, a, b, c, w, r, lo, hi, n: int, memory: ActiveSetMemory
     already took from memory. Returns flat x or None.
 
     Before daqp, ``kernels.certify`` tests whether the remembered active set is still the optimum's
-    (the KKT conditions of the QP with those rows and bounds held with equality): consecutive
-    control steps mostly keep it, and the test costs a few microseconds where daqp's set-up of
-    the dense problem costs some 30 (N = 20, 190 rows).
+    (the KKT conditions of the QP with those rows and bounds held with equality), correcting it up
+    to ``CERTIFY_REPAIRS`` times: consecutive control steps mostly keep it or change it by a row or
+    a bound, and each test costs about 9 us where daqp's set-up of the dense problem costs some 30
+    (N = 20, 190 rows). Only a set that passes is used; anything else goes to daqp.
     """
     if memory is None:
         return _daqp_dense(i, j, a, b, c, w, r, lo, hi, n)[0]
     if recalled is None:
         recalled = memory.recall(keys, n)
     if recalled is not None and kernels.ENABLED:  # the remembered set is often still exact: test it first
-        ok, x, flags = kernels.certify(i, j, a, b, c, w, r, lo, hi, recalled[0], recalled[1], FEASIBILITY_TOL)
+        ok, x, flags, bounds = kernels.certify(
+            i, j, a, b, c, w, r, lo, hi, recalled[0], recalled[1], FEASIBILITY_TOL, CERTIFY_REPAIRS
+        )
         if ok:
-            memory.store(keys, n, flags, recalled[1])
+            memory.store(keys, n, flags, bounds)
             return x
     sense = None if recalled is None else np.concatenate((recalled[1], recalled[0]))
     x, lam = _daqp_dense(i, j, a, b, c, w, r, lo, hi, n, sense)

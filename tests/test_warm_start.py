@@ -169,8 +169,9 @@ def test_warm_start_is_a_bool():
 @pytest.mark.parametrize("layer", ["qp1", "qp2"])
 def test_certificate_accepts_the_true_active_set_and_rejects_wrong_ones(layer):
     """kernels.certify against daqp on QP1 and QP2 (bounds included) of rollout states: given daqp's own
-    active set it returns daqp's optimum; missing a binding row, or guessing a row that should be
-    free, it refuses, so the caller asks daqp."""
+    active set it returns daqp's optimum; missing a binding row, guessing a row that should be
+    free or freeing a bound that binds, it refuses without corrections; with two it returns daqp's
+    optimum or refuses (the caller then asks daqp), and repairs some previous-step sets that fail."""
     from shields import kernels
     from shields.barriers import double_integrator_constraints, unicycle_constraints
     from shields.linearization import feedback_linearize
@@ -181,8 +182,9 @@ def test_certificate_accepts_the_true_active_set_and_rejects_wrong_ones(layer):
     traj, _ = _trajectory("antipodal", 20, 160)
     config = ShieldConfig()
     shield = CascadedCBFShield(ShieldConfig(warm_start=False))
-    checked = bounded = 0
-    for t in range(40, 160, 2):
+    checked = bounded = repaired = tried = 0
+    previous = None
+    for t in range(40, 160):
         states, u_nominal = traj.states[t], traj.nominal[t]
         rows = shield._rows(states, None)
         alpha_h = config.alpha_fn(rows.h)
@@ -196,25 +198,43 @@ def test_certificate_accepts_the_true_active_set_and_rejects_wrong_ones(layer):
         args = (cons.i, cons.j, cons.a, cons.b, cons.c, w, ref.ravel(), lo.ravel(), hi.ravel())
         x, lam = qp._daqp_dense(*args, 20)
         if x is None or not np.any(lam[40:]):
+            previous = None
             continue
         rows_flags, bound_flags = qp._WarmStart.flags(lam[40:]), qp._WarmStart.flags(lam[:40])
-        ok, x_cert, flags = kernels.certify(*args, rows_flags, bound_flags, qp.FEASIBILITY_TOL)
+        ok, x_cert, flags, _ = kernels.certify(*args, rows_flags, bound_flags, qp.FEASIBILITY_TOL, 0)
         assert ok, t
         np.testing.assert_allclose(x_cert, x, atol=1e-9)
         np.testing.assert_array_equal(flags != 0, rows_flags != 0)
         missing = rows_flags.copy()
         missing[np.argmax(np.abs(lam[40:]))] = 0  # the row with the largest multiplier left out
-        assert not kernels.certify(*args, missing, bound_flags, qp.FEASIBILITY_TOL)[0], t
+        assert not kernels.certify(*args, missing, bound_flags, qp.FEASIBILITY_TOL, 0)[0], t
         extra = rows_flags.copy()
         extra[np.argmax(cons.residual(x.reshape(20, 2)))] = 3  # the slackest row forced to equality
-        assert not kernels.certify(*args, extra, bound_flags, qp.FEASIBILITY_TOL)[0], t
+        assert not kernels.certify(*args, extra, bound_flags, qp.FEASIBILITY_TOL, 0)[0], t
+        guesses = [missing, extra]
         if bound_flags.any():  # a bound held at the optimum: freeing it must be refused too
             freed = bound_flags.copy()
             freed[np.flatnonzero(bound_flags)[0]] = 0
-            assert not kernels.certify(*args, rows_flags, freed, qp.FEASIBILITY_TOL)[0], t
+            assert not kernels.certify(*args, rows_flags, freed, qp.FEASIBILITY_TOL, 0)[0], t
             bounded += 1
+        # with corrections allowed, a wrong guess is repaired to daqp's optimum, or refused
+        for guess, bounds in [(g, bound_flags) for g in guesses] + ([(rows_flags, freed)] if bound_flags.any() else []):
+            ok, x_fixed, _, _ = kernels.certify(*args, guess, bounds, qp.FEASIBILITY_TOL, 2)
+            if ok:
+                np.testing.assert_allclose(x_fixed, x, atol=1e-8)
+        # the guess a control loop has: the previous step's active set
+        if previous is not None:
+            first_try = kernels.certify(*args, *previous, qp.FEASIBILITY_TOL, 0)
+            ok, x_fixed, _, _ = kernels.certify(*args, *previous, qp.FEASIBILITY_TOL, 2)
+            tried += 1
+            repaired += ok and not first_try[0]
+            assert ok or not first_try[0], t  # corrections never lose a set that passed
+            if ok:
+                np.testing.assert_allclose(x_fixed, x, atol=1e-8)
+        previous = (rows_flags, bound_flags)
         checked += 1
     assert checked >= 5 and (layer == "qp1" or bounded >= 3), (checked, bounded)
+    assert tried >= 20 and repaired >= 1, (repaired, tried)  # some step's set was off and got repaired
 
 
 def test_wrappers_reset_the_shield_they_hold():
