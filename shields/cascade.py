@@ -386,7 +386,7 @@ class CascadedCBFShield:
         t0 = time.perf_counter()
         rows = self._rows(states, obstacles)
         bounds = input_bounds(states, self.config)
-        u, status, slack = self._qp2(rows, states, u_reference, bounds)
+        u, status, slack = self._qp2(rows, states, u_reference, bounds, keys=self._keys(rows, states.shape[0]))
         unshielded = clip_to_limits(states, u_reference, self.config, bounds)
         info = self._info(rows, u, unshielded, "skipped", 0.0, status, slack)
         info.update(u_reference=u_reference, u_qp2=u, solve_time={"total": time.perf_counter() - t0})

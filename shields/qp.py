@@ -201,6 +201,9 @@ class _WarmStart:
     def __init__(self, m: int, n: int, recalled: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.rows = np.zeros(m, dtype=np.intc) if recalled is None else recalled[0].copy()
         self.bounds = np.zeros(2 * n, dtype=np.intc) if recalled is None else recalled[1].copy()
+        # a set remembered from the last call is tested (kernels.certify) before daqp, in every round;
+        # the first-round guess of a cold start (``guess``) is not: it is rarely the optimum's
+        self.remembered = recalled is not None
 
     def guess(self, cons: PairConstraints, rows: np.ndarray, per_robot: int = GUESS_PER_ROBOT) -> None:
         """Seed the first round: each robot's ``per_robot`` tightest rows (smallest c) taken as active.
@@ -226,9 +229,18 @@ class _WarmStart:
         j = cons.j[rows]
         i, j = position[cons.i[rows]], np.where(j >= 0, position[np.maximum(j, 0)], -1)
         cols = (2 * robots[:, None] + np.arange(2)).ravel()
-        sense = np.concatenate((self.bounds[cols], self.rows[rows]))
         w, r, lo, hi = (v.ravel()[cols] for v in (weights, reference, lb, ub))
-        x, lam = _daqp_dense(i, j, cons.a[rows], cons.b[rows], cons.c[rows], w, r, lo, hi, robots.shape[0], sense)
+        a, b, c = cons.a[rows], cons.b[rows], cons.c[rows]
+        if self.remembered and self.rows[rows].any():  # test the guess before daqp, as ``daqp_remembered``
+            ok, x, flags, bounds = kernels.certify(
+                i, j, a, b, c, w, r, lo, hi, self.rows[rows], self.bounds[cols], FEASIBILITY_TOL, CERTIFY_REPAIRS
+            )
+            if ok:
+                self.bounds[cols], self.rows[rows] = bounds, flags
+                out[robots] = x.reshape(-1, 2)
+                return True
+        sense = np.concatenate((self.bounds[cols], self.rows[rows]))
+        x, lam = _daqp_dense(i, j, a, b, c, w, r, lo, hi, robots.shape[0], sense)
         if x is None:
             return False
         if lam is not None and lam.shape[0] == sense.shape[0]:

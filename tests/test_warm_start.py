@@ -249,3 +249,20 @@ def test_wrappers_reset_the_shield_they_hold():
     resolver.reset()
     policy.reset()
     assert resolver.shield._memory[0].n == -1 and policy.shield._memory[0].n == -1
+
+
+def test_filter_unicycle_warm_starts_too():
+    """QP2 alone (unicycle actions) keeps its active set across calls and gives the independent answers."""
+    from shields import feedback_linearize
+
+    traj, _ = _trajectory("antipodal", 20, 160)
+    config = ShieldConfig()
+    cold = CascadedCBFShield(ShieldConfig(warm_start=False, solver="daqp"))
+    warm = CascadedCBFShield(config)
+    for t in range(60, 160):
+        reference = feedback_linearize(traj.states[t], traj.nominal[t], config)
+        u_cold, info_cold = cold.filter_unicycle(traj.states[t], reference)
+        u_warm, info_warm = warm.filter_unicycle(traj.states[t], reference)
+        assert info_warm["qp2_status"] == info_cold["qp2_status"]
+        np.testing.assert_allclose(u_warm, u_cold, atol=1e-6, err_msg=f"step {t}")
+    assert warm._memory[1].n == 20
