@@ -22,7 +22,7 @@ from .config import ShieldConfig
 from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
-from .qp import WARM_ALL_ROWS_BELOW, ActiveSetMemory, daqp_remembered, row_keys, solve_cbf_qp
+from .qp import ActiveSetMemory, daqp_remembered, dense_when_warm, row_keys, solve_cbf_qp
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
@@ -241,10 +241,8 @@ class CascadedCBFShield:
     def _small(self, m: int, n: int) -> bool:
         """Whether every QP of this call is one dense daqp problem: few rows, or (as in ``qp.solve_cbf_qp``)
         few enough rows x robots while the shield remembers an active set to start from."""
-        if m < SMALL_ROWS:
-            return True
         memory = self._memory[0] if self.config.mode == "cascaded" else self._memory[1]
-        return memory is not None and memory.n == n and m * n < WARM_ALL_ROWS_BELOW
+        return m < SMALL_ROWS or dense_when_warm(memory, m, n)
 
     def _cascade_small(self, states, u_nominal, rows, bounds, t0):
         """``_cascade`` for a small swarm: each QP is one dense daqp problem, built and checked by

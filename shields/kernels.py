@@ -358,10 +358,9 @@ def _equality_point(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags):
     n_free = nv
     for v in range(nv):
         if bound_flags[v] == 3:
-            x[v], free[v] = lb[v], False
+            x[v], free[v], n_free = lb[v], False, n_free - 1
         elif bound_flags[v] == 1:
-            x[v], free[v] = ub[v], False
-        n_free -= 0 if free[v] else 1
+            x[v], free[v], n_free = ub[v], False, n_free - 1
     active = np.flatnonzero(row_flags)
     k = active.shape[0]
     lam_rows, mu = np.zeros(m), np.zeros(nv)
@@ -623,6 +622,16 @@ def warm_up() -> None:
 
 
 @_jit
+def _robot_tolerance(c, mask, r, tol):
+    """Robot r's feasibility tolerance in the planar kernels: tol (1 + largest |c| of its own rows)."""
+    scale = 0.0
+    for k in range(c.shape[1]):
+        if mask[r, k]:
+            scale = max(scale, abs(c[r, k]))
+    return tol * (1 + scale)
+
+
+@_jit
 def planar_qps(reference, G, c, mask, tol):
     """``decentralized.solve_planar_qps`` for the feasible robots: min |y - r|^2 s.t. G_k . y + c_k >= 0.
 
@@ -636,11 +645,7 @@ def planar_qps(reference, G, c, mask, tol):
     y = reference.copy()
     feasible = np.ones(n, dtype=np.bool_)
     for r in range(n):
-        scale = 0.0
-        for k in range(k_max):
-            if mask[r, k]:
-                scale = max(scale, abs(c[r, k]))
-        eps = tol * (1 + scale)
+        eps = _robot_tolerance(c, mask, r, tol)
         yx, yy = reference[r, 0], reference[r, 1]
         for k in range(k_max):
             if not mask[r, k]:
@@ -705,11 +710,7 @@ def planar_enumerate(reference, G, c, mask, tol):
     feasible = np.empty(n, dtype=np.bool_)
     best = np.empty(5)
     for r in range(n):
-        scale = 0.0
-        for k in range(k_max):
-            if mask[r, k]:
-                scale = max(scale, abs(c[r, k]))
-        eps = tol * (1 + scale)
+        eps = _robot_tolerance(c, mask, r, tol)
         rx, ry = reference[r, 0], reference[r, 1]
         best[0], best[1], best[4] = np.inf, np.inf, 0.0
         _planar_candidate(G, c, mask, r, rx, ry, rx, ry, eps, best)

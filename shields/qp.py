@@ -159,10 +159,15 @@ class ActiveSetMemory:
         self.n, self.bounds = n, np.array(bounds, dtype=np.intc)
 
 
-def daqp_remembered(i, j, a, b, c, w, r, lo, hi, n: int, memory: ActiveSetMemory | None, keys, recalled=None):
+def dense_when_warm(memory: ActiveSetMemory | None, m: int, n: int) -> bool:
+    """Whether a QP of m rows over n robots that ``memory`` remembers is solved with every row in one
+    warm-started daqp call (fewer rows x robots than ``WARM_ALL_ROWS_BELOW``) instead of by generation."""
+    return memory is not None and memory.n == n and memory.keys.shape[0] > 0 and m * n < WARM_ALL_ROWS_BELOW
+
+
+def daqp_remembered(i, j, a, b, c, w, r, lo, hi, n: int, memory: ActiveSetMemory | None, keys):
     """``_daqp_dense`` over every row, warm-started from ``memory`` (when given), which then holds
-    this solve's active set (or nothing, when the solve failed). ``recalled``: what the caller
-    already took from memory. Returns flat x or None.
+    this solve's active set (or nothing, when the solve failed). Returns flat x or None.
 
     Before daqp, ``kernels.certify`` tests whether the remembered active set is still the optimum's
     (the KKT conditions of the QP with those rows and bounds held with equality), correcting it up
@@ -172,8 +177,7 @@ def daqp_remembered(i, j, a, b, c, w, r, lo, hi, n: int, memory: ActiveSetMemory
     """
     if memory is None:
         return _daqp_dense(i, j, a, b, c, w, r, lo, hi, n)[0]
-    if recalled is None:
-        recalled = memory.recall(keys, n)
+    recalled = memory.recall(keys, n)
     if recalled is not None and kernels.ENABLED:  # the remembered set is often still exact: test it first
         ok, x, flags, bounds = kernels.certify(
             i, j, a, b, c, w, r, lo, hi, recalled[0], recalled[1], FEASIBILITY_TOL, CERTIFY_REPAIRS
@@ -469,20 +473,18 @@ def solve_cbf_qp(
     """
     start = np.minimum(np.maximum(reference, lb), ub)  # optimum of the box-only problem, W being diagonal
     m, n = cons.c.shape[0], reference.shape[0]
-    recalled = None
-    if memory is not None:
-        keys = row_keys(cons.i, cons.j, n) if keys is None else keys
-        recalled = memory.recall(keys, n)
+    if memory is not None and keys is None:
+        keys = row_keys(cons.i, cons.j, n)
     if m == 0:
         return QPResult(start, "optimal", 0.0)
-    if m < all_rows_below or (recalled is not None and recalled[0].any() and m * n < WARM_ALL_ROWS_BELOW):
+    if m < all_rows_below or dense_when_warm(memory, m, n):
         if cons.residual(start).min() >= 0.0:
             return QPResult(start, "optimal", 0.0)
         solver = choose_solver(solver, m, 2 * n)
         w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
         rungs = ((None, "optimal"), (relax_penalty, "relaxed"))[1 if exact_failed else 0 :]
         if solver == "daqp" and kernels.ENABLED and not exact_failed:
-            x = daqp_remembered(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lo, hi, n, memory, keys, recalled)
+            x = daqp_remembered(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lo, hi, n, memory, keys)
             if x is not None:
                 return QPResult(x.reshape(n, 2), "optimal", 0.0)
             rungs = rungs[1:]
@@ -498,7 +500,9 @@ def solve_cbf_qp(
     if residual.min() >= 0.0:
         return QPResult(start, "optimal", 0.0)
     tol = FEASIBILITY_TOL * (1 + np.abs(cons.c))  # per row, as in ``_violation``
+    recalled = None
     if memory is not None:
+        recalled = memory.recall(keys, n)
         memory.clear()  # refilled below by an exact daqp solve
     for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed"))[1 if exact_failed else 0 :]:
         u, warm = _generate(cons, weights, reference, lb, ub, start, residual < 0.0, solver, penalty, tol, recalled)
