@@ -29,6 +29,7 @@ class BarrierRows:
     drift: np.ndarray  # (M,) input-free part of h_dot
     normal: np.ndarray  # (M, 2) unit vector from j (or the obstacle) to i
     gain: float  # h_dot contains gain * normal . (p_ddot_i - p_ddot_j)
+    distance: np.ndarray | None = None  # (M,) |dp| (the sampled-data margin of ``shields.sampled`` needs it)
 
     def __len__(self) -> int:
         return self.h.shape[0]
@@ -145,7 +146,7 @@ def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway,
     ndv = normal[:, 0] * dv[:, 0] + normal[:, 1] * dv[:, 1]
     h = dist - keep + headway * ndv
     drift = ndv + headway * (dv[:, 0] ** 2 + dv[:, 1] ** 2 - ndv**2) / dist
-    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=headway)
+    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=headway, distance=dist)
 
 
 _NO_OBSTACLES = np.zeros((0, 3))
@@ -167,8 +168,9 @@ def headway_rows_of_states(states, i, j, obstacles, safe_distance, headway, obst
         else:
             oi, oc = obstacle_pairs
             rows_i, rows_j = np.concatenate((i, oi)), np.concatenate((j, np.full(oi.shape[0], -1)))
-    h, drift, normal = kernels.headway_rows(states, obstacles, i, j, oi, oc, safe_distance, headway, _EPS_DISTANCE)
-    return BarrierRows(i=rows_i, j=rows_j, h=h, drift=drift, normal=normal, gain=headway)
+    out = kernels.headway_rows(states, obstacles, i, j, oi, oc, safe_distance, headway, _EPS_DISTANCE)
+    h, drift, normal, dist = out
+    return BarrierRows(i=rows_i, j=rows_j, h=h, drift=drift, normal=normal, gain=headway, distance=dist)
 
 
 def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, obstacle_pairs=None) -> BarrierRows:
@@ -185,7 +187,7 @@ def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, o
     ndv = np.einsum("mk,mk->m", normal, dv)
     h = ndv + np.where(dist - keep >= 0, root, -np.sqrt(2 * da * np.maximum(keep - dist, 0.0)))
     drift = (np.einsum("mk,mk->m", dv, dv) - ndv**2) / dist + da * ndv / root
-    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=1.0)
+    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=1.0, distance=dist)
 
 
 def barrier_rows(

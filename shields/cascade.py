@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from functools import lru_cache
 
@@ -23,6 +24,7 @@ from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
 from .qp import ActiveSetMemory, daqp_remembered, dense_when_warm, row_keys, solve_cbf_qp
+from .sampled import class_k_term, far_margin
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
@@ -94,16 +96,23 @@ class CascadedCBFShield:
     def interaction_radius(self, states: np.ndarray) -> float:
         """Distance beyond which a pair row holds for every admissible input, so QP2 cannot need it.
 
-        With S = 2 max|v|, a row is redundant once alpha(h) + drift >= tau (2 a_max + omega_max S);
-        using h >= d - D_s - tau S and drift >= -S (headway barrier) gives the radius below.
+        With S = 2 max|v|, the box moves a row's value by at most tau (2 a_max + omega_max S), and
+        h >= d - D_s - tau S, drift >= -S (headway barrier). The row's constant is alpha(h) (continuous
+        time), or with the sampled-data rows min(alpha(h'), h'/T_s - mu), h' = h - tau w_p (``shields.sampled``),
+        with mu at most ``sampled.far_margin`` beyond the first radius; the larger radius covers both.
         """
         cfg = self.config
         if cfg.barrier != "headway":
             return float("inf")
-        speed = 2 * float(np.max(np.abs(states[:, 2]), initial=0.0))
-        need = (speed + cfg.headway * (2 * cfg.a_max + cfg.omega_max * speed)) / cfg.alpha
-        need = need ** (1 / cfg.alpha_exponent)
-        return cfg.safe_distance + cfg.headway * speed + need
+        top = float(np.max(np.abs(states[:, 2]), initial=0.0))
+        speed = 2 * top
+        reach = cfg.headway * (2 * cfg.a_max + cfg.omega_max * speed)  # what the box can take from a row
+        need = ((speed + reach) / cfg.alpha) ** (1 / cfg.alpha_exponent)
+        if not cfg.sampled_data:
+            return cfg.safe_distance + cfg.headway * speed + need
+        shift = cfg.safe_distance + cfg.headway * speed + 2 * cfg.headway * math.hypot(*cfg.disturbance[:2])
+        radius = shift + need
+        return max(radius, shift + cfg.dt * (speed + reach + far_margin(radius, top, cfg)))
 
     def _rows(self, states: np.ndarray, obstacles: np.ndarray | None, n_swarms: int = 1, obstacle_pairs=None):
         cfg = self.config
@@ -185,7 +194,7 @@ class CascadedCBFShield:
         min_barrier = np.full(n_swarms, np.inf)
         np.minimum.at(min_barrier, swarm_of_row, rows.h)
         needed_slack = np.zeros(n_swarms, dtype=bool)  # which swarms the relaxed rung actually relaxed
-        alpha_h = self.config.alpha_fn(rows.h)
+        alpha_h = class_k_term(rows, states_flat, self.config)
         if info["qp1_status"] == "relaxed":
             residual = double_integrator_constraints(rows, alpha_h).residual(info["u_qp1"])
             np.logical_or.at(needed_slack, swarm_of_row, residual < -1e-6)
@@ -210,16 +219,17 @@ class CascadedCBFShield:
         """The layers on validated arrays and their rows: QP1 -> FL -> QP2, timed."""
         cfg = self.config
         bounds = input_bounds(states, cfg)
+        alpha_h = class_k_term(rows, states, cfg)  # every layer's rows: c = drift + this
         if cfg.mode == "decentralized":
-            return self._decentralized(states, u_nominal, rows, bounds, t0)
+            return self._decentralized(states, u_nominal, rows, alpha_h, bounds, t0)
         n = states.shape[0]
         if kernels.ENABLED and n < cfg.dense_below and cfg.solver in ("auto", "daqp") and self._small(len(rows), n):
-            return self._cascade_small(states, u_nominal, rows, bounds, t0)
+            return self._cascade_small(states, u_nominal, rows, alpha_h, bounds, t0)
         t_rows = time.perf_counter()
         keys = self._keys(rows, n)
         if cfg.mode == "cascaded":
             memory = self._memory[0] if keys is not None else None
-            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=memory, keys=keys)
+            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=memory, keys=keys, alpha_values=alpha_h)
             u_qp1 = u_nominal if qp1.x is None else qp1.x
             qp1_status, qp1_slack = qp1.status, qp1.max_slack
         else:
@@ -227,7 +237,7 @@ class CascadedCBFShield:
         t_qp1 = time.perf_counter()
         u_fl = feedback_linearize(states, u_qp1, cfg)
         t_fl = time.perf_counter()
-        u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, bounds, keys=keys)
+        u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, alpha_h, bounds, keys=keys)
         t_qp2 = time.perf_counter()
         return self._finish(
             states,
@@ -244,7 +254,7 @@ class CascadedCBFShield:
         memory = self._memory[0] if self.config.mode == "cascaded" else self._memory[1]
         return m < SMALL_ROWS or dense_when_warm(memory, m, n)
 
-    def _cascade_small(self, states, u_nominal, rows, bounds, t0):
+    def _cascade_small(self, states, u_nominal, rows, alpha_h, bounds, t0):
         """``_cascade`` for a small swarm: each QP is one dense daqp problem, built and checked by
         kernels, with none of the generic path's layers in between. It returns what the generic path
         returns (the same QPs, the same acceptance test); a layer whose exact solve fails continues
@@ -252,7 +262,7 @@ class CascadedCBFShield:
         """
         cfg = self.config
         n = states.shape[0]
-        c = rows.drift + cfg.alpha_fn(rows.h)
+        c = rows.drift + alpha_h
         t_rows = time.perf_counter()
         keys = self._keys(rows, n)
         memory1, memory2 = self._memory if keys is not None else (None, None)
@@ -266,7 +276,7 @@ class CascadedCBFShield:
                 if x is not None:
                     u_qp1 = x.reshape(n, 2)
                 else:  # the rest of the ladder, as the generic path walks it
-                    qp1 = mass_point_qp(rows, u_nominal, cfg, exact_failed=True)
+                    qp1 = mass_point_qp(rows, u_nominal, cfg, exact_failed=True, alpha_values=alpha_h)
                     u_qp1 = u_nominal if qp1.x is None else qp1.x
                     qp1_status, qp1_slack = qp1.status, qp1.max_slack
         t_qp1 = time.perf_counter()
@@ -283,7 +293,7 @@ class CascadedCBFShield:
             if x is not None:
                 u = x.reshape(n, 2)
             else:
-                u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, bounds, exact_failed=True)
+                u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, alpha_h, bounds, exact_failed=True)
         t_qp2 = time.perf_counter()
         outputs, statuses = (u_nominal, u_qp1, u_fl, u), (qp1_status, qp1_slack, qp2_status, qp2_slack)
         return self._finish(states, rows, bounds, outputs, statuses, (t0, t_rows, t_qp1, t_fl, t_qp2))
@@ -301,14 +311,13 @@ class CascadedCBFShield:
         info.update(self._layer_outputs(u_nominal, u_qp1, u_fl, u, times))
         return u, info
 
-    def _decentralized(self, states, u_nominal, rows, bounds, t0) -> tuple[np.ndarray, dict]:
+    def _decentralized(self, states, u_nominal, rows, alpha_h, bounds, t0) -> tuple[np.ndarray, dict]:
         """Mode "decentralized": per-robot QP1 and QP2 on each robot's share (``shields.decentralized``)."""
         cfg = self.config
         n = states.shape[0]
         robot = rows.j >= 0
         gap = np.hypot(*(states[rows.i, :2] - states[np.maximum(rows.j, 0), :2]).T)
         seen = robot & (gap <= cfg.communication_radius)
-        alpha_h = cfg.alpha_fn(rows.h)
         t_rows = time.perf_counter()
         G, c, mask = shares(double_integrator_constraints(rows, alpha_h), n, seen)
         u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask)
@@ -384,15 +393,17 @@ class CascadedCBFShield:
         t0 = time.perf_counter()
         rows = self._rows(states, obstacles)
         bounds = input_bounds(states, self.config)
-        u, status, slack = self._qp2(rows, states, u_reference, bounds, keys=self._keys(rows, states.shape[0]))
+        alpha_h = class_k_term(rows, states, self.config)
+        keys = self._keys(rows, states.shape[0])
+        u, status, slack = self._qp2(rows, states, u_reference, alpha_h, bounds, keys=keys)
         unshielded = clip_to_limits(states, u_reference, self.config, bounds)
         info = self._info(rows, u, unshielded, "skipped", 0.0, status, slack)
         info.update(u_reference=u_reference, u_qp2=u, solve_time={"total": time.perf_counter() - t0})
         return u, info
 
-    def _qp2(self, rows, states, u_reference, bounds, exact_failed=False, keys=None):
+    def _qp2(self, rows, states, u_reference, alpha_h, bounds, exact_failed=False, keys=None):
         memory = self._memory[1] if keys is not None else None
-        qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds, exact_failed, memory, keys)
+        qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds, exact_failed, memory, keys, alpha_h)
         if qp2.x is None:
             return braking_input(states, self.config, bounds), "failed", qp2.max_slack
         return qp2.x, qp2.status, qp2.max_slack

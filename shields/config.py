@@ -8,14 +8,12 @@ from dataclasses import dataclass
 
 MODES = ("cascaded", "fl_qp2", "decentralized")
 
-# Discrete-time slack of the continuous-time CBF under zero-order hold at T_s = 0.02 s.
-# Over one held sample h moves by T_s h_dot(t_k+) plus at most sup|h_ddot| T_s^2 / 2, so the
-# sampled loop keeps h >= -sup|h_ddot| T_s / (2 alpha) instead of h >= 0 (about -0.19 m with the
-# h_ddot measured on the campaigns: true but loose). The tolerances below rest on the measured worst
-# cases of the 1,000-episode stress campaign (docs/safety_campaign.md, adversarial commands of
-# 2-5 a_max): h >= -0.0147 and |dp| >= D_s - 0.0068 m, i.e. margins of about 1.4x and 1.5x.
-BARRIER_TOLERANCE = 0.02  # [m] the barrier has units of distance
-DISTANCE_TOLERANCE = 0.01  # [m] a pair closer than D_s - this (or an obstacle overlap beyond it) is a violation
+# The sampled-data rows (shields/sampled.py, docs/sampled_data.md) keep h >= 0 between samples, and so
+# |dp| >= D_s, by construction whenever QP2 solves exactly: the only slack left is the QP backend's
+# feasibility tolerance (1e-6 on each row's value, relative to 1 + |c|), which moves h by at most
+# T_s times that over one period. These are the bounds a check of "no collision" may allow for it.
+BARRIER_TOLERANCE = 1e-6  # [m] the barrier has units of distance
+DISTANCE_TOLERANCE = 1e-6  # [m] a pair closer than D_s - this (or an obstacle overlap beyond it) is a violation
 BARRIERS = ("headway", "braking")
 
 
@@ -69,6 +67,13 @@ class ShieldConfig:
     """Start each call's QPs from the active sets of the shield's previous call (consecutive control steps of
     one swarm pose nearly the same QPs): the same optima in fewer daqp iterations. ``False``: every call is
     independent of the ones before. ``CascadedCBFShield.reset()`` forgets the sets (the envs call it on reset)."""
+    sampled_data: bool = True
+    """Rows that hold between samples (``shields.sampled``, docs/sampled_data.md): each row, kept at t_k, keeps
+    h >= 0 until t_k + dt under zero-order hold for every input in the box. ``False``: the paper's continuous-time
+    rows h_dot + alpha(h) >= 0 at the samples only (h can dip below 0 between them)."""
+    disturbance_bound: float | tuple[float, float, float, float] = 0.0
+    """Declared bound of an additive disturbance w on x_dot (Remark 5), |w| <= [w_x, w_y (m/s), w_v (m/s^2),
+    w_phi (rad/s)] componentwise; one number applies to all four. The sampled-data rows then also cover it."""
 
     def __post_init__(self) -> None:
         positive = {
@@ -116,12 +121,51 @@ class ShieldConfig:
                 f"ShieldConfig.solver {self.solver!r} is not an installed qpsolvers backend; "
                 f"installed: {sorted(qpsolvers.available_solvers)}"
             )
+        if not isinstance(self.sampled_data, bool):
+            raise ValueError(f"ShieldConfig.sampled_data must be True or False, got {self.sampled_data!r}")
+        bound = self.disturbance_bound
+        bound = (bound,) * 4 if isinstance(bound, (int, float)) and not isinstance(bound, bool) else bound
+        if (
+            not isinstance(bound, (tuple, list))
+            or len(bound) != 4
+            or not all(isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) for w in bound)
+            or min(bound) < 0
+        ):
+            raise ValueError(
+                "ShieldConfig.disturbance_bound must be one or four finite numbers >= 0 "
+                f"[w_x, w_y, w_v, w_phi], got {self.disturbance_bound!r}"
+            )
+        object.__setattr__(self, "disturbance_bound", tuple(float(w) for w in bound))
+        if self.mode == "decentralized" and self.communication_radius < self.min_communication_radius:
+            raise ValueError(
+                f"ShieldConfig.communication_radius {self.communication_radius!r} m cannot keep pairs safe: a pair "
+                f"first seen at that distance can already have h < 0; the minimum for these limits is "
+                f"{self.min_communication_radius:.4g} m (docs/sampled_data.md)"
+            )
         if self.headway < self.min_headway:
             warnings.warn(
                 f"headway {self.headway} s < v_max / (2 a_max) = {self.min_headway} s: condition (13) fails, "
                 "so h^II >= 0 no longer implies room to brake (Proposition 1)",
                 stacklevel=3,
             )
+
+    @property
+    def disturbance(self) -> tuple[float, float, float, float]:
+        """``disturbance_bound`` as four numbers [w_x, w_y, w_v, w_phi]."""
+        return self.disturbance_bound  # normalised to a 4-tuple in __post_init__
+
+    @property
+    def min_communication_radius(self) -> float:
+        """Smallest ``communication_radius`` [m] at which a pair first seen has h >= tau |w_p| (docs/sampled_data.md).
+
+        Between the last sample a pair was out of sight (|dp| > R) and the first it is seen, the gap
+        shrinks by at most 2 (V + |w_p|) dt, and h >= |dp| - D_s - 2 tau V, with V = v_max + w_v dt the
+        largest speed the box and the disturbance allow.
+        """
+        wx, wy, wv, _ = self.disturbance
+        w_pos = math.hypot(wx, wy)
+        speed = self.v_max + wv * self.dt
+        return self.safe_distance + 2 * self.headway * speed + 2 * (speed + w_pos) * self.dt + 2 * self.headway * w_pos
 
     @property
     def min_headway(self) -> float:

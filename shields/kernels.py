@@ -35,11 +35,12 @@ def _jit(function):
 def headway_rows(states, obstacles, i, j, oi, oc, safe_distance, headway, eps_distance):
     """Rows of ``barriers.headway_rows``: robot pairs (i, j), then robot-obstacle pairs (oi, oc).
 
-    Returns (h, drift, normal); an obstacle is a static point with keep distance D_s/2 + r.
+    Returns (h, drift, normal, distance); an obstacle is a static point with keep distance D_s/2 + r.
     """
     m_pairs, m_obst = i.shape[0], oi.shape[0]
     m = m_pairs + m_obst
     h = np.empty(m)
+    distance = np.empty(m)
     drift = np.empty(m)
     normal = np.empty((m, 2))
     n = states.shape[0]
@@ -68,7 +69,8 @@ def headway_rows(states, obstacles, i, j, oi, oc, safe_distance, headway, eps_di
         h[r] = dist - keep + headway * ndv
         drift[r] = ndv + headway * (dvx * dvx + dvy * dvy - ndv * ndv) / dist
         normal[r, 0], normal[r, 1] = nx, ny
-    return h, drift, normal
+        distance[r] = dist
+    return h, drift, normal, distance
 
 
 @_jit
@@ -592,7 +594,7 @@ def warm_up() -> None:
     states = np.array([[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, 0.02, 3.0]])
     obstacles = np.array([[0.0, 1.0, 0.2]])
     i, j, one = np.array([0], dtype=np.intp), np.array([1], dtype=np.intp), np.array([0], dtype=np.intp)
-    h, _, normal = headway_rows(states, obstacles, i, j, one, one, 0.3, 0.8, 1e-9)
+    h, _, normal, _ = headway_rows(states, obstacles, i, j, one, one, 0.3, 0.8, 1e-9)
     rows_i, rows_j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
     a, b = unicycle_coefficients(rows_i, rows_j, normal, states, 0.8)
     u = np.ones((2, 2))

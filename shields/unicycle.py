@@ -69,15 +69,19 @@ def unicycle_qp(
     exact_failed=False,
     memory=None,
     keys=None,
+    alpha_values: np.ndarray | None = None,
 ) -> QPResult:
     """min sum_i (u_i - u_FL_i)^T H (u_i - u_FL_i)  s.t. the CBF rows with dynamics (11) and the box.
 
     ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already;
     ``exact_failed`` starts the ladder at its relaxed rung (``qp.solve_cbf_qp``); ``memory``,
-    ``keys``: warm start across calls (``qp.ActiveSetMemory``, ``qp.row_keys`` of ``rows``).
+    ``keys``: warm start across calls (``qp.ActiveSetMemory``, ``qp.row_keys`` of ``rows``);
+    ``alpha_values`` (M,): the rows' input-free term besides the drift (the shield passes the sampled-data
+    term of ``shields.sampled``); None = the continuous-time alpha(h).
     """
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
-    cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+    alpha_values = config.alpha_fn(rows.h) if alpha_values is None else alpha_values
+    cons = unicycle_constraints(rows, states, alpha_values)
     if cons.c.shape[0] >= 64:  # worth it where rows are many; a handful cost less to keep
         keep = ~redundant(cons, lo, hi)
         if not keep.all():
