@@ -40,6 +40,7 @@ def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.nd
     return array
 
 
+_PER_ROBOT = ("u_nominal", "u_qp1", "u_fl", "u_qp2", "intervention", "intervention_qp1")  # info arrays over robots
 SMALL_ROWS = 64  # fewer rows than this: each QP is one dense daqp problem (as in ``qp.solve_cbf_qp``)
 
 
@@ -164,9 +165,10 @@ class CascadedCBFShield:
         obstacles: None, (M, 3) shared by every swarm, or (B, M, 3) one set per swarm. The swarms are
         one block-diagonal problem (pairs never cross swarms), so only the rows that bind reach a QP
         backend. Each swarm's answer equals its own ``filter`` call within solver tolerance.
-        info: per swarm "min_barrier" (B,), "intervention" (B, N), "fallback" (B,) (a row of the
-        swarm needed slack or braking), "braking_fallback" (B,); the combined "qp1_status",
-        "qp2_status" and "solve_time" of the single call.
+        info: per swarm "min_barrier" (B,), "intervention" (B, N), "fallback" (B,) (the swarm's own QPs
+        needed slack or braking), "braking_fallback" (B,); the combined "qp1_status", "qp2_status" and
+        "solve_time" of the joint call. When the joint call is not exact (one swarm infeasible), every
+        swarm is re-solved alone, so the others' answers are not perturbed by its slack.
         """
         states = np.asarray(states, dtype=float)
         u_nominal = np.asarray(u_nominal, dtype=float)
@@ -176,14 +178,19 @@ class CascadedCBFShield:
             raise ValueError(f"u_nominal must have shape {(*states.shape[:2], 2)}, got {u_nominal.shape}")
         n_swarms, n = states.shape[:2]
         flat_obstacles, obstacle_pairs = None, None
+
+        def swarm_obstacles(b):  # swarm b's own obstacles, (M, 3) or None
+            return obstacles if obstacles is None or obstacles.ndim == 2 else obstacles[b]
+
         if obstacles is not None:
             obstacles = np.asarray(obstacles, dtype=float)
             if obstacles.ndim == 3:
                 if obstacles.shape[0] != n_swarms or obstacles.shape[2] != 3:
                     raise ValueError(f"obstacles must have shape (M, 3) or ({n_swarms}, M, 3), got {obstacles.shape}")
                 obstacle_pairs = batch_obstacle_pairs(n_swarms, n, obstacles.shape[1])  # each swarm's own set
-                obstacles = obstacles.reshape(-1, 3)
-            flat_obstacles = obstacles
+                flat_obstacles = obstacles.reshape(-1, 3)
+            else:
+                flat_obstacles = obstacles
         states_flat, u_flat, flat_obstacles = self._validate(
             states.reshape(-1, 4), u_nominal.reshape(-1, 2), "u_nominal", flat_obstacles
         )
@@ -193,20 +200,31 @@ class CascadedCBFShield:
         swarm_of_row = rows.i // n
         min_barrier = np.full(n_swarms, np.inf)
         np.minimum.at(min_barrier, swarm_of_row, rows.h)
-        needed_slack = np.zeros(n_swarms, dtype=bool)  # which swarms the relaxed rung actually relaxed
-        alpha_h = class_k_term(rows, states_flat, self.config)
-        if info["qp1_status"] == "relaxed":
-            residual = double_integrator_constraints(rows, alpha_h).residual(info["u_qp1"])
-            np.logical_or.at(needed_slack, swarm_of_row, residual < -1e-6)
-        if info["qp2_status"] == "relaxed":
-            residual = unicycle_constraints(rows, states_flat, alpha_h).residual(u)
-            np.logical_or.at(needed_slack, swarm_of_row, residual < -1e-6)
-        braking = np.full(n_swarms, info["qp2_status"] == "failed")
+        fallback = np.zeros(n_swarms, dtype=bool)
+        braking = np.zeros(n_swarms, dtype=bool)
+        if not info["feasible"]:
+            # the joint relaxed QP spreads slack over every swarm's rows: re-solve each swarm alone, so a
+            # swarm's answer is its own ``filter`` call's and its flags say what its own QPs needed
+            info = {key: (value.copy() if key in _PER_ROBOT else value) for key, value in info.items()}
+            u = u.copy()
+            memory, self._memory = self._memory, (None, None)  # the batch's warm starts stay the batch's
+            try:
+                for b in range(n_swarms):
+                    own = swarm_obstacles(b)
+                    robots = slice(b * n, (b + 1) * n)
+                    rows_b = self._rows(states_flat[robots], own)
+                    u_b, info_b = self._cascade(states_flat[robots], u_flat[robots], rows_b, t0)
+                    u[robots] = u_b
+                    for key in _PER_ROBOT:
+                        info[key][robots] = info_b[key]
+                    fallback[b], braking[b] = info_b["fallback"], info_b["braking_fallback"]
+            finally:
+                self._memory = memory
         batch_info = dict(info)
         batch_info.update(
             min_barrier=min_barrier,
             intervention=info["intervention"].reshape(n_swarms, n),
-            fallback=needed_slack | braking | (info["qp1_status"] == "failed"),
+            fallback=fallback,
             braking_fallback=braking,
             barrier_swarm=swarm_of_row,
         )

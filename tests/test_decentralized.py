@@ -87,13 +87,23 @@ def test_decentralized_keeps_sparse_scenes_safe(seed):
 
 
 def test_communication_radius_hides_far_robots():
-    states = np.array([[0.0, 0.0, 0.5, 0.0], [1.2, 0.0, 0.5, np.pi]])  # head-on, 1.2 m apart
+    states = np.array([[0.0, 0.0, 0.9, 0.0], [2.2, 0.0, 0.9, np.pi]])  # head-on, 2.2 m apart
     push = np.array([[1.0, 0.0], [-1.0, 0.0]])
-    blind = CascadedCBFShield(ShieldConfig(mode="decentralized", communication_radius=1.0))
-    seeing = CascadedCBFShield(ShieldConfig(mode="decentralized", communication_radius=2.0))
+    blind = CascadedCBFShield(ShieldConfig(mode="decentralized", communication_radius=2.0))
+    seeing = CascadedCBFShield(ShieldConfig(mode="decentralized", communication_radius=3.0))
     u_blind, _ = blind.filter(states, push)
     u_seeing, _ = seeing.filter(states, push)
     assert u_blind[0, 0] > 0.5 and u_seeing[0, 0] < 0  # only the robot that sees the other brakes
+
+
+def test_communication_radius_below_the_derived_minimum_is_rejected():
+    config = ShieldConfig(mode="decentralized")
+    assert config.min_communication_radius == pytest.approx(0.3 + 2 * 0.8 * 1.0 + 2 * 1.0 * 0.02)
+    with pytest.raises(ValueError, match=r"communication_radius.*minimum for these limits is 1\.94 m"):
+        ShieldConfig(mode="decentralized", communication_radius=1.0)
+    ShieldConfig(mode="decentralized", communication_radius=config.min_communication_radius)  # the bound itself is fine
+    slow = ShieldConfig(mode="decentralized", v_max=0.25, communication_radius=1.0)  # slower robots need less
+    assert slow.min_communication_radius < 1.0
 
 
 # --- deadlock resolution ----------------------------------------------------------------------

@@ -7,6 +7,7 @@ import pytest
 
 from shields import CascadedCBFShield, ShieldConfig, feedback_linearize
 from shields.barriers import cartesian, headway_rows, unicycle_input_map, unicycle_matrix
+from shields.sampled import class_k_term
 from shields.unicycle import input_bounds
 
 from .conftest import random_states
@@ -366,7 +367,7 @@ def test_dropping_rows_that_hold_for_every_admissible_input_leaves_qp2_unchanged
         u_nominal = rng.uniform(-2, 2, (30, 2))
         rows = shield._rows(states, None)
         lo, hi = input_bounds(states, config)
-        full = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+        full = unicycle_constraints(rows, states, class_k_term(rows, states, config))
         culled = drop_redundant(full, lo, hi)
         dropped += len(full.c) - len(culled.c)
         _, info = shield.filter(states, u_nominal)
@@ -396,7 +397,7 @@ def _layer_problems(shield, states, u_nominal, cull=False):
 
     config, n = shield.config, states.shape[0]
     rows = shield._rows(states, None)
-    alpha_h = config.alpha_fn(rows.h)
+    alpha_h = class_k_term(rows, states, config)  # the shield's own rows
     lo, hi = input_bounds(states, config)
     free = np.full((n, 2), np.inf)
     qp2 = unicycle_constraints(rows, states, alpha_h)
