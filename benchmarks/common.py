@@ -20,6 +20,7 @@ from safe_swarm_env.scenarios import make_scenario
 from shields import CascadedCBFShield, ShieldConfig
 from shields.barriers import double_integrator_matrix, unicycle_matrix
 from shields.linearization import feedback_linearize
+from shields.sampled import class_k_term
 from shields.unicycle import input_bounds
 
 SIZES = (6, 20, 100)
@@ -77,7 +78,7 @@ def layer_problems(shield: CascadedCBFShield, sample: Sample) -> dict[str, Layer
     cfg = shield.config
     n = sample.states.shape[0]
     rows = shield._rows(sample.states, sample.obstacles)  # the lead's internal; same rows as filter()
-    c = rows.drift + cfg.alpha_fn(rows.h)
+    c = rows.drift + class_k_term(rows, sample.states, cfg)  # the shield's own row constants
     _, info = shield.filter(sample.states, sample.u_nominal, sample.obstacles)
     problems = {}
     if cfg.mode == "cascaded":

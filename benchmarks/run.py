@@ -2,7 +2,8 @@
 
 Suites, each a Markdown file in benchmarks/results/: shield_speed (one filter call per layer),
 solvers (every qpsolvers backend on QP1/QP2), profile (cProfile: N = 6, and N = 20 and 100 in the
-control loop), robotarium (vs the Robotarium unicycle barrier certificate, N = 6, 20, 100), scale
+control loop), robotarium (vs the Robotarium unicycle barrier certificate, N = 6, 20, 100), sampled
+(the sampled-data rows against the paper's continuous-time rows, control loop, N = 6, 20, 100), scale
 (N = 10 ... 1000 at 1 robot / m^2, and modes.md: decentralized against centralized cascaded at N = 100 and 1000),
 env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6). Then
 summary.md: the issue's targets beside the measured ratios. Tables go to stdout, progress to stderr.
@@ -17,13 +18,13 @@ import os
 import time
 from pathlib import Path
 
-from . import env_throughput, profile_shield, robotarium, scale, shield_speed, solvers, vmas_compare
+from . import env_throughput, profile_shield, robotarium, sampled_cost, scale, shield_speed, solvers, vmas_compare
 from .common import SIZES, machine_summary, markdown_table, progress, sample_pool
 
 RESULTS = Path(__file__).parent / "results"
 POOL_SIZE = {6: 40, 20: 40, 100: 12}
 QUICK_POOL_SIZE = {6: 10, 20: 10, 100: 3}
-SUITES = ("shield_speed", "solvers", "profile", "robotarium", "scale", "env_throughput", "vmas")
+SUITES = ("shield_speed", "solvers", "profile", "robotarium", "sampled", "scale", "env_throughput", "vmas")
 
 
 def write(name: str, title: str, body: str, quick: bool) -> None:
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     found: dict = {}
     progress(f"os.cpu_count() = {os.cpu_count()}; suites: {', '.join(s for s in SUITES if s in only)}")
     pools = {}
-    if only & {"shield_speed", "solvers", "profile", "robotarium"}:
+    if only & {"shield_speed", "solvers", "profile", "robotarium", "sampled"}:
         sizes = QUICK_POOL_SIZE if quick else POOL_SIZE
         pools = {n: sample_pool(n, sizes[n], quick) for n in SIZES}
     if "shield_speed" in only:
@@ -154,6 +155,9 @@ def main(argv: list[str] | None = None) -> None:
         found["robotarium"] = robotarium.run([pools, saturated], quick)
         title = "Shield call vs the Robotarium unicycle barrier certificate"
         write("robotarium.md", title, robotarium.table(found["robotarium"]), quick)
+    if "sampled" in only:
+        cost = sampled_cost.run(pools, rounds=1 if quick else 3)
+        write("sampled_cost.md", "What the sampled-data rows cost per call", sampled_cost.table(cost), quick)
     if "scale" in only:
         found["modes"] = scale.compare_modes(quick)
         write(

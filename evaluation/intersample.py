@@ -96,17 +96,19 @@ def command(kind: str, states: np.ndarray, goals: np.ndarray, k: int, gain: floa
 
 def safe_start(rng: np.random.Generator, n: int, config: ShieldConfig, side: float, obstacles=None, tries: int = 2000):
     """States (N, 4) in a square of ``side`` inside the safe set: every pair and obstacle row at a distance at
-    least its keep distance and with h >= 2 tau |w_p|."""
+    least its keep distance and with h >= 2 tau |w_p|. Every 100 failed draws the square widens by 10% and
+    the speeds' range halves (a long headway at a high speed needs room)."""
     shift = 2 * config.headway * np.hypot(*config.disturbance[:2])
-    for _ in range(tries):
+    for attempt in range(tries):
+        side = side * 1.1 if attempt and attempt % 100 == 0 else side
         xy = rng.uniform(-side / 2, side / 2, (n, 2))
-        v = rng.uniform(-config.v_max, config.v_max, n)
+        v = rng.uniform(-config.v_max, config.v_max, n) * 0.5 ** (attempt // 100)
         phi = rng.uniform(-np.pi, np.pi, n)
         states = np.column_stack((xy, v, phi))
         pair, clearance, barrier = gaps(states[None], config, obstacles)
         if min(pair[0], clearance[0]) >= 0 and barrier[0] >= shift:
             return states
-    raise ValueError(f"no safe start of {n} robots in a {side} m square after {tries} tries; widen side")
+    raise ValueError(f"no safe start of {n} robots in a {side:.3g} m square after {tries} tries")
 
 
 @dataclass

@@ -84,9 +84,13 @@ class Fig4Metrics:
     median_filter_time_us: float
 
 
-def fig4(seed: int = 0, seconds: float = 70.0, shield: str = "cascaded") -> tuple[Scenario, Trajectory]:
+def fig4(
+    seed: int = 0, seconds: float = 70.0, shield: str = "cascaded", config: ShieldConfig | None = None
+) -> tuple[Scenario, Trajectory]:
+    """The billiard scene of Fig. 4 under ``shield``; ``config`` defaults to the paper's values."""
+    config = ShieldConfig() if config is None else config
     scenario = make_scenario("billiard", np.random.default_rng(seed))
-    return scenario, rollout(scenario, scenario_policy(scenario), ShieldConfig(), shield, steps=int(seconds / 0.02))
+    return scenario, rollout(scenario, scenario_policy(scenario), config, shield, steps=round(seconds / config.dt))
 
 
 def fig4_metrics(scenario: Scenario, traj: Trajectory) -> Fig4Metrics:
@@ -117,15 +121,18 @@ class SwapRow:
     median_filter_time_us: float
 
 
-def antipodal_table(sizes=(4, 8, 12, 16), seeds=range(5), seconds: float = 40.0, shields=("cascaded", "fl_qp2")):
-    """One row per (size, shield): fraction home, time to goal, minimum distance."""
+def antipodal_table(
+    sizes=(4, 8, 12, 16), seeds=range(5), seconds: float = 40.0, shields=("cascaded", "fl_qp2"), config=None
+):
+    """One row per (size, shield): fraction home, time to goal, minimum distance (``config``: paper values)."""
+    config = ShieldConfig() if config is None else config
     rows = []
     for n in sizes:
         for shield in shields:
             home, times, dmin, solve = [], [], [], []
             for seed in seeds:
                 scenario = make_scenario("antipodal", np.random.default_rng(seed), n_agents=n)
-                traj = rollout(scenario, scenario_policy(scenario), ShieldConfig(), shield, int(seconds / 0.02))
+                traj = rollout(scenario, scenario_policy(scenario), config, shield, round(seconds / config.dt))
                 at_home = _home(traj, scenario.goals, 0.1)
                 home.append(at_home[-1])
                 reached = np.argmax(at_home, axis=0)  # first step each robot is home

@@ -4,7 +4,7 @@ the Robotarium comparison and summary report both of its measurements."""
 import numpy as np
 import pytest
 
-from benchmarks import robotarium, run
+from benchmarks import robotarium, run, sampled_cost
 from benchmarks.common import sample_pool
 from safe_swarm_env import dynamics
 from shields import CascadedCBFShield, ShieldConfig
@@ -38,3 +38,11 @@ def test_robotarium_comparison_reports_loop_and_independent_calls(pool):
     text = run.summary({"robotarium": [result]})
     assert "N = 6, nominal `pd`, control loop" in text and "N = 6, nominal `pd`, independent calls" in text
     assert "control loop" in robotarium.table([result]) and "independent calls" in robotarium.table([result])
+
+
+def test_sampled_cost_times_both_variants_on_the_same_windows(pool):
+    results = sampled_cost.run({6: pool}, rounds=1)
+    calls = sum(w.states.shape[0] - 1 for w in pool.windows)
+    assert [r.variant for r in results] == [label for label, _ in sampled_cost.VARIANTS]
+    assert all(r.calls == calls and 0 < r.median <= r.p90 <= r.p99 for r in results)
+    assert "median vs continuous" in sampled_cost.table(results)
