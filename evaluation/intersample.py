@@ -52,10 +52,13 @@ def rk4_step(states: np.ndarray, inputs: np.ndarray, dt: float, substeps: int, d
 
 
 def gaps(path: np.ndarray, config: ShieldConfig, obstacles=None):
-    """Per sub-step: smallest |dp| - D_s over pairs, smallest |p - o| - D_s/2 - r, smallest barrier h.
+    """Per sub-step: smallest |dp| - D_s over pairs, smallest |p - o| - D_s/2 - r, smallest barrier margin.
 
+    The barrier margin is h - tau w_p with w_p the row's position-disturbance bound (2 |w_p| for a pair,
+    |w_p| for an obstacle; 0 without a declared disturbance): the quantity the sampled-data rows keep >= 0.
     ``path`` (S, N, 4). Returns three arrays (S,), +inf where there is no such row.
     """
+    w_pos = np.hypot(*config.disturbance[:2])
     s, n = path.shape[:2]
     i, j = np.triu_indices(n, k=1)
     pair = np.full(s, np.inf)
@@ -70,7 +73,7 @@ def gaps(path: np.ndarray, config: ShieldConfig, obstacles=None):
             clearance[k] = (d - config.safe_distance / 2 - obstacles[None, :, 2]).min()
         rows = headway_rows(p, v, i, j, obstacles, config.safe_distance, config.headway)
         if len(rows):
-            barrier[k] = rows.h.min()
+            barrier[k] = (rows.h - config.headway * w_pos * np.where(rows.j >= 0, 2.0, 1.0)).min()
     return pair, clearance, barrier
 
 
@@ -96,9 +99,8 @@ def command(kind: str, states: np.ndarray, goals: np.ndarray, k: int, gain: floa
 
 def safe_start(rng: np.random.Generator, n: int, config: ShieldConfig, side: float, obstacles=None, tries: int = 2000):
     """States (N, 4) in a square of ``side`` inside the safe set: every pair and obstacle row at a distance at
-    least its keep distance and with h >= 2 tau |w_p|. Every 100 failed draws the square widens by 10% and
+    least its keep distance and with h >= tau w_p (``gaps``). Every 100 failed draws the square widens by 10% and
     the speeds' range halves (a long headway at a high speed needs room)."""
-    shift = 2 * config.headway * np.hypot(*config.disturbance[:2])
     for attempt in range(tries):
         side = side * 1.1 if attempt and attempt % 100 == 0 else side
         xy = rng.uniform(-side / 2, side / 2, (n, 2))
@@ -106,7 +108,7 @@ def safe_start(rng: np.random.Generator, n: int, config: ShieldConfig, side: flo
         phi = rng.uniform(-np.pi, np.pi, n)
         states = np.column_stack((xy, v, phi))
         pair, clearance, barrier = gaps(states[None], config, obstacles)
-        if min(pair[0], clearance[0]) >= 0 and barrier[0] >= shift:
+        if min(pair[0], clearance[0]) >= 0 and barrier[0] >= 0:
             return states
     raise ValueError(f"no safe start of {n} robots in a {side:.3g} m square after {tries} tries")
 
@@ -117,12 +119,12 @@ class Episode:
 
     steps: int = 0
     robot_steps: int = 0
-    exact_steps: int = 0  # QP2 exact and every row's barrier >= tau |w_p| at the sample: the guarantee applies
+    exact_steps: int = 0  # QP2 exact and every row's barrier margin >= 0 at the sample: the guarantee applies
     min_pair_gap: float = np.inf  # min |dp| - D_s
     min_clearance: float = np.inf  # min |p - o| - D_s/2 - r
-    min_barrier: float = np.inf
+    min_barrier: float = np.inf  # min h - tau w_p (``gaps``)
     min_gap_when_guaranteed: float = np.inf  # min |dp| - D_s over the periods that started with the guarantee
-    min_barrier_when_guaranteed: float = np.inf  # min h - tau |w_p| over those periods
+    min_barrier_when_guaranteed: float = np.inf  # min h - tau w_p over those periods
     statuses: dict = field(default_factory=dict)
 
 
@@ -144,7 +146,6 @@ def run_episode(
     """
     shield = CascadedCBFShield(config)
     goals = -states[:, :2] + rng.normal(0, 0.1, states[:, :2].shape)
-    shift = 2 * config.headway * np.hypot(*config.disturbance[:2])
     out = Episode()
     for k in range(steps):
         u_nominal = command(kind, states, goals, k, gain * config.a_max, rng)
@@ -164,10 +165,10 @@ def run_episode(
         out.min_pair_gap = min(out.min_pair_gap, pair.min())
         out.min_clearance = min(out.min_clearance, clearance.min())
         out.min_barrier = min(out.min_barrier, barrier.min())
-        if status == "optimal" and barrier[0] >= shift and min(pair[0], clearance[0]) >= 0:
+        if status == "optimal" and barrier[0] >= 0 and min(pair[0], clearance[0]) >= 0:
             out.exact_steps += 1
             out.min_gap_when_guaranteed = min(out.min_gap_when_guaranteed, pair.min(), clearance.min())
-            out.min_barrier_when_guaranteed = min(out.min_barrier_when_guaranteed, barrier.min() - shift)
+            out.min_barrier_when_guaranteed = min(out.min_barrier_when_guaranteed, barrier.min())
         states = path[-1]
         states[:, 3] = (states[:, 3] + np.pi) % (2 * np.pi) - np.pi
     return out

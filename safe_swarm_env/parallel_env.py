@@ -52,7 +52,8 @@ class EnvOptions:
     disturbance: str = "none"
     """"none"; "bounded": additive w on x_dot, uniform in +-disturbance_bound; "lag": first-order actuator lag."""
     disturbance_bound: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.05)
-    """Bound of w = [w_x, w_y (m/s), w_v (m/s^2), w_phi (rad/s)]; a number applies to all four."""
+    """Bound of w = [w_x, w_y (m/s), w_v (m/s^2), w_phi (rad/s)]; a number applies to all four. With
+    ``disturbance="bounded"`` the shield is told it too (``ShieldConfig.disturbance_bound``), so its rows cover it."""
     lag_time: float = 0.1
     """Time constant of the actuator lag [s]: applied input follows the command as 1 - exp(-t / lag_time)."""
     max_steps: int = DEFAULT_MAX_STEPS
@@ -235,6 +236,9 @@ class SafeSwarmParallelEnv(ParallelEnv):
         probe = make_scenario(opts.scenario, np.random.default_rng(0), opts.n_agents)
         if probe.safe_distance is not None and not explicit_safe_distance:
             config = replace(config, safe_distance=probe.safe_distance)
+        if opts.disturbance == "bounded" and "shield_config" not in options:
+            # the env knows its own disturbance: the shield's sampled-data rows cover it (docs/sampled_data.md)
+            config = replace(config, disturbance_bound=opts.disturbance_bound)
         if opts.shield != "none":
             config = replace(config, mode=opts.shield)
         self.shield_config = config

@@ -182,3 +182,14 @@ def test_sampled_term_is_never_looser_than_the_continuous_one(rng):
     assert np.all(np.isfinite(phi)) and np.all(phi <= config.alpha_fn(rows.h) + 1e-12)
     loose = class_k_term(rows, states, ShieldConfig(sampled_data=False))
     np.testing.assert_array_equal(loose, config.alpha_fn(rows.h))
+
+
+@pytest.mark.parametrize("mode", ["fl_qp2", "cascaded"])
+def test_forty_robot_random_scene_with_flipping_commands_stays_out(mode):
+    """Issue 12's fl_qp2 case: a random 40-robot scene under sideways flips of 3 a_max."""
+    rng = np.random.default_rng(40)
+    config = ShieldConfig(mode=mode)
+    states = safe_start(rng, 40, config, side=7.0)
+    episode = run_episode(config, "sideways", 3.0, states, 40, rng, substeps=5)
+    assert episode.exact_steps == episode.steps
+    assert episode.min_pair_gap >= -DISTANCE_TOLERANCE, episode
