@@ -17,6 +17,7 @@ from pettingzoo import ParallelEnv
 
 from shields import DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig, feedback_linearize, wrap_angle
 from shields.barriers import barrier_rows, candidate_pairs, cartesian
+from shields.config import MAX_MAGNITUDE
 from shields.unicycle import clip_to_limits
 
 from . import DEFAULT_MAX_STEPS, dynamics
@@ -80,7 +81,9 @@ class EnvOptions:
         ):
             if value not in choices:
                 raise ValueError(f"option {name} must be one of {choices}, got {value!r}")
-        if self.n_agents is not None and (not isinstance(self.n_agents, (int, np.integer)) or self.n_agents < 1):
+        if self.n_agents is not None and (
+            not isinstance(self.n_agents, (int, np.integer)) or isinstance(self.n_agents, bool) or self.n_agents < 1
+        ):
             raise ValueError(f"option n_agents must be a positive integer or None, got {self.n_agents!r}")
         for name in ("max_steps", "k_robots", "k_obstacles"):
             value = getattr(self, name)
@@ -298,9 +301,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
         scenario = make_scenario(self.options.scenario, self._rng, self.options.n_agents)
         states = scenario.states.copy()
         if options and "states" in options:
-            states = np.array(options["states"], dtype=np.float64)
-            if states.shape != (self.n, 4) or not np.all(np.isfinite(states)):
-                raise ValueError(f"reset option states must be a finite ({self.n}, 4) array, got shape {states.shape}")
+            states = reset_states_option(options["states"], self.n)
         states[:, 3] = wrap_angle(states[:, 3])
         self.scenario = replace(scenario, states=states.copy())
         self._states = states
@@ -383,20 +384,27 @@ class SafeSwarmParallelEnv(ParallelEnv):
             extra = [a for a in actions if a not in self._live]
             raise ValueError(f"actions must cover exactly the live agents; missing {missing}, unknown {extra}")
         try:  # fast path: one conversion; a failure is diagnosed per agent below
-            commands = np.array([actions[a] for a in self.agents], dtype=np.float64)
+            commands = np.array([actions[a] for a in self.agents])
         except (TypeError, ValueError):
             commands = None
-        if commands is None or commands.shape != (self.n, 2) or not np.isfinite(commands).all():
+        if (
+            commands is None
+            or commands.dtype.kind not in "biuf"  # words, objects, complex (its imaginary part would be dropped)
+            or commands.shape != (self.n, 2)
+            or not np.isfinite(commands).all()
+        ):
             self._diagnose(actions)
-        return np.clip(commands, self._action_low, self._action_high)
+        return np.clip(commands.astype(np.float64, copy=False), self._action_low, self._action_high)
 
     def _diagnose(self, actions: dict) -> None:
         """Raise the ValueError that names the first agent with a bad action."""
         for agent in self.agents:
             try:
-                action = np.asarray(actions[agent], dtype=np.float64)
+                action = np.asarray(actions[agent])
             except (TypeError, ValueError) as err:
                 raise ValueError(f"action of {agent!r} is not a numeric array: {actions[agent]!r}") from err
+            if action.dtype.kind not in "biuf":
+                raise ValueError(f"action of {agent!r} must be real numbers, got {action.dtype}: {actions[agent]!r}")
             if action.shape != (2,):
                 raise ValueError(f"action of {agent!r} must have shape (2,), got {action.shape}")
             if not np.all(np.isfinite(action)):
@@ -504,6 +512,23 @@ class UnshieldedFilter:
             "intervention": np.zeros(self._n),
         }
         return u, info
+
+
+def reset_states_option(value, n: int) -> np.ndarray:
+    """The ``reset(options={"states": ...})`` states as a float64 (n, 4) array, each entry finite and within the
+    shield's domain (|entry| <= shields.config.MAX_MAGNITUDE); else a ValueError naming ``states``."""
+    try:
+        states = np.array(value)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"reset option states must be a numeric ({n}, 4) array: {err}") from None
+    if states.dtype.kind not in "biuf":  # words, objects, complex
+        raise ValueError(f"reset option states must be real numbers, got dtype {states.dtype}: {value!r:.80}")
+    states = states.astype(np.float64, copy=False)
+    if states.shape != (n, 4) or not np.all(np.isfinite(states)):
+        raise ValueError(f"reset option states must be a finite ({n}, 4) array, got shape {states.shape}")
+    if np.abs(states).max() > MAX_MAGNITUDE:
+        raise ValueError(f"reset option states must be within the shield's domain |entry| <= {MAX_MAGNITUDE:g}")
+    return states
 
 
 __all__ = [

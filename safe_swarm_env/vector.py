@@ -19,7 +19,7 @@ from shields.unicycle import clip_to_limits
 
 from . import dynamics
 from .observations import SceneArrays, observe, per_agent_min, scene_arrays, violation_cost
-from .parallel_env import SafeSwarmParallelEnv
+from .parallel_env import SafeSwarmParallelEnv, reset_states_option
 from .scenarios import make_scenario
 
 
@@ -221,11 +221,7 @@ class SwarmVecEnv(VecEnv):
         scenario = make_scenario(self.options.scenario, self._rngs[b], self.options.n_agents)
         states = scenario.states.copy()
         if options and "states" in options:
-            states = np.array(options["states"], dtype=np.float64)
-            if states.shape != (self.n_agents, 4) or not np.all(np.isfinite(states)):
-                raise ValueError(
-                    f"reset option states must be a finite ({self.n_agents}, 4) array, got shape {states.shape}"
-                )
+            states = reset_states_option(options["states"], self.n_agents)
         states[:, 3] = wrap_angle(states[:, 3])
         self._states[b] = states
         self._scene.assign(b, scene_arrays(scenario, self._layout, self.shield_config.safe_distance))
@@ -234,7 +230,13 @@ class SwarmVecEnv(VecEnv):
 
     def _commands(self, actions) -> np.ndarray:
         """Actions (B N, 2) -> clipped commands (B, N, 2) float64."""
-        commands = np.asarray(actions, dtype=np.float64)
+        try:
+            commands = np.asarray(actions)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"actions must be a numeric ({self.num_envs}, 2) array: {err}") from None
+        if commands.dtype.kind not in "biuf":  # words, objects, complex (its imaginary part would be dropped)
+            raise ValueError(f"actions must be real numbers, got dtype {commands.dtype}")
+        commands = commands.astype(np.float64, copy=False)
         if commands.shape != (self.num_envs, 2):
             raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {commands.shape}")
         if not np.isfinite(commands).all():

@@ -18,7 +18,7 @@ from .barriers import (
     headway_rows_of_states,
     unicycle_constraints,
 )
-from .config import ShieldConfig
+from .config import MAX_MAGNITUDE, ShieldConfig
 from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_qp
@@ -26,15 +26,39 @@ from .qp import ActiveSetMemory, daqp_remembered, dense_when_warm, row_keys, sol
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
-def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.ndarray:
-    array = np.ascontiguousarray(value, dtype=float)  # one memory layout: the kernels compile once
+def _real_array(name: str, value) -> np.ndarray:
+    """``value`` as a float array, or a ValueError naming ``name`` (ragged, words, complex, None)."""
+    try:
+        array = np.asarray(value)
+    except ValueError as err:  # ragged nested lists
+        raise ValueError(f"{name} must be a rectangular numeric array: {err}") from None
+    if array.dtype.kind not in "biuf":  # words, complex (its imaginary part would be dropped), objects
+        if array.dtype.kind == "O":
+            try:
+                return np.asarray(array, dtype=float)
+            except (TypeError, ValueError):
+                pass
+        raise ValueError(f"{name} must be an array of real numbers, got dtype {array.dtype}: {value!r:.80}")
+    return array
+
+
+def _checked(name: str, value, columns: int, n_rows: int | None = None, bound: float = np.inf) -> np.ndarray:
+    """``value`` as a C-contiguous float array (n, columns), every entry finite and |entry| <= ``bound``."""
+    array = np.ascontiguousarray(_real_array(name, value), dtype=float)  # one layout: the kernels compile once
     if array.ndim != 2 or array.shape[1] != columns:
         raise ValueError(f"{name} must have shape (n, {columns}), got {array.shape}")
     if n_rows is not None and array.shape[0] != n_rows:
         raise ValueError(f"{name} must have {n_rows} rows (one per robot), got {array.shape[0]}")
-    # a finite sum proves every entry finite (NaN and inf propagate); only an overflow needs the full check
-    if not np.isfinite(array.sum()) and not np.isfinite(array).all():
-        raise ValueError(f"{name} contains NaN or inf")
+    # a sum of squares below bound^2 proves every entry finite (NaN and inf propagate) and within the bound,
+    # in one BLAS call that raises no overflow warning; only a failed test needs the full check
+    if not np.vdot(array, array) < bound * bound:
+        if not np.isfinite(array).all():
+            raise ValueError(f"{name} contains NaN or inf")
+        if np.abs(array).max() > bound:
+            raise ValueError(
+                f"{name} has entries beyond the shield's domain |value| <= {bound:g} (README 'Bad input'), "
+                f"largest {np.abs(array).max():g}"
+            )
     return array
 
 
@@ -129,12 +153,13 @@ class CascadedCBFShield:
         )
 
     def _validate(self, states, command, command_name, obstacles):
-        states = _checked("states", states, 4)
+        states = _checked("states", states, 4, bound=MAX_MAGNITUDE)
         if states.shape[0] == 0:
             raise ValueError("states must hold at least one robot, got an empty swarm")
-        command = _checked(command_name, command, 2, states.shape[0])
+        # a copy: info returns it, and the caller's array stays the caller's to change
+        command = _checked(command_name, command, 2, states.shape[0], MAX_MAGNITUDE).copy()
         if obstacles is not None:
-            obstacles = _checked("obstacles", obstacles, 3)
+            obstacles = _checked("obstacles", obstacles, 3, bound=MAX_MAGNITUDE)
             if np.any(obstacles[:, 2] < 0):
                 raise ValueError("obstacles radii (column 2) must be >= 0")
         return states, command, obstacles
@@ -159,8 +184,8 @@ class CascadedCBFShield:
         swarm needed slack or braking), "braking_fallback" (B,); the combined "qp1_status",
         "qp2_status" and "solve_time" of the single call.
         """
-        states = np.asarray(states, dtype=float)
-        u_nominal = np.asarray(u_nominal, dtype=float)
+        states = _real_array("states", states)
+        u_nominal = _real_array("u_nominal", u_nominal)
         if states.ndim != 3 or states.shape[2] != 4 or states.shape[0] == 0 or states.shape[1] == 0:
             raise ValueError(f"states must have shape (B, N, 4) with B, N >= 1, got {states.shape}")
         if u_nominal.shape != (*states.shape[:2], 2):
@@ -168,7 +193,7 @@ class CascadedCBFShield:
         n_swarms, n = states.shape[:2]
         flat_obstacles, obstacle_pairs = None, None
         if obstacles is not None:
-            obstacles = np.asarray(obstacles, dtype=float)
+            obstacles = _real_array("obstacles", obstacles)
             if obstacles.ndim == 3:
                 if obstacles.shape[0] != n_swarms or obstacles.shape[2] != 3:
                     raise ValueError(f"obstacles must have shape (M, 3) or ({n_swarms}, M, 3), got {obstacles.shape}")

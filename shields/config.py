@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 import warnings
 from dataclasses import dataclass
 
@@ -17,6 +18,26 @@ MODES = ("cascaded", "fl_qp2", "decentralized")
 BARRIER_TOLERANCE = 0.02  # [m] the barrier has units of distance
 DISTANCE_TOLERANCE = 0.01  # [m] a pair closer than D_s - this (or an obstacle overlap beyond it) is a violation
 BARRIERS = ("headway", "braking")
+# The physical domain the shield accepts, so that no float arithmetic of its rows and QPs can
+# overflow: |entry| <= MAX_MAGNITUDE for states, commands and obstacles (1e9 m is 2.6 times the
+# distance to the Moon, 1e9 m/s three times the speed of light), every positive ShieldConfig number in
+# [1 / MAX_MAGNITUDE, MAX_MAGNITUDE], alpha_exponent <= MAX_ALPHA_EXPONENT. Squares and products of a few
+# such numbers stay far below float overflow (1.8e308).
+MAX_MAGNITUDE = 1e9
+MAX_ALPHA_EXPONENT = 9
+
+
+def real_number(value) -> float | None:
+    """``value`` as a float if it is a real number (Python's or numpy's int or float, not a bool), else None.
+
+    An int beyond the float range becomes +-inf, so the caller's finiteness test rejects it.
+    """
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        return None
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
 
 
 @dataclass(frozen=True)
@@ -86,19 +107,36 @@ class ShieldConfig:
             "communication_radius": self.communication_radius,
         }
         for name, value in positive.items():
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise ValueError(f"ShieldConfig.{name} must be a number, got {value!r}")
-            if not math.isfinite(value) or value <= 0:
-                raise ValueError(f"ShieldConfig.{name} must be finite and > 0, got {value!r}")
-        if self.mode not in MODES:
-            raise ValueError(f"ShieldConfig.mode must be one of {MODES}, got {self.mode!r}")
-        if self.barrier not in BARRIERS:
-            raise ValueError(f"ShieldConfig.barrier must be one of {BARRIERS}, got {self.barrier!r}")
+            number = real_number(value)
+            if number is None:
+                raise ValueError(f"ShieldConfig.{name} must be a number, got {value!r:.80}")
+            if not math.isfinite(number) or number <= 0:
+                raise ValueError(f"ShieldConfig.{name} must be finite and > 0, got {value!r:.80}")
+            if not 1 / MAX_MAGNITUDE <= number <= MAX_MAGNITUDE:
+                raise ValueError(
+                    f"ShieldConfig.{name} must be within [{1 / MAX_MAGNITUDE:g}, {MAX_MAGNITUDE:g}] (the shield's "
+                    f"domain, see README 'Bad input'), got {value!r}"
+                )
+        for name, choices in (("mode", MODES), ("barrier", BARRIERS)):
+            value = getattr(self, name)
+            if not isinstance(value, str) or value not in choices:
+                raise ValueError(f"ShieldConfig.{name} must be one of {choices}, got {value!r}")
         p = self.alpha_exponent
-        if not isinstance(p, int) or isinstance(p, bool) or p < 1 or p % 2 == 0:
-            raise ValueError(f"ShieldConfig.alpha_exponent must be a positive odd integer, got {p!r}")
-        if len(self.H) != 2 or not all(math.isfinite(w) and w > 0 for w in self.H):
-            raise ValueError(f"ShieldConfig.H must be two finite positive weights, got {self.H!r}")
+        if not isinstance(p, int) or isinstance(p, bool) or p < 1 or p % 2 == 0 or p > MAX_ALPHA_EXPONENT:
+            raise ValueError(
+                f"ShieldConfig.alpha_exponent must be a positive odd integer <= {MAX_ALPHA_EXPONENT}, got {p!r:.80}"
+            )
+        H = tuple(self.H) if isinstance(self.H, (tuple, list)) or hasattr(self.H, "__array__") else None
+        if (
+            H is None
+            or len(H) != 2
+            or not all((w := real_number(v)) is not None and 1 / MAX_MAGNITUDE <= w <= MAX_MAGNITUDE for v in H)
+        ):
+            raise ValueError(
+                f"ShieldConfig.H must be two finite positive weights within "
+                f"[{1 / MAX_MAGNITUDE:g}, {MAX_MAGNITUDE:g}], got {self.H!r:.80}"
+            )
+        object.__setattr__(self, "H", tuple(float(w) for w in H))  # a copy: the caller's list stays theirs
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"ShieldConfig.warm_start must be True or False, got {self.warm_start!r}")
         if not isinstance(self.dense_below, int) or self.dense_below < 2:

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cascade import CascadedCBFShield
+from .cascade import CascadedCBFShield, _checked
+from .config import MAX_MAGNITUDE, real_number
 
 
 class DeadlockResolver:
@@ -39,10 +40,14 @@ class DeadlockResolver:
             "stall_time": stall_time,
             "detour_time": detour_time,
         }.items():
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"DeadlockResolver.{name} must be finite and > 0, got {value!r}")
-        if not 0 < turn < np.pi:
-            raise ValueError(f"DeadlockResolver.turn must be in (0, pi), got {turn!r}")
+            number = real_number(value)
+            if number is None or not np.isfinite(number) or number <= 0:
+                raise ValueError(f"DeadlockResolver.{name} must be a finite number > 0, got {value!r:.80}")
+        number = real_number(turn)
+        if number is None or not 0 < number < np.pi:
+            raise ValueError(f"DeadlockResolver.turn must be a number in (0, pi), got {turn!r:.80}")
+        if not callable(getattr(shield, "filter", None)) or not hasattr(shield, "config"):
+            raise ValueError(f"DeadlockResolver.shield must be a shield with filter() and config, got {shield!r:.80}")
         self.shield = shield
         self.stall_speed, self.min_command, self.min_intervention = stall_speed, min_command, min_intervention
         self.stall_time, self.detour_time, self.turn = stall_time, detour_time, turn
@@ -59,9 +64,9 @@ class DeadlockResolver:
         self.shield.reset()
 
     def filter(self, states, u_nominal, obstacles=None) -> tuple[np.ndarray, dict]:
-        states = np.asarray(states, dtype=float)
-        u_nominal = np.asarray(u_nominal, dtype=float)
-        n = states.shape[0] if states.ndim == 2 else 0
+        states = _checked("states", states, 4, bound=MAX_MAGNITUDE)
+        u_nominal = _checked("u_nominal", u_nominal, 2, states.shape[0], MAX_MAGNITUDE).copy()  # info returns it
+        n = states.shape[0]
         if self._stalled is None or self._stalled.shape[0] != n:
             self._stalled, self._detour = np.zeros(n), np.zeros(n)
         detour = self._detour > 0
