@@ -340,10 +340,11 @@ def test_env_reset_states_are_copied():
     np.testing.assert_array_equal(env.state(), states)
 
 
+@pytest.mark.parametrize("scenario", ["random", "line"])
 @pytest.mark.parametrize("n_agents", [True, False, 2.0, "4"])
-def test_env_n_agents_must_be_an_integer(n_agents):
-    with pytest.raises(ValueError, match="n_agents"):
-        safe_swarm_env.parallel_env(scenario="antipodal", n_agents=n_agents)
+def test_env_n_agents_must_be_an_integer(scenario, n_agents):
+    with pytest.raises(ValueError, match="option n_agents"):  # True was a TypeError from numpy
+        safe_swarm_env.parallel_env(scenario=scenario, n_agents=n_agents)
 
 
 def test_gym_and_vector_views_reject_complex_actions():
