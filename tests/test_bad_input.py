@@ -83,15 +83,24 @@ def test_the_edge_of_the_domain_gives_finite_inputs_and_no_warnings(mode, states
 @pytest.mark.parametrize("mode", MODES)
 def test_config_numbers_at_the_edge_of_their_domain_give_finite_inputs(field, mode):
     rng = np.random.default_rng(7)
+    wide = {"communication_radius": M} if mode == "decentralized" and field != "communication_radius" else {}
+    ran = 0
     for value in (1 / MAX_MAGNITUDE, MAX_MAGNITUDE):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # condition (13) may fail: not what this test is about
-            config = ShieldConfig(mode=mode, alpha_exponent=MAX_ALPHA_EXPONENT, **{field: value})
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # condition (13) may fail: not what this test is about
+                config = ShieldConfig(mode=mode, alpha_exponent=MAX_ALPHA_EXPONENT, **wide, **{field: value})
+        except ValueError as err:  # a decentralized radius too short to keep pairs safe is rejected: fine
+            if mode != "decentralized" or "communication_radius" not in str(err):
+                raise
+            continue
+        ran += 1
         shield = CascadedCBFShield(config)
         for _ in range(3):
             states = np.column_stack((rng.uniform(-1, 1, (3, 2)), rng.uniform(-2, 2, 3), rng.uniform(-4, 4, 3)))
             u, _ = _quiet_filter(shield, states, rng.uniform(-3, 3, (3, 2)), [[0.0, 0.6, 0.2]])
             assert np.isfinite(u).all()
+    assert ran  # at least one edge of each field is a valid configuration
 
 
 def test_the_k_d_tree_path_rejects_an_overflowing_robot_and_handles_the_edge():
