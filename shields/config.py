@@ -162,17 +162,14 @@ class ShieldConfig:
         if not isinstance(self.sampled_data, bool):
             raise ValueError(f"ShieldConfig.sampled_data must be True or False, got {self.sampled_data!r}")
         bound = self.disturbance_bound
-        bound = (bound,) * 4 if isinstance(bound, (int, float)) and not isinstance(bound, bool) else bound
-        if (
-            not isinstance(bound, (tuple, list))
-            or len(bound) != 4
-            or not all(isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) for w in bound)
-            or min(bound) < 0
-        ):
+        bound = (bound,) * 4 if real_number(bound) is not None else bound
+        values = [real_number(w) for w in bound] if isinstance(bound, (tuple, list)) else None
+        if values is None or len(values) != 4 or not all(w is not None and 0 <= w <= MAX_MAGNITUDE for w in values):
             raise ValueError(
-                "ShieldConfig.disturbance_bound must be one or four finite numbers >= 0 "
-                f"[w_x, w_y, w_v, w_phi], got {self.disturbance_bound!r}"
+                f"ShieldConfig.disturbance_bound must be one or four numbers in [0, {MAX_MAGNITUDE:g}] "
+                f"[w_x, w_y, w_v, w_phi], got {self.disturbance_bound!r:.80}"
             )
+        bound = values
         object.__setattr__(self, "disturbance_bound", tuple(float(w) for w in bound))
         if self.mode == "decentralized" and self.communication_radius < self.min_communication_radius:
             raise ValueError(
