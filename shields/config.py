@@ -38,12 +38,53 @@ def real_number(value) -> float | None:
         return math.inf if value > 0 else -math.inf
 
 
+def _caller_level() -> int:
+    """``stacklevel`` of the first frame outside this module and ``dataclasses`` (the generated __init__,
+    ``replace``): a warning then points at the user's line, however the config was built."""
+    import dataclasses
+    import sys
+
+    level, frame = 2, sys._getframe(2)  # 1: __post_init__, 2: its caller
+    while frame is not None and (
+        frame.f_code.co_filename in (__file__, dataclasses.__file__) or frame.f_code.co_filename.startswith("<")
+    ):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
 @dataclass(frozen=True)
 class ShieldConfig:
     """Physical limits, barrier parameters and solver choice of the shield.
 
     Defaults are the paper's Fig. 4 values (tau = 0.8 s, D_s = 0.3 m, v_max = 1 m/s,
-    a_max = 1 m/s^2, omega_max = 2 pi rad/s, T_s = 0.02 s).
+    a_max = 1 m/s^2, omega_max = 2 pi rad/s, T_s = 0.02 s). Fields and units (each field's own
+    docstring, in the source, says more):
+
+    ====================  =========  ==================================================================
+    field                 unit       meaning
+    ====================  =========  ==================================================================
+    safe_distance         m          D_s, minimum centre-to-centre distance of two robots
+    headway               s          tau of the headway ZCBF (14)
+    v_max                 m/s        speed limit |v| (reversing allowed)
+    a_max                 m/s^2      longitudinal acceleration limit |a|
+    omega_max             rad/s      turn-rate limit |omega|
+    dt                    s          sample period T_s of the zero-order-hold loop
+    mode                  -          "cascaded", "fl_qp2" or "decentralized"
+    communication_radius  m          decentralized: what a robot sees (>= ``min_communication_radius``)
+    barrier               -          "headway" (14) or "braking" (12)
+    alpha                 1/s (p=1)  gain c of alpha(h) = c h^p
+    alpha_exponent        -          p, a positive odd integer
+    H                     -          QP2's weights on the [a, omega] deviation (17)
+    solver                -          "auto" or a qpsolvers backend
+    singular_speed        m/s        below it, (18)-(19) replace the singular FL (10)
+    align_gain            1/s        k_p of the alignment law (19)
+    align_tolerance       rad        heading error counted as aligned
+    relax_penalty         -          weight of the squared slack of the relaxed rung
+    dense_below           robots     smaller swarms use every pair; larger ones a k-d tree
+    warm_start            -          start each call's QPs from the previous call's active sets
+    sampled_data          -          rows that hold between samples (``shields.sampled``)
+    disturbance_bound     m/s, m/s^2, rad/s   |w| on [x_dot, y_dot, v_dot, phi_dot] the rows cover
+    ====================  =========  ==================================================================
     """
 
     safe_distance: float = 0.3
@@ -181,7 +222,7 @@ class ShieldConfig:
             warnings.warn(
                 f"headway {self.headway} s < v_max / (2 a_max) = {self.min_headway} s: condition (13) fails, "
                 "so h^II >= 0 no longer implies room to brake (Proposition 1)",
-                stacklevel=3,
+                stacklevel=_caller_level(),
             )
 
     @property

@@ -276,8 +276,17 @@ def test_config_rejects_impossible_values(field, value):
 
 
 def test_config_warns_when_condition_13_fails():
-    with pytest.warns(UserWarning, match=r"\(13\)"):
+    with pytest.warns(UserWarning, match=r"\(13\)") as record:
         ShieldConfig(headway=0.2, v_max=1.0, a_max=1.0)
+        dataclasses.replace(ShieldConfig(), headway=0.2)
+    assert [w.filename for w in record] == [__file__, __file__]  # the user's line, not dataclasses.py
+
+
+def test_help_of_the_config_shows_every_field_with_its_unit():
+    text = ShieldConfig.__doc__
+    for field in dataclasses.fields(ShieldConfig):
+        assert f"\n    {field.name} " in text, field.name
+    assert "m/s^2" in text and "rad/s" in text
 
 
 def test_config_is_frozen(config):
