@@ -48,13 +48,12 @@ def _margin(distance, y, x, W, Q, Qd, JJ, F, wp, dt, tau):
     F: |n . velocity disturbance|, wp: |relative position disturbance|, all over the period.
     """
     Wp = W + wp  # bound of |d/dt dp|
-    d_lo = max(distance - Wp * dt, _MIN_GAP)
-    X = min(W, x + dt * (Qd + 2.0 * W * Wp / d_lo))  # |dv_perp| over the period
-    Y = min(W, max(0.0, y + dt * (Qd + Wp * W / d_lo)))  # max(n.dv, 0) over the period
-    L = Qd + wp * X / d_lo
-    L += tau * (2.0 * X * Qd / d_lo + (3.0 * Y * X * X + 2.0 * W * X * wp + X * X * wp) / (d_lo * d_lo))
-    L += tau * ((X + wp) * Q / d_lo + JJ)
-    G = (1.0 + tau * X / d_lo) * wp + tau * F
+    inv = 1.0 / max(distance - Wp * dt, _MIN_GAP)  # 1 / d_lo, the smallest gap over the period
+    X = min(W, x + dt * (Qd + 2.0 * W * Wp * inv))  # |dv_perp| over the period
+    Y = min(W, max(0.0, y + dt * (Qd + Wp * W * inv)))  # max(n.dv, 0) over the period
+    L = Qd + wp * X * inv
+    L += tau * (inv * (2.0 * X * Qd + (X + wp) * Q + inv * X * (3.0 * Y * X + 2.0 * W * wp + X * wp)) + JJ)
+    G = (1.0 + tau * X * inv) * wp + tau * F
     return min(G + 0.5 * L * dt, _MAX_MARGIN)
 
 
