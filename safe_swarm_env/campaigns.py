@@ -827,7 +827,8 @@ def soak(
         )
     env = parallel_env(**env_options)
     rng = np.random.default_rng(seed)
-    low, high = env._action_low, env._action_high
+    space = env.action_space(env.possible_agents[0])  # every robot has the same box
+    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     env.reset(seed=seed)
     episodes, cost, rss, traced = 1, 0.0, [], []
     trace_from = steps - traced_steps

@@ -50,7 +50,8 @@ class Fig2Metrics:
 
 def fig2(seed: int = 0, seconds: float = 8.0) -> tuple[Scenario, Trajectory]:
     scenario = make_scenario("two_robots", np.random.default_rng(seed))
-    return scenario, rollout(scenario, scenario_policy(scenario), ShieldConfig(), steps=int(seconds / 0.02))
+    config = ShieldConfig()
+    return scenario, rollout(scenario, scenario_policy(scenario), config, steps=round(seconds / config.dt))
 
 
 def fig2_metrics(scenario: Scenario, traj: Trajectory) -> Fig2Metrics:
@@ -181,16 +182,17 @@ def write_json(path: Path, payload) -> None:
 
 
 def _robot_paths(ax, scenario: Scenario, traj: Trajectory, every: int = 50) -> None:
-    import matplotlib.pyplot as plt
+    from matplotlib import colormaps
+    from matplotlib.patches import Circle
 
-    colors = plt.cm.tab10(np.arange(scenario.n_agents) % 10)
+    colors = colormaps["tab10"](np.arange(scenario.n_agents) % 10)
     for x, y, r in scenario.obstacles:
-        ax.add_patch(plt.Circle((x, y), r, color="0.4", alpha=0.6))
+        ax.add_patch(Circle((x, y), r, color="0.4", alpha=0.6))
     for k in range(scenario.n_agents):
         path = traj.states[:, k]
         ax.plot(path[:, 0], path[:, 1], color=colors[k], lw=1.2)
         for s in path[::every]:
-            ax.add_patch(plt.Circle(s[:2], traj_safe_radius(scenario), fill=False, color=colors[k], lw=0.4, alpha=0.5))
+            ax.add_patch(Circle(s[:2], traj_safe_radius(scenario), fill=False, color=colors[k], lw=0.4, alpha=0.5))
         end = path[-1]
         ax.arrow(end[0], end[1], 0.15 * np.cos(end[3]), 0.15 * np.sin(end[3]), color=colors[k], width=0.01)
         ax.plot(*scenario.goals[k], marker="*", color=colors[k], ms=10, mec="k", mew=0.5)
@@ -204,12 +206,10 @@ def traj_safe_radius(scenario: Scenario) -> float:
 
 
 def plot_fig2(scenario: Scenario, traj: Trajectory, out: Path) -> None:
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend and figures stay as they were
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    a, b = fig.subplots(1, 2)
     _robot_paths(a, scenario, traj, every=25)
     a.set_title("(a) paths: start 0.2 m apart, D_s = 0.6 m")
     t = np.arange(len(traj.min_distance)) * traj.dt
@@ -224,16 +224,12 @@ def plot_fig2(scenario: Scenario, traj: Trajectory, out: Path) -> None:
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    plt.close(fig)
 
 
 def plot_fig4(scenario: Scenario, traj: Trajectory, out: Path) -> None:
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend and figures stay as they were
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(13, 7.5))
+    fig = Figure(figsize=(13, 7.5))
     grid = fig.add_gridspec(2, 3)
     ax = fig.add_subplot(grid[:, :2])
     _robot_paths(ax, scenario, traj)
@@ -264,4 +260,3 @@ def plot_fig4(scenario: Scenario, traj: Trajectory, out: Path) -> None:
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
-    plt.close(fig)

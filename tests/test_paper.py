@@ -75,3 +75,18 @@ def test_rollouts_are_deterministic():
     a = fig2(seed=3, seconds=2.0)[1]
     b = fig2(seed=3, seconds=2.0)[1]
     np.testing.assert_array_equal(a.states, b.states)
+
+
+def test_paper_plots_leave_the_callers_matplotlib_backend_alone(tmp_path):
+    import matplotlib
+
+    from safe_swarm_env.paper import fig2, plot_fig2
+
+    before = matplotlib.get_backend()
+    matplotlib.use("svg")
+    try:
+        scenario, traj = fig2(0, 0.5)
+        plot_fig2(scenario, traj, tmp_path / "fig2.png")
+        assert matplotlib.get_backend() == "svg" and (tmp_path / "fig2.png").stat().st_size > 0
+    finally:
+        matplotlib.use(before)
