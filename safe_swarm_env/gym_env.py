@@ -20,7 +20,7 @@ class SafeSwarmGymEnv(gym.Env):
 
     Options are those of ``SafeSwarmParallelEnv`` (``gym.make("SafeSwarm-v0", scenario="antipodal",
     n_agents=8)``); the registration adds a ``TimeLimit`` of ``DEFAULT_MAX_STEPS`` (pass
-    ``max_episode_steps=`` to ``gym.make`` to change it, and ``max_steps=`` for the inner limit).
+    ``max_episode_steps=`` to ``gym.make`` to change it, and ``max_cycles=`` for the inner limit).
 
     **Observation**: the N per-robot observations concatenated in agent order, float32, shape
     ``(N * obs_dim,)``; see ``SafeSwarmParallelEnv`` for the per-robot layout.
@@ -31,11 +31,11 @@ class SafeSwarmGymEnv(gym.Env):
     bounds values are clipped; NaN/inf or a wrong shape is a ``ValueError``.
 
     **Reward**: the team reward of the parallel env (every robot gets the same). **End**: terminated
-    when the formation is reached at rest, truncated at ``max_steps``.
+    when the formation is reached at rest, truncated at ``max_cycles``.
 
     **info**: ``cost`` (1.0 if any robot is in a violation), ``costs`` (N,), ``min_distance`` and
     ``min_barrier`` (over the swarm), ``shield_intervention`` (N,), ``shield_fallback``,
-    ``shield_status``, ``nominal_action`` and ``applied_action`` (N, 2).
+    ``shield_status`` (int code, ``SHIELD_STATUSES``), ``nominal_action`` and ``applied_action`` (N, 2).
 
     **Randomness**: ``reset(seed)`` seeds the parallel env's generator, which is also this env's
     ``np_random``: one generator for everything.

@@ -8,6 +8,7 @@ swarms at once; the observation layout is documented in ``SafeSwarmParallelEnv``
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -16,11 +17,18 @@ from .scenarios import Scenario
 
 @dataclass(frozen=True)
 class ObservationLayout:
-    """Sizes of one robot's observation: N robots, k nearest robots and obstacles kept."""
+    """Sizes and bounds of one robot's observation: N robots, k nearest robots and obstacles kept.
+
+    ``speed_bound`` [m/s] bounds |v| (QP2 and the actuator box keep |v| <= v_max); ``position_bound``
+    [m] bounds every position, offset and radius: ``observe`` clips the observation to ``bounds()``,
+    so the Box is honest even for a disturbed robot or a start state far out.
+    """
 
     n_agents: int
     k_robots: int
     k_obstacles: int
+    speed_bound: float = np.inf
+    position_bound: float = np.inf
 
     @property
     def obs_dim(self) -> int:
@@ -41,16 +49,33 @@ class ObservationLayout:
         return slice(self.obs_dim - 4 * self.k_obstacles, self.obs_dim)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Box bounds (obs_dim,) float32: infinite except cos/sin in [-1, 1] and the 0/1 flags."""
-        low, high = np.full(self.obs_dim, -np.inf, np.float32), np.full(self.obs_dim, np.inf, np.float32)
-        low[5:7], high[5:7] = -1, 1  # cos, sin
-        low[9], high[9] = 0, 1
-        flags = [10 + 5 * s + 4 for s in range(self.n_agents - 1)]
-        start = self.robots.start
-        flags += [start + 5 * s + 4 for s in range(self.k_robots)]
-        start = self.obstacles.start
-        flags += [start + 4 * s + 3 for s in range(self.k_obstacles)]
-        low[flags], high[flags] = 0, 1
+        """Box bounds (obs_dim,) float32 (read-only arrays, computed once); see ``_bounds``."""
+        return self._bounds
+
+    @cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Box bounds (obs_dim,) float32, symmetric ``-high, high``, except the 0/1 flags and radii in [0, high].
+
+        Positions and offsets: ``position_bound``; own velocity and speed: ``speed_bound``; relative
+        velocities and formation error rates (one edge per robot pair): ``2 speed_bound``; cos, sin: 1.
+        """
+        position, speed = self.position_bound, self.speed_bound
+        high = np.full(self.obs_dim, position, np.float32)
+        high[2:5] = speed  # v cos phi, v sin phi, v
+        high[5:7] = 1  # cos, sin
+        high[9] = 1
+        formation = high[self.formation].reshape(self.n_agents - 1, 5)  # views: the writes land in high
+        formation[:, 2:4], formation[:, 4] = 2 * speed, 1
+        robots = high[self.robots].reshape(self.k_robots, 5)
+        robots[:, 2:4], robots[:, 4] = 2 * speed, 1
+        obstacles = high[self.obstacles].reshape(self.k_obstacles, 4)
+        obstacles[:, 3] = 1
+        low = -high
+        flags = [9, *range(self.formation.start + 4, self.formation.stop, 5)]
+        flags += [*range(self.robots.start + 4, self.robots.stop, 5), *range(self.obstacles.start + 3, self.obs_dim, 4)]
+        radii = list(range(self.obstacles.start + 2, self.obs_dim, 4))
+        low[flags + radii] = 0
+        low.flags.writeable = high.flags.writeable = False
         return low, high
 
 
@@ -202,6 +227,8 @@ def observe(
     )  # (B, E + A)
     phi = errors.sum(axis=1) / errors.shape[1] if errors.shape[1] else np.zeros(n_swarms)  # = mean, cheaper
     reached = (errors.max(axis=1, initial=0.0) <= goal_tolerance) & (np.abs(v).max(axis=1) <= rest_speed)
+    low, high = layout.bounds()
+    np.clip(obs, low, high, out=obs)
     return Observation(obs, dmin, clearance, phi, reached)
 
 

@@ -27,6 +27,10 @@ SHIELDS = ("cascaded", "fl_qp2", "none")
 ACTION_TYPES = ("acceleration", "unicycle")
 DISTURBANCES = ("none", "bounded", "lag")
 AGENT_PREFIX = "robot_"
+# infos[agent]["shield_status"] is the index of the QP2 status in this tuple: numeric, so array-only
+# clients (TorchRL, BenchMARL) can stack it; ``SHIELD_STATUSES[code]`` gives the name back
+SHIELD_STATUSES = ("skipped", "optimal", "relaxed", "failed")
+_STATUS_CODE = {name: code for code, name in enumerate(SHIELD_STATUSES)}
 
 # a command filter maps (states (N, 4), commands (N, 2), obstacles (M, 3) | None) to
 # (inputs (N, 2) [a, omega], info) with at least the info keys of ``_unshielded_info``
@@ -55,8 +59,9 @@ class EnvOptions:
     """Bound of w = [w_x, w_y (m/s), w_v (m/s^2), w_phi (rad/s)]; a number applies to all four."""
     lag_time: float = 0.1
     """Time constant of the actuator lag [s]: applied input follows the command as 1 - exp(-t / lag_time)."""
-    max_steps: int = DEFAULT_MAX_STEPS
-    """Truncation after this many steps (80 s of simulated time at dt = 0.02 s)."""
+    max_cycles: int = DEFAULT_MAX_STEPS
+    """Truncation after this many steps (80 s of simulated time at dt = 0.02 s); PettingZoo's name,
+    ``max_steps`` is accepted as an alias."""
     k_robots: int = 4
     """Nearest robots in each observation (padded with zeros and a 0 flag)."""
     k_obstacles: int = 3
@@ -82,10 +87,11 @@ class EnvOptions:
                 raise ValueError(f"option {name} must be one of {choices}, got {value!r}")
         if self.n_agents is not None and (not isinstance(self.n_agents, (int, np.integer)) or self.n_agents < 1):
             raise ValueError(f"option n_agents must be a positive integer or None, got {self.n_agents!r}")
-        for name in ("max_steps", "k_robots", "k_obstacles"):
+        for name in ("max_cycles", "k_robots", "k_obstacles"):
             value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < (name == "max_steps"):
-                raise ValueError(f"option {name} must be an integer >= {int(name == 'max_steps')}, got {value!r}")
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < (name == "max_cycles"):
+                label = "max_cycles (alias max_steps)" if name == "max_cycles" else name
+                raise ValueError(f"option {label} must be an integer >= {int(name == 'max_cycles')}, got {value!r}")
         positive = ["lag_time", "goal_tolerance", "rest_speed"] + ([] if self.accel_bound is None else ["accel_bound"])
         for name in positive:
             value = getattr(self, name)
@@ -106,6 +112,11 @@ class EnvOptions:
             )
         object.__setattr__(self, "disturbance_bound", tuple(float(b) for b in bound))
 
+    @property
+    def max_steps(self) -> int:
+        """Alias of ``max_cycles``."""
+        return self.max_cycles
+
 
 def _is_numeric(value) -> bool:
     try:
@@ -115,9 +126,23 @@ def _is_numeric(value) -> bool:
     return array.ndim == 0 or array.shape == (4,)
 
 
+# other names accepted for an option: alias -> option
+OPTION_ALIASES = {"max_steps": "max_cycles"}
+
+
 def parse_options(options: dict) -> tuple[EnvOptions, ShieldConfig]:
-    """Split keyword options into EnvOptions and ShieldConfig overrides; anything else is a ValueError naming it."""
+    """Split keyword options into EnvOptions and ShieldConfig overrides.
+
+    An unknown keyword is a ``TypeError`` with a did-you-mean (Python's convention for an unexpected
+    keyword, which wrappers such as TorchRL's ``GymEnv`` probe for); a bad value is a ``ValueError``.
+    """
     env_names = {f.name for f in fields(EnvOptions)}
+    for alias, name in OPTION_ALIASES.items():
+        if alias in options:
+            value = options.pop(alias)
+            if name in options and options[name] != value:
+                raise ValueError(f"option {alias} is an alias of {name}: pass one, got {value!r} and {options[name]!r}")
+            options.setdefault(name, value)
     base = options.pop("shield_config", None)
     if base is not None and not isinstance(base, ShieldConfig):
         raise ValueError(f"option shield_config must be a ShieldConfig, got {type(base).__name__}")
@@ -125,10 +150,10 @@ def parse_options(options: dict) -> tuple[EnvOptions, ShieldConfig]:
         raise ValueError("option 'mode' is not accepted: choose the shield with shield='cascaded'|'fl_qp2'|'none'")
     unknown = [k for k in options if k not in env_names and k not in _SHIELD_FIELDS]
     if unknown:
-        known = sorted(env_names | _SHIELD_FIELDS | {"shield_config", "render_mode"})
+        known = sorted(env_names | _SHIELD_FIELDS | set(OPTION_ALIASES) | {"shield_config", "render_mode"})
         hints = {k: difflib.get_close_matches(k, known, n=1) for k in unknown}
         detail = "; ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
-        raise ValueError(f"unknown option {detail}; known options: {known}")
+        raise TypeError(f"unknown option {detail}; known options: {known}")
     env_options = EnvOptions(**{k: v for k, v in options.items() if k in env_names})
     overrides = {k: v for k, v in options.items() if k in _SHIELD_FIELDS}
     config = replace(base if base is not None else ShieldConfig(), **overrides)
@@ -140,9 +165,11 @@ class SafeSwarmParallelEnv(ParallelEnv):
 
     Build with ``safe_swarm_env.parallel_env(**options)``; options are the fields of ``EnvOptions``
     (scenario, n_agents, shield, action_type, accel_bound, disturbance, disturbance_bound, lag_time,
-    max_steps, k_robots, k_obstacles, goal_tolerance, rest_speed, collision_tolerance, success_bonus),
-    any ``ShieldConfig`` field except ``mode`` (e.g. ``headway=1.0``, ``dt=0.05``), ``shield_config``
-    (a base ShieldConfig) and ``render_mode``. A misspelt option is a ``ValueError`` naming it.
+    max_cycles (alias max_steps), k_robots, k_obstacles, goal_tolerance, rest_speed, collision_tolerance,
+    success_bonus), any ``ShieldConfig`` field except ``mode`` (e.g. ``headway=1.0``, ``dt=0.05``),
+    ``shield_config`` (a base ShieldConfig) and ``render_mode``. A misspelt option is a ``TypeError``
+    with a did-you-mean (what Python raises for an unexpected keyword); a bad value is a ``ValueError``
+    naming the option.
     The scenario's own ``safe_distance`` (two_robots: 0.6 m) applies unless ``safe_distance`` is passed.
 
     **Agents**: ``robot_0 .. robot_{N-1}``, all acting every step; they end together.
@@ -167,7 +194,11 @@ class SafeSwarmParallelEnv(ParallelEnv):
     ======================  ==========  ==========================================================
 
     Size ``7 + 3 + 5 (N - 1) + 5 k_robots + 4 k_obstacles`` (billiard with defaults: 67). Bounds are
-    infinite except cos/sin in [-1, 1] and the 0/1 flags.
+    finite (``observations.ObservationLayout.bounds``): own velocity and speed in ``+-v_max``,
+    relative velocities and formation error rates in ``+-2 v_max``, cos/sin in [-1, 1], the flags in
+    [0, 1], and every position, offset and radius in ``+-position_bound`` (``position_bound``: twice
+    the scene's extent plus the ``v_max dt max_cycles`` a robot can travel). The observation is
+    clipped to them, which changes nothing in an undisturbed episode.
 
     **Action** (float32 Box, per robot): ``action_type="acceleration"``: the nominal Cartesian
     acceleration ``[a_x, a_y]`` [m/s^2] in ``[-accel_bound, accel_bound]^2`` (default a_max), passed
@@ -188,16 +219,19 @@ class SafeSwarmParallelEnv(ParallelEnv):
     not in the reward: it is the cost (safety-gymnasium convention).
 
     **Termination**: every edge error and anchor error <= ``goal_tolerance`` (0.05 m) and every
-    ``|v| <= rest_speed`` (0.05 m/s); all robots terminate together. **Truncation**: ``max_steps``.
+    ``|v| <= rest_speed`` (0.05 m/s); all robots terminate together. **Truncation**: ``max_cycles``.
 
     **infos[agent]** after each step: ``cost`` (1.0 if the robot is in a violation after the step:
     a robot closer than D_s - collision_tolerance, or its centre within r + D_s/2 - tolerance of an
     obstacle), ``min_distance`` (to the nearest robot, m, inf if alone), ``obstacle_clearance``
     (centre distance - r - D_s/2 to the nearest obstacle, m, inf without obstacles),
     ``min_barrier`` (smallest barrier h over the shield rows of the robot, at the state the shield
-    filtered), ``shield_intervention`` (|u - unshielded u|), ``shield_fallback`` (the QP ladder
-    relaxed or braked this step), ``shield_status`` (QP2 status), ``nominal_action`` (clipped
-    action, float64), ``applied_action`` ([a, omega] applied). ``reset`` gives the same keys.
+    filtered), ``shield_intervention`` (|u - unshielded u|), ``shield_fallback`` (bool: the QP
+    ladder relaxed or braked this step), ``shield_status`` (int: the QP2 status as an index of
+    ``SHIELD_STATUSES``: 0 skipped, 1 optimal, 2 relaxed, 3 failed), ``nominal_action`` (clipped
+    action, float64 (2,)), ``applied_action`` ([a, omega] applied, float64 (2,)). Every value is a
+    float, int, bool or float64 array, so array-only clients (TorchRL, BenchMARL) can stack them.
+    ``reset`` gives the same keys.
 
     **Randomness**: one ``np.random.Generator`` made by ``reset(seed=...)`` (kept when seed is None)
     builds the scenario and draws every disturbance. ``reset(options={"states": (N, 4)})`` starts
@@ -256,7 +290,9 @@ class SafeSwarmParallelEnv(ParallelEnv):
             a: spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
             for a in self.possible_agents
         }
-        self._layout = ObservationLayout(self.n, opts.k_robots, opts.k_obstacles)
+        self._layout = ObservationLayout(
+            self.n, opts.k_robots, opts.k_obstacles, config.v_max, position_bound(probe, config, opts.max_cycles)
+        )
         self.obs_dim = self._layout.obs_dim
         obs_low, obs_high = self._observation_bounds()
         self._observation_spaces = {a: spaces.Box(obs_low, obs_high, dtype=np.float32) for a in self.possible_agents}
@@ -347,7 +383,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
         obs, dmin, clearance, phi, reached = self._observe(states)
         cost = self._cost(dmin, clearance)
         reward = -self.dt * phi + (self.options.success_bonus if reached else 0.0)
-        truncated = self.steps >= self.options.max_steps
+        truncated = self.steps >= self.options.max_cycles
         infos = self._infos(
             cost,
             dmin,
@@ -437,7 +473,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
                 "min_barrier": float(h_agent[k]),
                 "shield_intervention": float(intervention[k]),
                 "shield_fallback": fallback,
-                "shield_status": status,
+                "shield_status": _STATUS_CODE[status],
                 "nominal_action": nominal[k].copy(),
                 "applied_action": applied[k].copy(),
             }
@@ -475,6 +511,14 @@ class SafeSwarmParallelEnv(ParallelEnv):
             self._renderer = None
 
 
+def position_bound(scenario: Scenario, config: ShieldConfig, max_cycles: int) -> float:
+    """Bound [m] of the positions and offsets in observations: twice the farthest a robot gets from the
+    origin in an episode (the scene's extent plus v_max dt max_cycles), so offsets between robots fit too."""
+    points = [scenario.states[:, :2], scenario.goals, scenario.obstacles[:, :2] + scenario.obstacles[:, 2:]]
+    extent = max(float(np.abs(p).max(initial=0.0)) for p in points)
+    return float(np.ceil(2.0 * (extent + config.v_max * config.dt * max_cycles)))
+
+
 class UnshieldedFilter:
     """The ``shield="none"`` command filter: FL (10), (18)-(19) for acceleration commands, then the
     actuator box; no safety. Its info has the shield's keys, nothing solved, barriers measured."""
@@ -509,9 +553,12 @@ class UnshieldedFilter:
 __all__ = [
     "ACTION_TYPES",
     "DISTURBANCES",
+    "OPTION_ALIASES",
     "SHIELDS",
+    "SHIELD_STATUSES",
     "EnvOptions",
     "SafeSwarmParallelEnv",
     "UnshieldedFilter",
     "parse_options",
+    "position_bound",
 ]

@@ -42,7 +42,7 @@ class SwarmVecEnv(VecEnv):
     one exact dynamics step and one batched observation. Non-finite actions are a ``ValueError``.
 
     **Auto-reset** (SB3's contract): a swarm whose formation is reached (terminated) or whose
-    ``max_steps`` ran out (truncated) is reset inside ``step``; its robots' infos then carry
+    ``max_cycles`` ran out (truncated) is reset inside ``step``; its robots' infos then carry
     ``terminal_observation`` (the last observation of the episode) and ``TimeLimit.truncated``,
     and the returned observations are the new episode's first.
 
@@ -140,7 +140,7 @@ class SwarmVecEnv(VecEnv):
             seen.min_distance, seen.clearance, self.shield_config.safe_distance, opts.collision_tolerance
         )
         reward = -self.dt * seen.formation_error + np.where(seen.reached, opts.success_bonus, 0.0)  # (B,)
-        truncated = self._steps >= opts.max_steps
+        truncated = self._steps >= opts.max_cycles
         done = seen.reached | truncated
         pairs = info["barrier_pairs"]
         h_agent = per_agent_min(info["barrier_values"], pairs[:, 0], pairs[:, 1], b * n)

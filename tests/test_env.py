@@ -266,8 +266,6 @@ def test_missing_or_unknown_agent():
     ("options", "message"),
     [
         ({"scenario": "biliard"}, "biliard"),
-        ({"sheild": "cascaded"}, "sheild.*did you mean 'shield'"),
-        ({"max_step": 10}, "max_step"),
         ({"shield": "qp"}, "shield"),
         ({"action_type": "torque"}, "action_type"),
         ({"disturbance": "wind"}, "disturbance"),
@@ -289,6 +287,27 @@ def test_missing_or_unknown_agent():
 def test_bad_option_is_a_value_error_naming_it(options, message):
     with pytest.raises(ValueError, match=message):
         safe_swarm_env.parallel_env(**options)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"sheild": "cascaded"}, r"sheild.*did you mean 'shield'"),
+        ({"max_cycle": 10}, r"max_cycle.*did you mean 'max_cycles'"),
+        ({"frameskip": 4}, "frameskip"),
+    ],
+)
+def test_unknown_option_is_a_type_error_with_did_you_mean(options, message):
+    """Python's convention for an unexpected keyword, which wrappers (TorchRL's GymEnv) probe for."""
+    with pytest.raises(TypeError, match=message):
+        safe_swarm_env.parallel_env(**options)
+
+
+def test_max_cycles_is_the_option_and_max_steps_its_alias():
+    assert safe_swarm_env.parallel_env(max_cycles=7).options.max_cycles == 7
+    assert safe_swarm_env.parallel_env(max_steps=7).options.max_cycles == 7
+    with pytest.raises(ValueError, match="alias"):
+        safe_swarm_env.parallel_env(max_cycles=7, max_steps=8)
 
 
 def test_shield_config_overrides():

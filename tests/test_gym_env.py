@@ -24,9 +24,7 @@ def test_registered_with_time_limit():
 @pytest.mark.parametrize("options", [{}, {"scenario": "antipodal", "n_agents": 4, "action_type": "unicycle"}])
 def test_gymnasium_checker(options):
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # the checker's warnings are failures here, except:
-        # positions and velocities live on an unbounded plane, so those bounds are infinite on purpose
-        warnings.filterwarnings("ignore", message=".*Box observation space (minimum|maximum) value is .*infinity")
+        warnings.simplefilter("error")  # the checker's warnings are failures here (infinite bounds included)
         check_env(gym.make(safe_swarm_env.GYM_ID, **options).unwrapped, skip_render_check=True)
 
 

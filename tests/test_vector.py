@@ -146,7 +146,6 @@ def test_reset_options_states():
     ("kwargs", "match"),
     [
         ({"num_envs": 0}, "num_envs"),
-        ({"num_envs": 2, "scenaro": "random"}, "scenaro"),
         ({"num_envs": 2, "action_type": "unicycle"}, "action_type"),
         ({"num_envs": 2, "render_mode": "rgb_array"}, "render"),
     ],
@@ -154,6 +153,11 @@ def test_reset_options_states():
 def test_bad_options(kwargs, match):
     with pytest.raises(ValueError, match=match):
         safe_swarm_env.vector_env(**kwargs)
+
+
+def test_unknown_option_is_a_type_error():
+    with pytest.raises(TypeError, match=r"scenaro.*did you mean 'scenario'"):
+        safe_swarm_env.vector_env(2, scenaro="random")
 
 
 def test_bad_actions_and_order():
