@@ -151,9 +151,13 @@ def parse_options(options: dict) -> tuple[EnvOptions, ShieldConfig]:
     unknown = [k for k in options if k not in env_names and k not in _SHIELD_FIELDS]
     if unknown:
         known = sorted(env_names | _SHIELD_FIELDS | set(OPTION_ALIASES) | {"shield_config", "render_mode"})
-        hints = {k: difflib.get_close_matches(k, known, n=1) for k in unknown}
-        detail = "; ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
-        raise TypeError(f"unknown option {detail}; known options: {known}")
+        hints = {k: difflib.get_close_matches(str(k), known, n=1) for k in unknown}
+        # Python's own wording for an unexpected keyword (3.13 style), which wrappers match on
+        detail = "; ".join(
+            f"got an unexpected keyword argument {k!r}" + (f". Did you mean {h[0]!r}?" if h else "")
+            for k, h in hints.items()
+        )
+        raise TypeError(f"SafeSwarmParallelEnv() {detail} Known options: {known}")
     env_options = EnvOptions(**{k: v for k, v in options.items() if k in env_names})
     overrides = {k: v for k, v in options.items() if k in _SHIELD_FIELDS}
     config = replace(base if base is not None else ShieldConfig(), **overrides)

@@ -292,9 +292,9 @@ def test_bad_option_is_a_value_error_naming_it(options, message):
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"sheild": "cascaded"}, r"sheild.*did you mean 'shield'"),
-        ({"max_cycle": 10}, r"max_cycle.*did you mean 'max_cycles'"),
-        ({"frameskip": 4}, "frameskip"),
+        ({"sheild": "cascaded"}, r"unexpected keyword argument 'sheild'. Did you mean 'shield'\?"),
+        ({"max_cycle": 10}, r"unexpected keyword argument 'max_cycle'. Did you mean 'max_cycles'\?"),
+        ({"frameskip": 4}, "unexpected keyword argument 'frameskip'"),
     ],
 )
 def test_unknown_option_is_a_type_error_with_did_you_mean(options, message):

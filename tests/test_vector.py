@@ -156,7 +156,7 @@ def test_bad_options(kwargs, match):
 
 
 def test_unknown_option_is_a_type_error():
-    with pytest.raises(TypeError, match=r"scenaro.*did you mean 'scenario'"):
+    with pytest.raises(TypeError, match=r"unexpected keyword argument 'scenaro'. Did you mean 'scenario'\?"):
         safe_swarm_env.vector_env(2, scenaro="random")
 
 
