@@ -4,7 +4,8 @@ Suites, each a Markdown file in benchmarks/results/: shield_speed (one filter ca
 solvers (every qpsolvers backend on QP1/QP2), profile (cProfile: N = 6, and N = 20 and 100 in the
 control loop), robotarium (vs the Robotarium unicycle barrier certificate, N = 6, 20, 100), scale
 (N = 10 ... 1000 at 1 robot / m^2, and modes.md: decentralized against centralized cascaded at N = 100 and 1000),
-env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6). Then
+env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6), vector_api
+(gym.make_vec's vector entry point vs SyncVectorEnv and the SB3 vector_env, 16 and 256 x 6). Then
 summary.md: the issue's targets beside the measured ratios. Tables go to stdout, progress to stderr.
 Reference tools are optional (``pip install robotarium-python-simulator mpe2`` and ``vmas``);
 a missing one is skipped and said so in its table.
@@ -17,13 +18,13 @@ import os
 import time
 from pathlib import Path
 
-from . import env_throughput, profile_shield, robotarium, scale, shield_speed, solvers, vmas_compare
+from . import env_throughput, profile_shield, robotarium, scale, shield_speed, solvers, vector_api, vmas_compare
 from .common import SIZES, machine_summary, markdown_table, progress, sample_pool
 
 RESULTS = Path(__file__).parent / "results"
 POOL_SIZE = {6: 40, 20: 40, 100: 12}
 QUICK_POOL_SIZE = {6: 10, 20: 10, 100: 3}
-SUITES = ("shield_speed", "solvers", "profile", "robotarium", "scale", "env_throughput", "vmas")
+SUITES = ("shield_speed", "solvers", "profile", "robotarium", "scale", "env_throughput", "vmas", "vector_api")
 
 
 def write(name: str, title: str, body: str, quick: bool) -> None:
@@ -171,6 +172,9 @@ def main(argv: list[str] | None = None) -> None:
         found["vmas"] = vmas_compare.run(quick)
         title = "Batched swarms: vector_env vs VMAS navigation, 256 x 6"
         write("vmas.md", title, vmas_compare.table(found["vmas"]), quick)
+    if "vector_api" in only:
+        title = "Gymnasium's vector API: vector entry point vs SyncVectorEnv and the SB3 vector_env"
+        write("vector_api.md", title, vector_api.table(vector_api.run(quick)), quick)
     if found:
         write("summary.md", "Targets of issue 5 and this run's ratios", summary(found), quick)
     progress(f"done in {time.perf_counter() - start:.0f} s")
