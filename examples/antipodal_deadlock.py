@@ -1,6 +1,7 @@
 """Sec. IV.C: antipodal swaps of 4-16 robots, cascaded (QP1 -> FL -> QP2) vs FL + QP2 alone.
 
-Writes docs/antipodal.md (the README table) and docs/antipodal.json.
+Writes outputs/antipodal.md (the README table) and outputs/antipodal.json.
+``--out docs`` refreshes the copies committed in docs/.
 """
 
 import argparse
@@ -14,7 +15,9 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[4, 8, 12, 16])
     parser.add_argument("--seeds", type=int, default=10, help="episodes per row")
     parser.add_argument("--seconds", type=float, default=40.0)
-    parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs"), help="output folder (untracked; docs: the committed copies)"
+    )
     args = parser.parse_args()
     rows = []
     for n in args.sizes:

@@ -1,11 +1,12 @@
 """Decentralized shield and deadlock resolution at scale (issue 7): antipodal swaps and dense crossings.
 
 For N robots, three variants: centralized cascaded, decentralized, decentralized + right-hand
-detours. Writes docs/decentralized.md and docs/decentralized.json.
+detours. Writes outputs/decentralized.md and outputs/decentralized.json.
 
 Missing rows can be added without rerunning everything: ``--variants`` picks variants, ``--merge``
 replaces rows of the same (scene, robots, variant) in the existing files and keeps the others, and
 ``--max-wall SECONDS`` stops an episode that runs longer than that (its row says where it stopped).
+``--out docs`` refreshes the copies committed in docs/.
 """
 
 import argparse
@@ -166,7 +167,9 @@ def main() -> None:
     parser.add_argument("--max-wall", type=float, default=None, help="stop an episode after this many seconds")
     parser.add_argument("--merge", action="store_true", help="keep existing rows of other (scene, N, variant)")
     parser.add_argument("--progress", type=int, default=200, help="progress line every that many steps (0: none)")
-    parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs"), help="output folder (untracked; docs: the committed copies)"
+    )
     args = parser.parse_args()
     commit = code_version()
     print(f"code: {commit}", file=sys.stderr, flush=True)

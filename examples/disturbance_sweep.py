@@ -3,8 +3,9 @@
     python examples/disturbance_sweep.py [--episodes 6] [--quick]
 
 Headway ZCBF (14) against the braking-distance CBF h^I (12), plus the headway ZCBF with alpha = 5
-under the adversarial disturbance. Writes docs/disturbance.md, docs/disturbance.json and the plot
-docs/disturbance.png (with --quick: *_quick.*).
+under the adversarial disturbance. Writes outputs/disturbance.md, outputs/disturbance.json and the plot
+outputs/disturbance.png (with --quick: *_quick.*).
+``--out docs`` refreshes the copies committed in docs/.
 """
 
 from __future__ import annotations
@@ -100,7 +101,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=6, help="episodes per row (alternating crowd / swap)")
     parser.add_argument("--quick", action="store_true", help="2 episodes per row, 6 s")
-    parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs"), help="output folder (untracked; docs: the committed copies)"
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")

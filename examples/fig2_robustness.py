@@ -1,6 +1,7 @@
 """Paper Fig. 2: two robots start 0.2 m apart with D_s = 0.6 m and the ZCBF pushes them back out.
 
-Writes docs/fig2_robustness.png and docs/fig2_robustness.json.
+Writes outputs/fig2_robustness.png and outputs/fig2_robustness.json.
+``--out docs`` refreshes the copies committed in docs/.
 """
 
 import argparse
@@ -12,7 +13,9 @@ from safe_swarm_env.paper import fig2, fig2_metrics, plot_fig2, write_json
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs"), help="output folder (untracked; docs: the committed copies)"
+    )
     args = parser.parse_args()
     scenario, traj = fig2(args.seed)
     metrics = fig2_metrics(scenario, traj)

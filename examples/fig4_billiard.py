@@ -1,6 +1,7 @@
 """Paper Fig. 4: six shielded unicycles into a billiard rack around obstacles (the main demo).
 
-Writes docs/fig4_billiard.png and docs/fig4_billiard.json.
+Writes outputs/fig4_billiard.png and outputs/fig4_billiard.json.
+``--out docs`` refreshes the copies committed in docs/.
 """
 
 import argparse
@@ -13,7 +14,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seconds", type=float, default=70.0)
-    parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs"), help="output folder (untracked; docs: the committed copies)"
+    )
     args = parser.parse_args()
     print(f"simulating {args.seconds:.0f} s of the billiard scene (seed {args.seed}) ...", flush=True)
     scenario, traj = fig4(args.seed, args.seconds)

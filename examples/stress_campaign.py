@@ -2,9 +2,10 @@
 
     python examples/stress_campaign.py [--episodes 1000] [--quick] [--soak STEPS]
 
-Writes docs/safety_campaign.md and docs/safety_campaign.json (with --quick: *_quick.*, so a smoke
+Writes outputs/safety_campaign.md and outputs/safety_campaign.json (with --quick: *_quick.*, so a smoke
 run never overwrites the real tables). Episodes are seeded from one SeedSequence (--root); episode
 k is the same scene whatever --episodes is.
+``--out docs`` refreshes the copies committed in docs/.
 """
 
 from __future__ import annotations
@@ -110,7 +111,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=12.0, help="simulated time per episode [s]")
     parser.add_argument("--root", type=int, default=2024, help="root seed of the SeedSequence")
     parser.add_argument("--soak", type=int, default=0, help="also run a cascaded-env soak of this many steps")
-    parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs"), help="output folder (untracked; docs: the committed copies)"
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.seconds <= 0:
         parser.error("--episodes must be >= 1 and --seconds > 0")

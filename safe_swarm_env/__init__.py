@@ -11,6 +11,7 @@ DEFAULT_MAX_STEPS = 4000  # 80 s at dt = 0.02 s; the paper's billiard scene need
 GYM_ID = "SafeSwarm-v0"
 
 from .aec import env, raw_env  # noqa: E402  (needs DEFAULT_MAX_STEPS above)
+from .extras import missing_extra  # noqa: E402
 from .parallel_env import SHIELD_STATUSES, SafeSwarmParallelEnv  # noqa: E402
 
 
@@ -22,8 +23,14 @@ def parallel_env(render_mode: str | None = None, **options) -> SafeSwarmParallel
 def vector_env(num_envs: int = 1, **options):
     """B = ``num_envs`` shielded swarms as one stable-baselines3 VecEnv, one entry per robot
     (``vector.SwarmVecEnv``; needs the ``train`` extra for stable-baselines3)."""
-    from .vector import vector_env as make
-
+    try:
+        from .vector import vector_env as make
+    except ModuleNotFoundError as err:
+        message = missing_extra(err)
+        if message is None:
+            raise
+        hint = "; gym.make_vec('SafeSwarm-v0', num_envs=B) batches the shield without it"
+        raise ModuleNotFoundError(f"vector_env: {message}{hint}", name=err.name) from err
     return make(num_envs, **options)
 
 

@@ -360,7 +360,12 @@ class SafeSwarmParallelEnv(ParallelEnv):
         zeros = np.zeros((self.n, 2))
         infos = self._infos(cost, dmin, clearance, h_agent, np.zeros(self.n), False, "skipped", zeros, zeros)
         if self.render_mode is not None:
-            self._history = {"positions": [states[:, :2].copy()], "min_barrier": [], "intervention": []}
+            # t = 0 included, so a frame of the reset state already has a point in each panel
+            self._history = {
+                "positions": [states[:, :2].copy()],
+                "min_barrier": [float(np.min(h_agent))],
+                "intervention": [0.0],
+            }
         return {a: obs[k] for k, a in enumerate(self.agents)}, infos
 
     def _prepare_graph(self, scenario: Scenario) -> None:
@@ -496,7 +501,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
 
     @property
     def history(self) -> dict:
-        """Positions, min barrier and max intervention per step, kept only when rendering."""
+        """Positions, min barrier and max intervention at reset and after every step, kept only when rendering."""
         return self._history
 
     def render(self):

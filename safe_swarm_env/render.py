@@ -12,6 +12,7 @@ import numpy as np
 
 _TRAIL = 400  # positions kept per robot trail [steps]
 _HEADING = 0.25  # heading arrow length [m]
+_MARGIN = 0.6  # space kept around the scene and the robots [m]
 
 
 class SwarmRenderer:
@@ -52,9 +53,8 @@ class SwarmRenderer:
             pts = np.concatenate(
                 [pts, sc.obstacles[:, :2] + sc.obstacles[:, 2:3], sc.obstacles[:, :2] - sc.obstacles[:, 2:3]]
             )
-        lo, hi = pts.min(axis=0) - 0.6, pts.max(axis=0) + 0.6
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
+        self._lo, self._hi = pts.min(axis=0) - _MARGIN, pts.max(axis=0) + _MARGIN
+        self._frame_limits()
         ax.set_aspect("equal", adjustable="box")
         ax.set_title(f"{sc.name}  shield={env.shield}  N={env.n}", fontsize=10)
         ax.tick_params(labelsize=7)
@@ -91,6 +91,11 @@ class SwarmRenderer:
             self._build(env)
         states, sc = env.state(), env.scenario
         p, phi = states[:, :2], states[:, 3]
+        reach = env.shield_config.safe_distance / 2 + _HEADING  # a robot's disc and heading tick
+        if np.any(p - reach < self._lo) or np.any(p + reach > self._hi):  # grow, never shrink: every robot in view
+            self._lo = np.minimum(self._lo, p.min(axis=0) - _MARGIN)
+            self._hi = np.maximum(self._hi, p.max(axis=0) + _MARGIN)
+            self._frame_limits()
         for body, centre in zip(self.bodies, p, strict=True):
             body.center = (float(centre[0]), float(centre[1]))
         tips = p + _HEADING * np.stack([np.cos(phi), np.sin(phi)], axis=1)
@@ -100,7 +105,7 @@ class SwarmRenderer:
         if history.get("positions"):
             trail = np.array(history["positions"][-_TRAIL:])  # (T, N, 2)
             self.trails.set_segments([trail[:, k] for k in range(env.n)])
-        t = env.dt * np.arange(1, len(history.get("min_barrier", [])) + 1)
+        t = env.dt * np.arange(len(history.get("min_barrier", [])))  # the first entry is the reset, t = 0
         if t.size:
             h = np.array(history["min_barrier"])
             u = np.array(history["intervention"])
@@ -120,6 +125,10 @@ class SwarmRenderer:
 
             plt.pause(1.0 / self.fps)  # a window exists only on an interactive backend; headless just draws
         return frame
+
+    def _frame_limits(self) -> None:
+        self.ax.set_xlim(self._lo[0], self._hi[0])
+        self.ax.set_ylim(self._lo[1], self._hi[1])
 
     def close(self) -> None:
         if self.human:

@@ -231,4 +231,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from safe_swarm_env.extras import exit_on_missing_extra
+
+    with exit_on_missing_extra("python -m train.evaluate"):  # a missing extra: one line naming it
+        main(sys.argv[1:])

@@ -311,4 +311,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from safe_swarm_env.extras import exit_on_missing_extra
+
+    with exit_on_missing_extra("python -m train.ppo"):  # a missing extra: one line naming it
+        main(sys.argv[1:])
