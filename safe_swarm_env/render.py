@@ -13,6 +13,7 @@ import numpy as np
 _TRAIL = 400  # positions kept per robot trail [steps]
 _HEADING = 0.25  # heading arrow length [m]
 _MARGIN = 0.6  # space kept around the scene and the robots [m]
+_PANEL_SECONDS = 1.0  # shortest time axis of the side panels [s]
 
 
 class SwarmRenderer:
@@ -109,14 +110,14 @@ class SwarmRenderer:
         if t.size:
             h = np.array(history["min_barrier"])
             u = np.array(history["intervention"])
-            self.line_h.set_data(t, h)
-            self.line_u.set_data(t, u)
-            for ax, y in ((self.ax_h, h), (self.ax_u, u)):
+            for ax, line, y in ((self.ax_h, self.line_h, h), (self.ax_u, self.line_u, u)):
+                line.set_data(t, y)
+                line.set_marker("o" if t.size == 1 else "")  # one sample (the reset) is a dot, not an empty plot
                 finite = y[np.isfinite(y)]
-                top = float(finite.max()) if finite.size else 1.0
+                top = max(float(finite.max()), 0.1) if finite.size else 1.0
                 bottom = min(0.0, float(finite.min())) if finite.size else 0.0
-                ax.set_xlim(0, max(float(t[-1]), env.dt))
-                ax.set_ylim(bottom - 0.05, top + 0.05 + 0.1 * (top - bottom))
+                ax.set_xlim(0, max(float(t[-1]), _PANEL_SECONDS))
+                ax.set_ylim(bottom - 0.05 * (top - bottom), top + 0.1 * (top - bottom))
         self.clock.set_text(f"t = {env.steps * env.dt:5.2f} s")
         self.fig.canvas.draw()
         frame = np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
