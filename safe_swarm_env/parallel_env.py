@@ -77,14 +77,17 @@ class EnvOptions:
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
-            raise ValueError(f"unknown scenario {self.scenario!r}; choose one of {SCENARIOS}")
+            hint = _did_you_mean(self.scenario, SCENARIOS)
+            raise ValueError(f"unknown scenario {self.scenario!r}{hint}; choose one of {SCENARIOS}")
         for name, value, choices in (
             ("shield", self.shield, SHIELDS),
             ("action_type", self.action_type, ACTION_TYPES),
             ("disturbance", self.disturbance, DISTURBANCES),
         ):
             if value not in choices:
-                raise ValueError(f"option {name} must be one of {choices}, got {value!r}")
+                raise ValueError(
+                    f"option {name} must be one of {choices}, got {value!r}{_did_you_mean(value, choices)}"
+                )
         if self.n_agents is not None and (not isinstance(self.n_agents, (int, np.integer)) or self.n_agents < 1):
             raise ValueError(f"option n_agents must be a positive integer or None, got {self.n_agents!r}")
         for name in ("max_cycles", "k_robots", "k_obstacles"):
@@ -116,6 +119,12 @@ class EnvOptions:
     def max_steps(self) -> int:
         """Alias of ``max_cycles``."""
         return self.max_cycles
+
+
+def _did_you_mean(value, choices) -> str:
+    """`` (did you mean 'x'?)`` for a string close to one of ``choices``, else empty."""
+    close = difflib.get_close_matches(value, choices, n=1) if isinstance(value, str) else []
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _is_numeric(value) -> bool:

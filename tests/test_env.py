@@ -265,7 +265,7 @@ def test_missing_or_unknown_agent():
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"scenario": "biliard"}, "biliard"),
+        ({"scenario": "biliard"}, r"biliard' \(did you mean 'billiard'\?\)"),
         ({"shield": "qp"}, "shield"),
         ({"action_type": "torque"}, "action_type"),
         ({"disturbance": "wind"}, "disturbance"),
