@@ -57,7 +57,10 @@ class SwarmBatch:
         options.pop("render_mode", None)
         prototype = SafeSwarmParallelEnv(**options)  # parses and checks the options exactly as one swarm does
         if prototype.action_type != "acceleration":
-            raise ValueError("action_type must be 'acceleration' here: the batched shield filters Cartesian commands")
+            raise ValueError(
+                "action_type must be 'acceleration' here: the batched shield filters Cartesian commands "
+                "(for unicycle actions step separate envs, e.g. gym.make_vec(..., vectorization_mode='sync'))"
+            )
         self.prototype = prototype
         self.options = prototype.options
         self.shield_config: ShieldConfig = prototype.shield_config

@@ -39,6 +39,10 @@ class SafeSwarmGymEnv(gym.Env):
 
     **Randomness**: ``reset(seed)`` seeds the parallel env's generator, which is also this env's
     ``np_random``: one generator for everything.
+
+    **Vectorized**: ``gym.make_vec("SafeSwarm-v0", num_envs=B)`` builds ``gym_vector.SafeSwarmVectorEnv``,
+    B of these views stepped by one batched shield call; ``safety_gymnasium.SafetyGymnasiumEnv`` gives
+    Safety-Gymnasium's six-value step.
     """
 
     metadata: ClassVar[dict] = {
