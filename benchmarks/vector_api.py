@@ -43,10 +43,10 @@ def _sb3(b: int, seed: int):
     return lambda actions: venv.step(actions.reshape(-1, 2))
 
 
-CONTENDERS = {
+CONTENDERS = {  # the two batched ones side by side, then the B separate envs
     "gym.make_vec, vector_entry_point (SafeSwarmVectorEnv)": lambda b, seed: _gym_vector("vector_entry_point", b, seed),
-    "gym.make_vec, sync (SyncVectorEnv of B gym envs)": lambda b, seed: _gym_vector("sync", b, seed),
     "SB3 vector_env (SwarmVecEnv)": _sb3,
+    "gym.make_vec, sync (SyncVectorEnv of B gym envs)": lambda b, seed: _gym_vector("sync", b, seed),
 }
 
 
