@@ -59,3 +59,28 @@ def test_rendered_axes_keep_every_robot_in_view():
             p = env.state()[:, :2]
             inside.append(bool(np.all((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) & (p[:, 1] < y1))))
     assert env.state()[:, 1].min() < -4.0 and all(inside)
+
+
+def test_extras_table_matches_pyproject():
+    """Each module the missing-extra message names is declared in the extra it names (one truth: pyproject)."""
+    tomllib = pytest.importorskip("tomllib")
+    from pathlib import Path
+
+    extras = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+
+    def packages(extra: str, seen=()) -> set[str]:
+        names = set()
+        for requirement in extras[extra]:
+            name = requirement.split("[")[0].split(">")[0].split("<")[0].split("=")[0].strip().lower()
+            if name == "safe-swarm":  # a nested extra: safe-swarm[train,...]
+                for inner in requirement.split("[")[1].rstrip("]").split(","):
+                    if inner not in seen:
+                        names |= packages(inner.strip(), (*seen, extra))
+            else:
+                names.add(name.replace("-", "_"))
+        return names
+
+    for module, extra in EXTRAS.items():
+        assert module in packages(extra), (module, extra)
