@@ -21,9 +21,9 @@ from .batch import SwarmBatch, unshielded_batch
 class SwarmVecEnv(VecEnv):
     """``num_envs`` = B swarms of ``SafeSwarmParallelEnv`` x N robots = B N entries of one SB3 VecEnv.
 
-    **Options**: those of ``SafeSwarmParallelEnv`` (a misspelt one is a ``ValueError``), with
-    ``action_type="acceleration"`` (the batched shield is the Cartesian cascade; unicycle actions
-    are a ``ValueError``) and no rendering. Every swarm has the scenario's N robots; each draws its
+    **Options**: those of ``SafeSwarmParallelEnv`` (a misspelt one is a ``TypeError``, a bad value a
+    ``ValueError``), with ``action_type="acceleration"`` (the batched shield is the Cartesian cascade;
+    unicycle actions are a ``ValueError``) and no rendering. Every swarm has the scenario's N robots; each draws its
     own scene (start, graph, obstacles) on reset.
 
     **Spaces**: ``observation_space`` and ``action_space`` are those of one robot (obs_dim float32,
@@ -32,7 +32,8 @@ class SwarmVecEnv(VecEnv):
     B N info dicts with ``cost``, ``min_distance``, ``obstacle_clearance``, ``min_barrier``,
     ``shield_intervention``, ``shield_fallback`` as in the parallel env.
 
-    **Step**: actions are clipped to the action space, all B swarms go through one
+    **Step** (``batch.SwarmBatch``, shared with the Gymnasium ``SafeSwarmVectorEnv``): actions are
+    clipped to the action space, all B swarms go through one
     ``CascadedCBFShield.filter_batch`` call (``shield="none"``: FL and the actuator box, batched),
     one exact dynamics step and one batched observation. Non-finite actions are a ``ValueError``.
 
