@@ -17,7 +17,7 @@ from shields.unicycle import clip_to_limits
 
 from . import dynamics
 from .observations import Observation, SceneArrays, observe, per_agent_min, scene_arrays, violation_cost
-from .parallel_env import _STATUS_CODE, SafeSwarmParallelEnv
+from .parallel_env import _STATUS_CODE, SafeSwarmParallelEnv, state_barriers
 from .scenarios import make_scenario
 
 
@@ -116,15 +116,11 @@ class SwarmBatch:
         cost = violation_cost(
             seen.min_distance, seen.clearance, self.shield_config.safe_distance, self.options.collision_tolerance
         )
-        cfg, n = self.shield_config, self.n_agents
+        n = self.n_agents
         min_barrier = np.empty((len(swarms), n))
         for row, b in enumerate(swarms):
-            positions, velocities = cartesian(self.states[b])
-            i, j = candidate_pairs(positions, None, cfg.dense_below)
             obstacles = self.scene.obstacles[b] if self.scene.obstacles.shape[1] else None
-            rows = barrier_rows(
-                cfg.barrier, positions, velocities, i, j, obstacles, cfg.safe_distance, cfg.headway, cfg.a_max
-            )
+            rows = state_barriers(self.shield_config, self.states[b], obstacles)
             min_barrier[row] = per_agent_min(rows.h, rows.i, rows.j, n)
         return seen, cost, min_barrier
 

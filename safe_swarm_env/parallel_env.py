@@ -459,12 +459,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ measurements
     def _rows(self, states: np.ndarray):
-        cfg = self.shield_config
-        positions, velocities = cartesian(states)
-        i, j = candidate_pairs(positions, None, cfg.dense_below)
-        return barrier_rows(
-            cfg.barrier, positions, velocities, i, j, self._obstacles, cfg.safe_distance, cfg.headway, cfg.a_max
-        )
+        return state_barriers(self.shield_config, states, self._obstacles)
 
     def _observe(self, states: np.ndarray):
         """Observations (N, obs_dim) float32, nearest-robot distance (N,), obstacle clearance (N,),
@@ -529,6 +524,16 @@ class SafeSwarmParallelEnv(ParallelEnv):
             self._renderer = None
 
 
+def state_barriers(config: ShieldConfig, states: np.ndarray, obstacles: np.ndarray | None):
+    """The shield's barrier rows (h and the pairs) at states (N, 4), obstacles (M, 3) or None: what a
+    reset reports as ``min_barrier`` before any shield call."""
+    positions, velocities = cartesian(states)
+    i, j = candidate_pairs(positions, None, config.dense_below)
+    return barrier_rows(
+        config.barrier, positions, velocities, i, j, obstacles, config.safe_distance, config.headway, config.a_max
+    )
+
+
 def position_bound(scenario: Scenario, config: ShieldConfig, max_cycles: int) -> float:
     """Bound [m] of the positions and offsets in observations: twice the farthest a robot gets from the
     origin in an episode (the scene's extent plus v_max dt max_cycles), so offsets between robots fit too."""
@@ -579,4 +584,5 @@ __all__ = [
     "UnshieldedFilter",
     "parse_options",
     "position_bound",
+    "state_barriers",
 ]
