@@ -62,6 +62,21 @@ def test_vector_entry_point_runs_the_episodes_of_sync_vector_env(options):
     assert ends == 2 * b  # two truncations per swarm, each followed by a next-step reset
 
 
+def test_gymnasium_vector_wrappers_run_on_it():
+    from gymnasium.wrappers.vector import ClipAction, NormalizeObservation, RecordEpisodeStatistics
+
+    venv = RecordEpisodeStatistics(
+        NormalizeObservation(ClipAction(gym.make_vec(safe_swarm_env.GYM_ID, num_envs=2, max_cycles=5)))
+    )
+    venv.reset(seed=0)
+    episodes = []
+    for _ in range(7):
+        *_, info = venv.step(venv.action_space.sample())
+        if "episode" in info:
+            episodes.append(info["episode"]["l"].tolist())
+    assert episodes == [[5, 5]]  # both truncated at max_cycles, then reset on the next step
+
+
 def test_vector_env_reset_mask_and_bad_actions():
     venv = SafeSwarmVectorEnv(2, scenario="random", n_agents=3)
     _obs, _ = venv.reset(seed=1)
