@@ -12,6 +12,8 @@ import numpy as np
 
 _TRAIL = 400  # positions kept per robot trail [steps]
 _HEADING = 0.25  # heading arrow length [m]
+_MARGIN = 0.6  # space kept around the scene and the robots [m]
+_PANEL_SECONDS = 1.0  # shortest time axis of the side panels [s]
 
 
 class SwarmRenderer:
@@ -52,9 +54,8 @@ class SwarmRenderer:
             pts = np.concatenate(
                 [pts, sc.obstacles[:, :2] + sc.obstacles[:, 2:3], sc.obstacles[:, :2] - sc.obstacles[:, 2:3]]
             )
-        lo, hi = pts.min(axis=0) - 0.6, pts.max(axis=0) + 0.6
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
+        self._lo, self._hi = pts.min(axis=0) - _MARGIN, pts.max(axis=0) + _MARGIN
+        self._frame_limits()
         ax.set_aspect("equal", adjustable="box")
         ax.set_title(f"{sc.name}  shield={env.shield}  N={env.n}", fontsize=10)
         ax.tick_params(labelsize=7)
@@ -91,6 +92,11 @@ class SwarmRenderer:
             self._build(env)
         states, sc = env.state(), env.scenario
         p, phi = states[:, :2], states[:, 3]
+        reach = env.shield_config.safe_distance / 2 + _HEADING  # a robot's disc and heading tick
+        if np.any(p - reach < self._lo) or np.any(p + reach > self._hi):  # grow, never shrink: every robot in view
+            self._lo = np.minimum(self._lo, p.min(axis=0) - _MARGIN)
+            self._hi = np.maximum(self._hi, p.max(axis=0) + _MARGIN)
+            self._frame_limits()
         for body, centre in zip(self.bodies, p, strict=True):
             body.center = (float(centre[0]), float(centre[1]))
         tips = p + _HEADING * np.stack([np.cos(phi), np.sin(phi)], axis=1)
@@ -100,18 +106,18 @@ class SwarmRenderer:
         if history.get("positions"):
             trail = np.array(history["positions"][-_TRAIL:])  # (T, N, 2)
             self.trails.set_segments([trail[:, k] for k in range(env.n)])
-        t = env.dt * np.arange(1, len(history.get("min_barrier", [])) + 1)
+        t = env.dt * np.arange(len(history.get("min_barrier", [])))  # the first entry is the reset, t = 0
         if t.size:
             h = np.array(history["min_barrier"])
             u = np.array(history["intervention"])
-            self.line_h.set_data(t, h)
-            self.line_u.set_data(t, u)
-            for ax, y in ((self.ax_h, h), (self.ax_u, u)):
+            for ax, line, y in ((self.ax_h, self.line_h, h), (self.ax_u, self.line_u, u)):
+                line.set_data(t, y)
+                line.set_marker("o" if t.size == 1 else "")  # one sample (the reset) is a dot, not an empty plot
                 finite = y[np.isfinite(y)]
-                top = float(finite.max()) if finite.size else 1.0
+                top = max(float(finite.max()), 0.1) if finite.size else 1.0
                 bottom = min(0.0, float(finite.min())) if finite.size else 0.0
-                ax.set_xlim(0, max(float(t[-1]), env.dt))
-                ax.set_ylim(bottom - 0.05, top + 0.05 + 0.1 * (top - bottom))
+                ax.set_xlim(0, max(float(t[-1]), _PANEL_SECONDS))
+                ax.set_ylim(bottom - 0.05 * (top - bottom), top + 0.1 * (top - bottom))
         self.clock.set_text(f"t = {env.steps * env.dt:5.2f} s")
         self.fig.canvas.draw()
         frame = np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
@@ -120,6 +126,10 @@ class SwarmRenderer:
 
             plt.pause(1.0 / self.fps)  # a window exists only on an interactive backend; headless just draws
         return frame
+
+    def _frame_limits(self) -> None:
+        self.ax.set_xlim(self._lo[0], self._hi[0])
+        self.ax.set_ylim(self._lo[1], self._hi[1])
 
     def close(self) -> None:
         if self.human:
