@@ -4,9 +4,9 @@ Each episode draws a valid config from the grid (dt, alpha, p, headway from cond
 omega_max, v_max / a_max over a decade, mode, obstacles, a declared disturbance), a command kind
 (bang-bang, random, sideways, nearest) of 1-100 a_max and a safe start, and integrates the closed
 loop with the independent RK4 checker of ``evaluation.intersample`` (10 sub-steps per sample).
-Writes docs/intersample_campaign.md and .json (or --out).
+Writes outputs/intersample_campaign.md and .json (--out docs: the committed copies).
 
-    python examples/intersample_campaign.py                 # the full campaign (about 15 min)
+    python examples/intersample_campaign.py --out docs      # the full campaign (about 7 min)
     python examples/intersample_campaign.py --episodes 20   # a smoke run
 """
 
@@ -64,7 +64,9 @@ def main() -> None:
     parser.add_argument("--robots", type=int, default=8)
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--seed", type=int, default=12)
-    parser.add_argument("--out", type=Path, default=Path("docs"))
+    parser.add_argument(
+        "--out", type=Path, default=Path("outputs"), help="output folder (untracked; docs: the committed copies)"
+    )
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     rows, t0 = [], time.perf_counter()
