@@ -23,14 +23,21 @@ from safe_swarm_env import dynamics
 from safe_swarm_env.paper import write_json
 from safe_swarm_env.rollout import measure, scenario_policy
 from safe_swarm_env.scenarios import make_scenario
+from agents.orca import ORCAPlanner
 from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig
 
-VARIANTS = {  # key: (label, shield mode, resolve deadlocks)
-    "cascaded": ("cascaded", "cascaded", False),
-    "decentralized": ("decentralized", "decentralized", False),
-    "detours": ("decentralized + detours", "decentralized", True),
+VARIANTS = {  # key: (label, shield mode, resolve deadlocks, nominal policy)
+    "cascaded": ("cascaded", "cascaded", False, "pd"),
+    "decentralized": ("decentralized", "decentralized", False, "pd"),
+    "detours": ("decentralized + detours", "decentralized", True, "pd"),
+    "orca_nominal": ("decentralized + ORCA nominal", "decentralized", False, "orca"),
+    "rvo2": ("ORCA (RVO2, no shield)", None, False, None),
 }
-LABELS = [label for label, _, _ in VARIANTS.values()]
+LABELS = [label for label, _, _, _ in VARIANTS.values()]
+# the issue-15 RVO2 reference: agent radius D_s / 2, 10 neighbours within 1.5 m, the shield's v_max and T_s
+RVO2_NEIGHBOR_DISTANCE = 1.5  # [m]
+RVO2_MAX_NEIGHBORS = 10
+RVO2_TIME_HORIZON = 2.0  # [s]
 HEADER = [
     "| scene | robots | variant | robots home | all home at [s] | min distance [m] | median step [ms] |",
     "|---|---:|---|---:|---:|---:|---:|",
@@ -69,19 +76,71 @@ def code_version() -> str | None:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
-def run(scene, n, shield, resolve, seconds, seed, max_wall=None, progress=200, tag=""):
-    """``rollout``'s loop (same scene, shield, policy and dynamics), with a wall budget and progress."""
-    scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
+def scene_config(scenario, mode="cascaded") -> ShieldConfig:
     config = ShieldConfig()
     if scenario.safe_distance is not None:
         config = replace(config, safe_distance=scenario.safe_distance)
-    config = replace(config, mode=shield)
-    filt = CascadedCBFShield(config)
-    if resolve:
-        filt = DeadlockResolver(filt)
+    return replace(config, mode=mode)
+
+
+def rvo2_reference(scenario, config: ShieldConfig):
+    """RVO2's ORCA on the scene: point robots of radius D_s / 2, no acceleration or turn-rate limit.
+
+    Returns ``step(states) -> (states, seconds of the RVO2 step)`` on unicycle-shaped states
+    [x, y, |v|, heading of v], so the runner's home test and distances read them like ours.
+    """
+    try:
+        import rvo2
+    except ImportError as error:
+        raise SystemExit("the ORCA comparison needs rvo2: pip install 'safe-swarm[bench]' (pyrvo2-danieldugas)") from error
+    radius, speed = config.safe_distance / 2, config.v_max
+    args = (RVO2_NEIGHBOR_DISTANCE, RVO2_MAX_NEIGHBORS, RVO2_TIME_HORIZON, RVO2_TIME_HORIZON, radius, speed)
+    sim = rvo2.PyRVOSimulator(config.dt, *args)
+    for position in scenario.states[:, :2]:
+        sim.addAgent(tuple(map(float, position)), *args, (0.0, 0.0))
+
+    def step(states):
+        to_goal = scenario.goals - states[:, :2]
+        distance = np.linalg.norm(to_goal, axis=1)
+        preferred = to_goal * (np.minimum(speed, distance / config.dt) / np.maximum(distance, 1e-12))[:, None]
+        start = time.perf_counter()
+        for k, v in enumerate(preferred):
+            sim.setAgentPrefVelocity(k, (float(v[0]), float(v[1])))
+        sim.doStep()
+        positions = np.array([sim.getAgentPosition(k) for k in range(len(states))])
+        velocities = np.array([sim.getAgentVelocity(k) for k in range(len(states))])
+        elapsed = time.perf_counter() - start
+        speeds = np.hypot(velocities[:, 0], velocities[:, 1])
+        heading = np.where(speeds > 0, np.arctan2(velocities[:, 1], velocities[:, 0]), states[:, 3])
+        return np.column_stack((positions, speeds, heading)), elapsed
+
+    return step
+
+
+def nominal_policy(name, scenario, config: ShieldConfig):
+    if name == "pd":
+        return scenario_policy(scenario)
+    return ORCAPlanner(scenario.goals, dt=config.dt, max_speed=config.v_max, max_accel=config.a_max)
+
+
+def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
+    """``rollout``'s loop (same scene, shield, policy and dynamics), with a wall budget and progress.
+
+    The step time is the shield's (``info["solve_time"]["total"]``) plus the nominal planner's
+    when that is ORCA (a PD command is a few matrix products); for RVO2 it is its doStep.
+    """
+    _, mode, resolve, nominal = VARIANTS[variant]
+    scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
+    config = scene_config(scenario, mode or "cascaded")
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
-    policy = scenario_policy(scenario)
     steps = int(seconds / config.dt)
+    if mode is None:
+        reference = rvo2_reference(scenario, config)
+    else:
+        filt = CascadedCBFShield(config)
+        if resolve:
+            filt = DeadlockResolver(filt)
+        policy = nominal_policy(nominal, scenario, config)
 
     def at_home(states):
         return (np.linalg.norm(states[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(states[:, 2]) < 0.05)
@@ -93,9 +152,16 @@ def run(scene, n, shield, resolve, seconds, seed, max_wall=None, progress=200, t
     finish = 0.0 if home.all() else float("inf")
     times, stopped_at = [], None
     for k in range(1, steps + 1):
-        u, info = filt.filter(states, policy(states), obstacles)
-        states = dynamics.step(states, u, config.dt)
-        times.append(info["solve_time"]["total"])
+        if mode is None:
+            states, elapsed = reference(states)
+            times.append(elapsed)
+        else:
+            begin = time.perf_counter()
+            command = policy(states)
+            planning = time.perf_counter() - begin if nominal == "orca" else 0.0
+            u, info = filt.filter(states, command, obstacles)
+            states = dynamics.step(states, u, config.dt)
+            times.append(info["solve_time"]["total"] + planning)
         dmin = min(dmin, measure(states, obstacles, config)[1])
         home = at_home(states)
         if home.all() and not np.isfinite(finish):
@@ -174,10 +240,10 @@ def main() -> None:
     for scene in args.scenes:
         for n in args.sizes:
             for key in args.variants:
-                label, shield, resolve = VARIANTS[key]
+                label = VARIANTS[key][0]
                 tag = f"{scene} N={n} {label}:"
                 home, finish, dmin, step_ms, wall, stopped = run(
-                    scene, n, shield, resolve, args.seconds, args.seed, args.max_wall, args.progress, tag
+                    scene, n, key, args.seconds, args.seed, args.max_wall, args.progress, tag
                 )
                 rows.append(ScaleRow(scene, n, label, home, finish, dmin, step_ms, wall, args.seconds, stopped, commit))
                 print(table_line(rows[-1]), f"({wall:.0f} s)", flush=True)

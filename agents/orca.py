@@ -1,0 +1,192 @@
+"""A velocity-obstacle nominal planner (ORCA, van den Berg et al. 2011) for unicycle swarms, in numpy.
+
+Each robot picks the velocity closest to its preferred one (towards its goal) among those that
+take at most half of the avoidance of every neighbour within ``neighbor_distance`` for
+``time_horizon`` seconds (the ORCA half-planes, built as RVO2's ``Agent::computeNewVelocity``
+builds them), and inside a polygon of radius ``max_speed``. ORCA's reciprocal, consistently
+handed share of every pair is what lets symmetric swarms unwind where a goal-seeking PD jams. The
+velocity becomes a Cartesian acceleration command ``k_v (v_orca - v)``; the shield underneath keeps
+the unicycle's limits and its guarantee, so this planner needs to be good, not safe.
+
+Every robot decides from its own goal and the positions and velocities of the robots it sees:
+the planner is decentralized. The per-robot velocity QPs are the planar QPs of the
+decentralized shield (``shields.decentralized.solve_planar_qps``); an infeasible robot takes
+the least-violating velocity, as ORCA's fallback linear program does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from shields.barriers import headway_rows
+from shields.decentralized import solve_planar_qps
+
+SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
+import os
+AHEAD_COS = float(os.environ.get("AHEAD_COS", 0.5))
+
+
+def orca_half_planes(positions, velocities, i, j, radius, time_horizon, dt):
+    """ORCA half-planes of robot i against robot j, for pairs (M,): G (M, 2), c (M,) with G . v + c >= 0.
+
+    positions, velocities (N, 2) [m, m/s]; radius [m] of each robot (so 2 radius is the pair's
+    combined radius); time_horizon [s]; dt [s] the step, used once a pair already overlaps. Robot i
+    takes half of the velocity change u that leaves the truncated velocity obstacle (RVO2's
+    ``Agent::computeNewVelocity``): the line through v_i + u / 2 with normal u.
+    """
+    rel_pos = positions[j] - positions[i]  # (M, 2)
+    rel_vel = velocities[i] - velocities[j]
+    dist_sq = np.einsum("md,md->m", rel_pos, rel_pos)
+    r = 2.0 * radius
+    r_sq = r * r
+    apart = dist_sq > r_sq
+    # cut-off circle (or, overlapping, the one-step circle): w from its centre, u pushes v out radially
+    inv = np.where(apart, 1.0 / time_horizon, 1.0 / dt)[:, None]
+    w = rel_vel - inv * rel_pos
+    w_len = np.maximum(np.hypot(w[:, 0], w[:, 1]), 1e-12)
+    unit_w = w / w_len[:, None]
+    circle_dir = np.column_stack((unit_w[:, 1], -unit_w[:, 0]))
+    circle_u = (r * inv[:, 0] - w_len)[:, None] * unit_w
+    dot1 = np.einsum("md,md->m", w, rel_pos)
+    on_circle = ~apart | ((dot1 < 0) & (dot1 * dot1 > r_sq * w_len * w_len))
+    # otherwise project on the nearer leg of the cone
+    leg = np.sqrt(np.maximum(dist_sq - r_sq, 0.0))
+    safe_sq = np.maximum(dist_sq, 1e-12)
+    x, y = rel_pos[:, 0], rel_pos[:, 1]
+    left = x * w[:, 1] - y * w[:, 0] > 0
+    left_dir = np.column_stack((x * leg - y * r, x * r + y * leg)) / safe_sq[:, None]
+    right_dir = -np.column_stack((x * leg + y * r, -x * r + y * leg)) / safe_sq[:, None]
+    leg_dir = np.where(left[:, None], left_dir, right_dir)
+    leg_u = np.einsum("md,md->m", rel_vel, leg_dir)[:, None] * leg_dir - rel_vel
+    direction = np.where(on_circle[:, None], circle_dir, leg_dir)
+    u = np.where(on_circle[:, None], circle_u, leg_u)
+    point = velocities[i] + 0.5 * u
+    # allowed: left of the directed line, det(direction, v - point) >= 0
+    G = np.column_stack((-direction[:, 1], direction[:, 0]))
+    c = direction[:, 1] * point[:, 0] - direction[:, 0] * point[:, 1]
+    return G, c
+
+
+@dataclass(frozen=True)
+class ORCAPlanner:
+    """``ORCAPlanner(goals)(states)``: Cartesian accelerations (N, 2) towards goals (N, 2) [m] via ORCA.
+
+    Defaults are the issue-15 comparison's RVO2 settings (10 neighbours within 1.5 m); ``radius``
+    is D_s / 2 plus a margin, so ORCA keeps pairs clear of the shield's barrier most of the time.
+    """
+
+    goals: np.ndarray
+    """Goal position (N, 2) of each robot [m]."""
+    radius: float = 0.2
+    """ORCA's agent radius [m]; at least D_s / 2."""
+    max_speed: float = 1.0
+    """Speed of the preferred velocity and radius of the speed polygon [m/s]."""
+    neighbor_distance: float = 1.5
+    """A robot plans against the robots within this distance [m]."""
+    max_neighbors: int = 10
+    """... the nearest that many of them."""
+    time_horizon: float = 2.0
+    """ORCA's tau: velocities are collision-free for this long [s]."""
+    dt: float = 0.02
+    """Control period [s] (ORCA's step, used when a pair already overlaps)."""
+    velocity_gain: float = 2.0
+    """k_v of the command k_v (v_orca - v) [1/s]."""
+    goal_gain: float = 1.0
+    """Preferred speed is min(max_speed, goal_gain * distance to goal) [1/s], so robots stop there."""
+    max_accel: float = 1.0
+    """Each command's norm is scaled down to this [m/s^2]."""
+    right_bias: float = 0.0
+    """Clockwise turn [rad] of the preferred velocity of a robot with a neighbour ahead (within
+    ``neighbor_distance`` and 60 degrees of its goal direction) that is farther than ``bias_distance``
+    from its goal: every robot yielding to the same side turns a symmetric jam into a roundabout."""
+    bias_distance: float = 1.0
+    """Within this distance of its goal [m] a robot heads straight for it."""
+    headway: float = 0.0
+    """tau of the shield's barrier (14) [s]; > 0 adds, per neighbour, the velocity half-plane on which
+    the pair's h (14) keeps at least half its value (the other half is the neighbour's), so the planned
+    velocities are ones the shield lets through and a robot steers round instead of being braked."""
+    safe_distance: float = 0.3
+    """D_s of (14) [m], for ``headway``."""
+
+    def __post_init__(self) -> None:
+        goals = np.asarray(self.goals, dtype=float)
+        if goals.ndim != 2 or goals.shape[1] != 2 or not np.all(np.isfinite(goals)):
+            raise ValueError(f"ORCAPlanner.goals must be a finite (N, 2) array, got shape {goals.shape}")
+        object.__setattr__(self, "goals", goals)
+        for name in ("radius", "max_speed", "neighbor_distance", "time_horizon", "dt"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise ValueError(f"ORCAPlanner.{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        for name in ("velocity_gain", "goal_gain", "max_accel"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise ValueError(f"ORCAPlanner.{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        if int(self.max_neighbors) != self.max_neighbors or self.max_neighbors < 1:
+            raise ValueError(f"ORCAPlanner.max_neighbors must be an integer >= 1, got {self.max_neighbors!r}")
+
+    def preferred_velocity(self, positions: np.ndarray) -> np.ndarray:
+        """Towards the goal at min(max_speed, goal_gain * distance), (N, 2) [m/s]."""
+        to_goal = self.goals - positions
+        distance = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        speed = np.minimum(self.max_speed, self.goal_gain * distance)
+        return to_goal * (speed / np.maximum(distance, 1e-12))[:, None]
+
+    def velocities(self, states: np.ndarray) -> np.ndarray:
+        """ORCA's new velocity (N, 2) [m/s] for unicycle states (N, 4) [x, y, v, phi]."""
+        n = states.shape[0]
+        if self.goals.shape[0] != n:
+            raise ValueError(f"states has {n} robots, the planner's goals {self.goals.shape[0]}")
+        positions = states[:, :2]
+        velocities = states[:, 2:3] * np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3])))
+        preferred = self.preferred_velocity(positions)
+        k = int(min(self.max_neighbors, max(n - 1, 0)))
+        sides = SPEED_POLYGON_SIDES
+        angles = 2 * np.pi * np.arange(sides) / sides
+        normals = np.column_stack((np.cos(angles), np.sin(angles)))  # n . v <= max_speed
+        extra = k if self.headway > 0 else 0
+        G = np.empty((n, k + extra + sides, 2))
+        c = np.empty((n, k + extra + sides))
+        mask = np.zeros((n, k + extra + sides), dtype=bool)
+        G[:, k + extra :] = -normals
+        c[:, k + extra :] = self.max_speed
+        mask[:, k + extra :] = True
+        if k:
+            distance, index = cKDTree(positions).query(positions, k=k + 1, distance_upper_bound=self.neighbor_distance)
+            distance, index = distance[:, 1:], index[:, 1:]  # (N, k), nearest first; itself dropped
+            seen = np.isfinite(distance)
+            rows, slots = np.nonzero(seen)
+            Gp, cp = orca_half_planes(
+                positions, velocities, rows, index[rows, slots], self.radius, self.time_horizon, self.dt
+            )
+            G[rows, slots], c[rows, slots], mask[rows, slots] = Gp, cp, True
+            if extra:
+                barrier = headway_rows(
+                    positions, velocities, rows, index[rows, slots], None, self.safe_distance, self.headway
+                )
+                # h(v_i') = h + tau n . (v_i' - v_i) >= h / 2 (h >= 0 kept; h < 0 halved towards it)
+                coeff = self.headway * barrier.normal
+                offset = 0.5 * barrier.h - np.einsum("md,md->m", coeff, velocities[rows])
+                G[rows, k + slots], c[rows, k + slots], mask[rows, k + slots] = coeff, offset, True
+            if self.right_bias:
+                preferred = self._biased(positions, preferred, rows, index[rows, slots])
+        return solve_planar_qps(preferred, G, c, mask)[0]
+
+    def _biased(self, positions, preferred, i, j):
+        """The preferred velocities (N, 2), turned clockwise by right_bias where a neighbour is ahead."""
+        rel = positions[j] - positions[i]
+        speed = np.hypot(preferred[i, 0], preferred[i, 1])
+        ahead = np.einsum("md,md->m", rel, preferred[i]) > AHEAD_COS * np.hypot(rel[:, 0], rel[:, 1]) * speed
+        blocked = np.zeros(positions.shape[0], dtype=bool)
+        blocked[i[ahead]] = True
+        blocked &= np.hypot(*(self.goals - positions).T) > self.bias_distance
+        cos, sin = np.cos(self.right_bias), np.sin(self.right_bias)
+        turned = preferred @ np.array([[cos, -sin], [sin, cos]])  # row-vector form of R(-bias)
+        return np.where(blocked[:, None], turned, preferred)
+
+    def __call__(self, states: np.ndarray) -> np.ndarray:
+        """Cartesian accelerations (N, 2) [m/s^2]: k_v (v_orca - v), norm-limited to max_accel."""
+        velocities = states[:, 2:3] * np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3])))
+        u = self.velocity_gain * (self.velocities(states) - velocities)
+        norm = np.hypot(u[:, 0], u[:, 1])
+        return u * np.minimum(1.0, self.max_accel / np.maximum(norm, 1e-12))[:, None]
