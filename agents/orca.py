@@ -21,12 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shields.barriers import headway_rows
 from shields.decentralized import solve_planar_qps
 
 SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
-import os
-AHEAD_COS = float(os.environ.get("AHEAD_COS", 0.5))
 
 
 def orca_half_planes(positions, velocities, i, j, radius, time_horizon, dt):
@@ -80,7 +77,7 @@ class ORCAPlanner:
 
     goals: np.ndarray
     """Goal position (N, 2) of each robot [m]."""
-    radius: float = 0.2
+    radius: float = 0.25
     """ORCA's agent radius [m]; at least D_s / 2."""
     max_speed: float = 1.0
     """Speed of the preferred velocity and radius of the speed polygon [m/s]."""
@@ -88,28 +85,22 @@ class ORCAPlanner:
     """A robot plans against the robots within this distance [m]."""
     max_neighbors: int = 10
     """... the nearest that many of them."""
-    time_horizon: float = 2.0
+    time_horizon: float = 1.0
     """ORCA's tau: velocities are collision-free for this long [s]."""
     dt: float = 0.02
     """Control period [s] (ORCA's step, used when a pair already overlaps)."""
-    velocity_gain: float = 2.0
+    velocity_gain: float = 4.0
     """k_v of the command k_v (v_orca - v) [1/s]."""
-    goal_gain: float = 1.0
+    goal_gain: float = 1.5
     """Preferred speed is min(max_speed, goal_gain * distance to goal) [1/s], so robots stop there."""
     max_accel: float = 1.0
     """Each command's norm is scaled down to this [m/s^2]."""
-    right_bias: float = 0.0
+    right_bias: float = 0.5
     """Clockwise turn [rad] of the preferred velocity of a robot with a neighbour ahead (within
-    ``neighbor_distance`` and 60 degrees of its goal direction) that is farther than ``bias_distance``
+    ``neighbor_distance``, in the half-plane towards its goal) that is farther than ``bias_distance``
     from its goal: every robot yielding to the same side turns a symmetric jam into a roundabout."""
     bias_distance: float = 1.0
     """Within this distance of its goal [m] a robot heads straight for it."""
-    headway: float = 0.0
-    """tau of the shield's barrier (14) [s]; > 0 adds, per neighbour, the velocity half-plane on which
-    the pair's h (14) keeps at least half its value (the other half is the neighbour's), so the planned
-    velocities are ones the shield lets through and a robot steers round instead of being braked."""
-    safe_distance: float = 0.3
-    """D_s of (14) [m], for ``headway``."""
 
     def __post_init__(self) -> None:
         goals = np.asarray(self.goals, dtype=float)
@@ -122,6 +113,10 @@ class ORCAPlanner:
         for name in ("velocity_gain", "goal_gain", "max_accel"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"ORCAPlanner.{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.right_bias < np.pi / 2:
+            raise ValueError(f"ORCAPlanner.right_bias must be in [0, pi/2) rad, got {self.right_bias!r}")
+        if not 0 <= self.bias_distance < np.inf:
+            raise ValueError(f"ORCAPlanner.bias_distance must be a finite number >= 0, got {self.bias_distance!r}")
         if int(self.max_neighbors) != self.max_neighbors or self.max_neighbors < 1:
             raise ValueError(f"ORCAPlanner.max_neighbors must be an integer >= 1, got {self.max_neighbors!r}")
 
@@ -144,13 +139,12 @@ class ORCAPlanner:
         sides = SPEED_POLYGON_SIDES
         angles = 2 * np.pi * np.arange(sides) / sides
         normals = np.column_stack((np.cos(angles), np.sin(angles)))  # n . v <= max_speed
-        extra = k if self.headway > 0 else 0
-        G = np.empty((n, k + extra + sides, 2))
-        c = np.empty((n, k + extra + sides))
-        mask = np.zeros((n, k + extra + sides), dtype=bool)
-        G[:, k + extra :] = -normals
-        c[:, k + extra :] = self.max_speed
-        mask[:, k + extra :] = True
+        G = np.empty((n, k + sides, 2))
+        c = np.empty((n, k + sides))
+        mask = np.zeros((n, k + sides), dtype=bool)
+        G[:, k:] = -normals
+        c[:, k:] = self.max_speed
+        mask[:, k:] = True
         if k:
             distance, index = cKDTree(positions).query(positions, k=k + 1, distance_upper_bound=self.neighbor_distance)
             distance, index = distance[:, 1:], index[:, 1:]  # (N, k), nearest first; itself dropped
@@ -160,23 +154,13 @@ class ORCAPlanner:
                 positions, velocities, rows, index[rows, slots], self.radius, self.time_horizon, self.dt
             )
             G[rows, slots], c[rows, slots], mask[rows, slots] = Gp, cp, True
-            if extra:
-                barrier = headway_rows(
-                    positions, velocities, rows, index[rows, slots], None, self.safe_distance, self.headway
-                )
-                # h(v_i') = h + tau n . (v_i' - v_i) >= h / 2 (h >= 0 kept; h < 0 halved towards it)
-                coeff = self.headway * barrier.normal
-                offset = 0.5 * barrier.h - np.einsum("md,md->m", coeff, velocities[rows])
-                G[rows, k + slots], c[rows, k + slots], mask[rows, k + slots] = coeff, offset, True
             if self.right_bias:
                 preferred = self._biased(positions, preferred, rows, index[rows, slots])
         return solve_planar_qps(preferred, G, c, mask)[0]
 
     def _biased(self, positions, preferred, i, j):
         """The preferred velocities (N, 2), turned clockwise by right_bias where a neighbour is ahead."""
-        rel = positions[j] - positions[i]
-        speed = np.hypot(preferred[i, 0], preferred[i, 1])
-        ahead = np.einsum("md,md->m", rel, preferred[i]) > AHEAD_COS * np.hypot(rel[:, 0], rel[:, 1]) * speed
+        ahead = np.einsum("md,md->m", positions[j] - positions[i], preferred[i]) > 0
         blocked = np.zeros(positions.shape[0], dtype=bool)
         blocked[i[ahead]] = True
         blocked &= np.hypot(*(self.goals - positions).T) > self.bias_distance

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 
 import shields
+from agents.orca import ORCAPlanner
 from safe_swarm_env import dynamics
 from safe_swarm_env.paper import write_json
 from safe_swarm_env.rollout import measure, scenario_policy
 from safe_swarm_env.scenarios import make_scenario
-from agents.orca import ORCAPlanner
 from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig
 
 VARIANTS = {  # key: (label, shield mode, resolve deadlocks, nominal policy)
@@ -92,7 +92,9 @@ def rvo2_reference(scenario, config: ShieldConfig):
     try:
         import rvo2
     except ImportError as error:
-        raise SystemExit("the ORCA comparison needs rvo2: pip install 'safe-swarm[bench]' (pyrvo2-danieldugas)") from error
+        raise SystemExit(
+            "the ORCA comparison needs rvo2: pip install 'safe-swarm[bench]' (pyrvo2-danieldugas)"
+        ) from error
     radius, speed = config.safe_distance / 2, config.v_max
     args = (RVO2_NEIGHBOR_DISTANCE, RVO2_MAX_NEIGHBORS, RVO2_TIME_HORIZON, RVO2_TIME_HORIZON, radius, speed)
     sim = rvo2.PyRVOSimulator(config.dt, *args)

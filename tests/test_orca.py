@@ -1,0 +1,91 @@
+"""The ORCA nominal planner (agents.orca): RVO2's half-planes, and swarms that get home under the shield."""
+
+import numpy as np
+import pytest
+
+from agents.orca import ORCAPlanner, orca_half_planes
+from safe_swarm_env.rollout import rollout
+from safe_swarm_env.scenarios import make_scenario
+from shields import DISTANCE_TOLERANCE, ShieldConfig
+
+
+def test_half_planes_are_rvo2s_orca_lines(rng):
+    rvo2 = pytest.importorskip("rvo2", reason="the RVO2 oracle needs the bench extra (pyrvo2-danieldugas)")
+    n, radius, horizon, dt = 8, 0.15, 2.0, 0.02
+    positions = rng.uniform(-1.0, 1.0, (n, 2))
+    positions[1] = positions[0] + [0.2, 0.05]  # an overlapping pair takes the one-step branch
+    velocities = rng.uniform(-1.0, 1.0, (n, 2))
+    sim = rvo2.PyRVOSimulator(dt, 5.0, n, horizon, horizon, radius, 2.0)
+    for p, v in zip(positions, velocities, strict=True):
+        sim.addAgent(tuple(p), 5.0, n, horizon, horizon, radius, 2.0, tuple(v))
+    for k, v in enumerate(velocities):
+        sim.setAgentPrefVelocity(k, tuple(v))
+    sim.doStep()  # builds every agent's lines from the positions and velocities above
+    checked = 0
+    for a in range(n):
+        for slot in range(sim.getAgentNumAgentNeighbors(a)):
+            b = sim.getAgentAgentNeighbor(a, slot)
+            px, py, dx, dy = sim.getAgentORCALine(a, slot)
+            G, c = orca_half_planes(positions, velocities, np.array([a]), np.array([b]), radius, horizon, dt)
+            np.testing.assert_allclose(G[0], [-dy, dx], atol=1e-5)  # same line direction (RVO2 is float32)
+            assert G[0] @ [px, py] + c[0] == pytest.approx(0.0, abs=1e-5)  # through the same point
+            checked += 1
+    assert checked == n * (n - 1)
+
+
+def test_half_planes_keep_a_head_on_pair_apart():
+    positions = np.array([[0.0, 0.0], [1.0, 0.0]])
+    velocities = np.array([[1.0, 0.0], [-1.0, 0.0]])  # collide in 0.25 s at radius 0.25
+    G, c = orca_half_planes(positions, velocities, np.array([0, 1]), np.array([1, 0]), 0.25, 1.0, 0.02)
+    assert G[0] @ velocities[0] + c[0] < 0 and G[1] @ velocities[1] + c[1] < 0  # both must change
+    assert G[0] @ [0.0, 0.0] + c[0] >= 0 and G[1] @ [0.0, 0.0] + c[1] >= 0  # both stopping is allowed
+
+
+def _home_run(scene, n, seconds, seed=0, **planner):
+    scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
+    config = ShieldConfig()
+    policy = ORCAPlanner(scenario.goals, dt=config.dt, max_speed=config.v_max, max_accel=config.a_max, **planner)
+    traj = rollout(scenario, policy, config, "decentralized", steps=int(seconds / config.dt))
+    final = traj.states[-1]
+    home = (np.linalg.norm(final[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(final[:, 2]) < 0.05)
+    return home, traj.min_distance.min(), config
+
+
+def test_antipodal_swap_of_8_gets_every_robot_home_safely():
+    home, dmin, config = _home_run("antipodal", 8, seconds=15.0)
+    assert home.all(), f"{(~home).sum()} of 8 robots not home"
+    assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
+
+
+def test_without_the_right_hand_bias_the_8_swap_stalls():
+    """ORCA's own symmetry breaking is not enough once the robots lag its velocities (unicycle, a_max)."""
+    home, dmin, config = _home_run("antipodal", 8, seconds=15.0, right_bias=0.0)
+    assert not home.any()
+    assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
+
+
+def test_crossing_of_20_gets_every_robot_home_safely():
+    home, dmin, config = _home_run("crossing", 20, seconds=25.0)
+    assert home.all(), f"{(~home).sum()} of 20 robots not home"
+    assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"radius": 0.0}, "radius"),
+        ({"time_horizon": np.inf}, "time_horizon"),
+        ({"max_neighbors": 0}, "max_neighbors"),
+        ({"right_bias": -0.1}, "right_bias"),
+        ({"goals": np.zeros((3, 3))}, "goals"),
+    ],
+)
+def test_planner_rejects_bad_parameters(kwargs, match):
+    kwargs = {"goals": np.zeros((3, 2))} | kwargs
+    with pytest.raises(ValueError, match=match):
+        ORCAPlanner(**kwargs)
+
+
+def test_planner_rejects_a_swarm_of_another_size():
+    with pytest.raises(ValueError, match="goals"):
+        ORCAPlanner(np.zeros((3, 2)))(np.zeros((4, 4)))
