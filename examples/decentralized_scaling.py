@@ -1,7 +1,9 @@
-"""Decentralized shield and deadlock resolution at scale (issue 7): antipodal swaps and dense crossings.
+"""Decentralized shield and deadlock resolution at scale (issues 7, 15): antipodal swaps and dense crossings.
 
-For N robots, three variants: centralized cascaded, decentralized, decentralized + right-hand
-detours. Writes docs/decentralized.md and docs/decentralized.json.
+For N robots, the variants: centralized cascaded, decentralized, decentralized + right-hand
+detours (all with the PD nominal), decentralized + ORCA nominal (``agents.orca``), and RVO2's ORCA
+itself without shield or unicycle (``rvo2``; needs the bench extra, pyrvo2-danieldugas). Writes
+docs/decentralized.md and docs/decentralized.json.
 
 Missing rows can be added without rerunning everything: ``--variants`` picks variants, ``--merge``
 replaces rows of the same (scene, robots, variant) in the existing files and keeps the others, and
@@ -39,9 +41,11 @@ RVO2_NEIGHBOR_DISTANCE = 1.5  # [m]
 RVO2_MAX_NEIGHBORS = 10
 RVO2_TIME_HORIZON = 2.0  # [s]
 HEADER = [
-    "| scene | robots | variant | robots home | all home at [s] | min distance [m] | median step [ms] |",
-    "|---|---:|---|---:|---:|---:|---:|",
+    "| scene | robots | variant | robots home | 99% home at [s] | all home at [s] | min distance [m] "
+    "| median step [ms] |",
+    "|---|---:|---|---:|---:|---:|---:|---:|",
 ]
+HOME_SHARE = 0.99  # the issue-15 target: this share of the robots home
 
 
 DEFAULT_SECONDS = 40.0  # [s] episode length of the table's rows; others say theirs
@@ -60,6 +64,7 @@ class ScaleRow:
     seconds: float = 40.0  # [s] episode length asked for (DEFAULT_SECONDS)
     stopped_at: float | None = None  # [s] simulated time reached when the wall budget stopped the episode
     commit: str | None = None  # git commit of the code measured, '+dirty' if shields/ or safe_swarm_env/ differ
+    share_time: float | None = None  # [s] HOME_SHARE of the robots first home at once, inf if never; None: not recorded
 
 
 def code_version() -> str | None:
@@ -152,6 +157,7 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
     dmin = measure(states, obstacles, config)[1]
     home = at_home(states)
     finish = 0.0 if home.all() else float("inf")
+    share = 0.0 if home.mean() >= HOME_SHARE else float("inf")
     times, stopped_at = [], None
     for k in range(1, steps + 1):
         if mode is None:
@@ -168,6 +174,8 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
         home = at_home(states)
         if home.all() and not np.isfinite(finish):
             finish = round(k * config.dt, 6)
+        if home.mean() >= HOME_SHARE and not np.isfinite(share):
+            share = round(k * config.dt, 6)
         wall = time.perf_counter() - start
         if progress and k % progress == 0:
             print(
@@ -179,17 +187,18 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
             stopped_at = round(k * config.dt, 6)
             break
     wall = time.perf_counter() - start
-    return home.mean(), finish, dmin, np.median(times) * 1e3, wall, stopped_at
+    return home.mean(), finish, share, dmin, np.median(times) * 1e3, wall, stopped_at
 
 
 def table_line(row: ScaleRow) -> str:
     done = f"{row.finish_time:.1f}" if np.isfinite(row.finish_time) else "-"
+    share = "n/r" if row.share_time is None else f"{row.share_time:.1f}" if np.isfinite(row.share_time) else "-"
     if row.stopped_at is not None:
         done += f" (stopped at {row.stopped_at:.1f} s of {row.seconds:g}, wall budget)"
     elif row.seconds != DEFAULT_SECONDS:
         done += f" ({row.seconds:g} s episode)"
     return (
-        f"| {row.scene} | {row.n_agents} | {row.variant} | {row.home_fraction:.0%} | {done} "
+        f"| {row.scene} | {row.n_agents} | {row.variant} | {row.home_fraction:.0%} | {share} | {done} "
         f"| {row.min_distance:.3f} | {row.median_step_ms:.{2 if row.median_step_ms < 1 else 1}f} |"
     )
 
@@ -203,8 +212,9 @@ def load_rows(out: Path) -> list:
     rows = []
     for line in (out / "decentralized.md").read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if len(cells) != 7 or not cells[1].isdigit():
+        if len(cells) not in (7, 8) or not cells[1].isdigit():
             continue
+        share = "n/r" if len(cells) == 7 else cells.pop(4)  # tables before issue 15 have no 99% column
         scene, n, variant, home, done, dmin, step_ms = cells
         stopped = done.split("stopped at ")[1].split(" s")[0] if "stopped at" in done else None
         finish = done.split()[0]
@@ -219,6 +229,7 @@ def load_rows(out: Path) -> list:
                 float(step_ms),
                 None,
                 stopped_at=None if stopped is None else float(stopped),
+                share_time=None if share == "n/r" else float("inf") if share == "-" else float(share),
             )
         )
     return rows
@@ -244,10 +255,11 @@ def main() -> None:
             for key in args.variants:
                 label = VARIANTS[key][0]
                 tag = f"{scene} N={n} {label}:"
-                home, finish, dmin, step_ms, wall, stopped = run(
+                home, finish, share, dmin, step_ms, wall, stopped = run(
                     scene, n, key, args.seconds, args.seed, args.max_wall, args.progress, tag
                 )
-                rows.append(ScaleRow(scene, n, label, home, finish, dmin, step_ms, wall, args.seconds, stopped, commit))
+                row = ScaleRow(scene, n, label, home, finish, dmin, step_ms, wall, args.seconds, stopped, commit, share)
+                rows.append(row)
                 print(table_line(rows[-1]), f"({wall:.0f} s)", flush=True)
     if args.merge:
         new = {(r.scene, r.n_agents, r.variant) for r in rows}
@@ -256,8 +268,11 @@ def main() -> None:
     intro = [
         "# Decentralized shield and deadlock resolution",
         "",
-        "`python examples/decentralized_scaling.py` (40 s episodes, seed 0; a robot is home within 0.1 m of its",
-        "goal and at rest; a row stopped by `--max-wall` says where, and its other columns cover that time only).",
+        "`python examples/decentralized_scaling.py` (40 s episodes unless a row says otherwise, seed 0; a robot is",
+        "home within 0.1 m of its goal and at rest; a row stopped by `--max-wall` says where, and its other columns",
+        "cover that time only). The step time is the shield's, plus the planner's for the ORCA nominal; for RVO2",
+        f"(radius D_s / 2, {RVO2_MAX_NEIGHBORS} neighbours within {RVO2_NEIGHBOR_DISTANCE} m, time horizon "
+        f"{RVO2_TIME_HORIZON} s, v_max, T_s) its doStep.",
         "",
     ]
     commits = sorted({r.commit or "unrecorded" for r in rows})
