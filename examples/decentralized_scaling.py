@@ -190,6 +190,12 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
     return home.mean(), finish, share, dmin, np.median(times) * 1e3, wall, stopped_at
 
 
+def percent(fraction: float) -> str:
+    """0.72 -> '72%', 0.995 -> '99.5%': a swarm that is not all home never reads 100%."""
+    value = round(100 * fraction, 1)
+    return f"{min(value, 99.9) if fraction < 1 else value:g}%"
+
+
 def table_line(row: ScaleRow) -> str:
     done = f"{row.finish_time:.1f}" if np.isfinite(row.finish_time) else "-"
     share = "n/r" if row.share_time is None else f"{row.share_time:.1f}" if np.isfinite(row.share_time) else "-"
@@ -198,7 +204,7 @@ def table_line(row: ScaleRow) -> str:
     elif row.seconds != DEFAULT_SECONDS:
         done += f" ({row.seconds:g} s episode)"
     return (
-        f"| {row.scene} | {row.n_agents} | {row.variant} | {row.home_fraction:.0%} | {share} | {done} "
+        f"| {row.scene} | {row.n_agents} | {row.variant} | {percent(row.home_fraction)} | {share} | {done} "
         f"| {row.min_distance:.3f} | {row.median_step_ms:.{2 if row.median_step_ms < 1 else 1}f} |"
     )
 
