@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from shields.decentralized import solve_planar_qps
 
+RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
 SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
 
 
@@ -78,7 +79,7 @@ class ORCAPlanner:
     goals: np.ndarray
     """Goal position (N, 2) of each robot [m]."""
     radius: float = 0.25
-    """ORCA's agent radius [m]; at least D_s / 2."""
+    """ORCA's agent radius [m]; at least D_s / 2 (``for_shield``: D_s / 2 + ``RADIUS_MARGIN``)."""
     max_speed: float = 1.0
     """Speed of the preferred velocity and radius of the speed polygon [m/s]."""
     neighbor_distance: float = 1.5
@@ -119,6 +120,17 @@ class ORCAPlanner:
             raise ValueError(f"ORCAPlanner.bias_distance must be a finite number >= 0, got {self.bias_distance!r}")
         if int(self.max_neighbors) != self.max_neighbors or self.max_neighbors < 1:
             raise ValueError(f"ORCAPlanner.max_neighbors must be an integer >= 1, got {self.max_neighbors!r}")
+
+    @classmethod
+    def for_shield(cls, goals, config, **options) -> ORCAPlanner:
+        """The planner for a shield's ``ShieldConfig``: radius D_s / 2 + RADIUS_MARGIN, its v_max, a_max, T_s."""
+        limits = {
+            "radius": config.safe_distance / 2 + RADIUS_MARGIN,
+            "max_speed": config.v_max,
+            "max_accel": config.a_max,
+            "dt": config.dt,
+        }
+        return cls(goals, **(limits | options))
 
     def preferred_velocity(self, positions: np.ndarray) -> np.ndarray:
         """Towards the goal at min(max_speed, goal_gain * distance), (N, 2) [m/s]."""

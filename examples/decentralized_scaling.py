@@ -127,7 +127,7 @@ def rvo2_reference(scenario, config: ShieldConfig):
 def nominal_policy(name, scenario, config: ShieldConfig):
     if name == "pd":
         return scenario_policy(scenario)
-    return ORCAPlanner(scenario.goals, dt=config.dt, max_speed=config.v_max, max_accel=config.a_max)
+    return ORCAPlanner.for_shield(scenario.goals, config)
 
 
 def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):

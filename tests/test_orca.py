@@ -44,7 +44,7 @@ def test_half_planes_keep_a_head_on_pair_apart():
 def _home_run(scene, n, seconds, seed=0, **planner):
     scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
     config = ShieldConfig()
-    policy = ORCAPlanner(scenario.goals, dt=config.dt, max_speed=config.v_max, max_accel=config.a_max, **planner)
+    policy = ORCAPlanner.for_shield(scenario.goals, config, **planner)
     traj = rollout(scenario, policy, config, "decentralized", steps=int(seconds / config.dt))
     final = traj.states[-1]
     home = (np.linalg.norm(final[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(final[:, 2]) < 0.05)
@@ -84,6 +84,13 @@ def test_planner_rejects_bad_parameters(kwargs, match):
     kwargs = {"goals": np.zeros((3, 2))} | kwargs
     with pytest.raises(ValueError, match=match):
         ORCAPlanner(**kwargs)
+
+
+def test_for_shield_takes_the_shields_limits():
+    config = ShieldConfig(safe_distance=0.6, v_max=0.5, a_max=2.0, dt=0.05)
+    planner = ORCAPlanner.for_shield(np.zeros((2, 2)), config, time_horizon=3.0)
+    assert planner.radius > config.safe_distance / 2  # plans with room to spare round the barrier
+    assert (planner.max_speed, planner.max_accel, planner.dt, planner.time_horizon) == (0.5, 2.0, 0.05, 3.0)
 
 
 def test_planner_rejects_a_swarm_of_another_size():
