@@ -3,10 +3,12 @@
 Each robot picks the velocity closest to its preferred one (towards its goal) among those that
 take at most half of the avoidance of every neighbour within ``neighbor_distance`` for
 ``time_horizon`` seconds (the ORCA half-planes, built as RVO2's ``Agent::computeNewVelocity``
-builds them), and inside a polygon of radius ``max_speed``. ORCA's reciprocal, consistently
-handed share of every pair is what lets symmetric swarms unwind where a goal-seeking PD jams. The
-velocity becomes a Cartesian acceleration command ``k_v (v_orca - v)``; the shield underneath keeps
-the unicycle's limits and its guarantee, so this planner needs to be good, not safe.
+builds them), and inside a polygon of radius ``max_speed``. ORCA's reciprocal share of every
+pair, with the preferred velocity turned consistently to the right when a neighbour is ahead,
+lets symmetric swarms unwind where a goal-seeking PD jams (ORCA alone stalls here: the robots lag
+its velocities, README "Decentralized shield and deadlock resolution"). The velocity becomes a
+Cartesian acceleration command ``k_v (v_orca - v)``; the shield underneath keeps the unicycle's
+limits and its guarantee, so this planner needs to be good, not safe.
 
 Every robot decides from its own goal and the positions and velocities of the robots it sees:
 the planner is decentralized. The per-robot velocity QPs are the planar QPs of the
@@ -21,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from shields.config import real_number
 from shields.decentralized import solve_planar_qps
 
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
@@ -72,8 +75,10 @@ def orca_half_planes(positions, velocities, i, j, radius, time_horizon, dt):
 class ORCAPlanner:
     """``ORCAPlanner(goals)(states)``: Cartesian accelerations (N, 2) towards goals (N, 2) [m] via ORCA.
 
-    Defaults are the issue-15 comparison's RVO2 settings (10 neighbours within 1.5 m); ``radius``
-    is D_s / 2 plus a margin, so ORCA keeps pairs clear of the shield's barrier most of the time.
+    The neighbourhood is RVO2's of the issue-15 comparison (10 neighbours within 1.5 m); ``radius``
+    is D_s / 2 plus a margin, so ORCA keeps pairs clear of the shield's barrier most of the time;
+    the horizon, gains and bias are those measured best on the swaps and crossings of
+    ``examples/decentralized_scaling.py``. ``for_shield`` takes the limits from a ``ShieldConfig``.
     """
 
     goals: np.ndarray
@@ -108,17 +113,18 @@ class ORCAPlanner:
         if goals.ndim != 2 or goals.shape[1] != 2 or not np.all(np.isfinite(goals)):
             raise ValueError(f"ORCAPlanner.goals must be a finite (N, 2) array, got shape {goals.shape}")
         object.__setattr__(self, "goals", goals)
-        for name in ("radius", "max_speed", "neighbor_distance", "time_horizon", "dt"):
-            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
-                raise ValueError(f"ORCAPlanner.{name} must be a finite number > 0, got {getattr(self, name)!r}")
-        for name in ("velocity_gain", "goal_gain", "max_accel"):
-            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
-                raise ValueError(f"ORCAPlanner.{name} must be a finite number > 0, got {getattr(self, name)!r}")
-        if not 0 <= self.right_bias < np.pi / 2:
-            raise ValueError(f"ORCAPlanner.right_bias must be in [0, pi/2) rad, got {self.right_bias!r}")
-        if not 0 <= self.bias_distance < np.inf:
+        positive = ("radius", "max_speed", "neighbor_distance", "time_horizon", "dt", "velocity_gain", "goal_gain")
+        for name in (*positive, "max_accel"):
+            number = real_number(getattr(self, name))
+            if number is None or not np.isfinite(number) or number <= 0:
+                raise ValueError(f"ORCAPlanner.{name} must be a finite number > 0, got {getattr(self, name)!r:.80}")
+        bias = real_number(self.right_bias)
+        if bias is None or not 0 <= bias < np.pi / 2:
+            raise ValueError(f"ORCAPlanner.right_bias must be in [0, pi/2) rad, got {self.right_bias!r:.80}")
+        if real_number(self.bias_distance) is None or not 0 <= self.bias_distance < np.inf:
             raise ValueError(f"ORCAPlanner.bias_distance must be a finite number >= 0, got {self.bias_distance!r}")
-        if int(self.max_neighbors) != self.max_neighbors or self.max_neighbors < 1:
+        count = self.max_neighbors
+        if isinstance(count, bool) or real_number(count) is None or int(count) != count or count < 1:
             raise ValueError(f"ORCAPlanner.max_neighbors must be an integer >= 1, got {self.max_neighbors!r}")
 
     @classmethod

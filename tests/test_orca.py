@@ -77,6 +77,8 @@ def test_crossing_of_20_gets_every_robot_home_safely():
         ({"time_horizon": np.inf}, "time_horizon"),
         ({"max_neighbors": 0}, "max_neighbors"),
         ({"right_bias": -0.1}, "right_bias"),
+        ({"velocity_gain": "fast"}, "velocity_gain"),
+        ({"max_neighbors": 2.5}, "max_neighbors"),
         ({"goals": np.zeros((3, 3))}, "goals"),
     ],
 )
