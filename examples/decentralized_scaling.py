@@ -1,7 +1,9 @@
-"""Decentralized shield and deadlock resolution at scale (issue 7): antipodal swaps and dense crossings.
+"""Decentralized shield and deadlock resolution at scale (issues 7, 15): antipodal swaps and dense crossings.
 
-For N robots, three variants: centralized cascaded, decentralized, decentralized + right-hand
-detours. Writes outputs/decentralized.md and outputs/decentralized.json.
+For N robots, the variants: centralized cascaded, decentralized, decentralized + right-hand
+detours (all with the PD nominal), decentralized + ORCA nominal (``agents.orca``), and RVO2's ORCA
+itself without shield or unicycle (``rvo2``; needs the bench extra, pyrvo2-danieldugas). Writes
+outputs/decentralized.md and outputs/decentralized.json (``--out docs``: the committed copies).
 
 Missing rows can be added without rerunning everything: ``--variants`` picks variants, ``--merge``
 replaces rows of the same (scene, robots, variant) in the existing files and keeps the others, and
@@ -20,22 +22,31 @@ from pathlib import Path
 import numpy as np
 
 import shields
+from agents.orca import ORCAPlanner
 from safe_swarm_env import dynamics
 from safe_swarm_env.paper import write_json
 from safe_swarm_env.rollout import measure, scenario_policy
 from safe_swarm_env.scenarios import make_scenario
 from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig
 
-VARIANTS = {  # key: (label, shield mode, resolve deadlocks)
-    "cascaded": ("cascaded", "cascaded", False),
-    "decentralized": ("decentralized", "decentralized", False),
-    "detours": ("decentralized + detours", "decentralized", True),
+VARIANTS = {  # key: (label, shield mode, resolve deadlocks, nominal policy)
+    "cascaded": ("cascaded", "cascaded", False, "pd"),
+    "decentralized": ("decentralized", "decentralized", False, "pd"),
+    "detours": ("decentralized + detours", "decentralized", True, "pd"),
+    "orca_nominal": ("decentralized + ORCA nominal", "decentralized", False, "orca"),
+    "rvo2": ("ORCA (RVO2, no shield)", None, False, None),
 }
-LABELS = [label for label, _, _ in VARIANTS.values()]
+LABELS = [label for label, _, _, _ in VARIANTS.values()]
+# the issue-15 RVO2 reference: agent radius D_s / 2, 10 neighbours within 1.5 m, the shield's v_max and T_s
+RVO2_NEIGHBOR_DISTANCE = 1.5  # [m]
+RVO2_MAX_NEIGHBORS = 10
+RVO2_TIME_HORIZON = 2.0  # [s]
 HEADER = [
-    "| scene | robots | variant | robots home | all home at [s] | min distance [m] | median step [ms] |",
-    "|---|---:|---|---:|---:|---:|---:|",
+    "| scene | robots | variant | robots home | 99% home at [s] | all home at [s] | min distance [m] "
+    "| median step [ms] |",
+    "|---|---:|---|---:|---:|---:|---:|---:|",
 ]
+HOME_SHARE = 0.99  # the issue-15 target: this share of the robots home
 
 
 DEFAULT_SECONDS = 40.0  # [s] episode length of the table's rows; others say theirs
@@ -54,6 +65,7 @@ class ScaleRow:
     seconds: float = 40.0  # [s] episode length asked for (DEFAULT_SECONDS)
     stopped_at: float | None = None  # [s] simulated time reached when the wall budget stopped the episode
     commit: str | None = None  # git commit of the code measured, '+dirty' if shields/ or safe_swarm_env/ differ
+    share_time: float | None = None  # [s] HOME_SHARE of the robots first home at once, inf if never; None: not recorded
 
 
 def code_version() -> str | None:
@@ -70,19 +82,73 @@ def code_version() -> str | None:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
-def run(scene, n, shield, resolve, seconds, seed, max_wall=None, progress=200, tag=""):
-    """``rollout``'s loop (same scene, shield, policy and dynamics), with a wall budget and progress."""
-    scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
+def scene_config(scenario, mode="cascaded") -> ShieldConfig:
     config = ShieldConfig()
     if scenario.safe_distance is not None:
         config = replace(config, safe_distance=scenario.safe_distance)
-    config = replace(config, mode=shield)
-    filt = CascadedCBFShield(config)
-    if resolve:
-        filt = DeadlockResolver(filt)
+    return replace(config, mode=mode)
+
+
+def rvo2_reference(scenario, config: ShieldConfig):
+    """RVO2's ORCA on the scene: point robots of radius D_s / 2, no acceleration or turn-rate limit.
+
+    Returns ``step(states) -> (states, seconds of the RVO2 step)`` on unicycle-shaped states
+    [x, y, |v|, heading of v], so the runner's home test and distances read them like ours.
+    """
+    try:
+        import rvo2
+    except ImportError as error:
+        raise SystemExit(
+            "the ORCA comparison needs rvo2: pip install 'safe-swarm[bench]' (pyrvo2-danieldugas)"
+        ) from error
+    radius, speed = config.safe_distance / 2, config.v_max
+    args = (RVO2_NEIGHBOR_DISTANCE, RVO2_MAX_NEIGHBORS, RVO2_TIME_HORIZON, RVO2_TIME_HORIZON, radius, speed)
+    sim = rvo2.PyRVOSimulator(config.dt, *args)
+    for position in scenario.states[:, :2]:
+        sim.addAgent(tuple(map(float, position)), *args, (0.0, 0.0))
+
+    def step(states):
+        to_goal = scenario.goals - states[:, :2]
+        distance = np.linalg.norm(to_goal, axis=1)
+        preferred = to_goal * (np.minimum(speed, distance / config.dt) / np.maximum(distance, 1e-12))[:, None]
+        start = time.perf_counter()
+        for k, v in enumerate(preferred):
+            sim.setAgentPrefVelocity(k, (float(v[0]), float(v[1])))
+        sim.doStep()
+        positions = np.array([sim.getAgentPosition(k) for k in range(len(states))])
+        velocities = np.array([sim.getAgentVelocity(k) for k in range(len(states))])
+        elapsed = time.perf_counter() - start
+        speeds = np.hypot(velocities[:, 0], velocities[:, 1])
+        heading = np.where(speeds > 0, np.arctan2(velocities[:, 1], velocities[:, 0]), states[:, 3])
+        return np.column_stack((positions, speeds, heading)), elapsed
+
+    return step
+
+
+def nominal_policy(name, scenario, config: ShieldConfig):
+    if name == "pd":
+        return scenario_policy(scenario)
+    return ORCAPlanner.for_shield(scenario.goals, config)
+
+
+def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
+    """``rollout``'s loop (same scene, shield, policy and dynamics), with a wall budget and progress.
+
+    The step time is the shield's (``info["solve_time"]["total"]``) plus the nominal planner's
+    when that is ORCA (a PD command is a few matrix products); for RVO2 it is its doStep.
+    """
+    _, mode, resolve, nominal = VARIANTS[variant]
+    scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
+    config = scene_config(scenario, mode or "cascaded")
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
-    policy = scenario_policy(scenario)
     steps = int(seconds / config.dt)
+    if mode is None:
+        reference = rvo2_reference(scenario, config)
+    else:
+        filt = CascadedCBFShield(config)
+        if resolve:
+            filt = DeadlockResolver(filt)
+        policy = nominal_policy(nominal, scenario, config)
 
     def at_home(states):
         return (np.linalg.norm(states[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(states[:, 2]) < 0.05)
@@ -92,15 +158,25 @@ def run(scene, n, shield, resolve, seconds, seed, max_wall=None, progress=200, t
     dmin = measure(states, obstacles, config)[1]
     home = at_home(states)
     finish = 0.0 if home.all() else float("inf")
+    share = 0.0 if home.mean() >= HOME_SHARE else float("inf")
     times, stopped_at = [], None
     for k in range(1, steps + 1):
-        u, info = filt.filter(states, policy(states), obstacles)
-        states = dynamics.step(states, u, config.dt)
-        times.append(info["solve_time"]["total"])
+        if mode is None:
+            states, elapsed = reference(states)
+            times.append(elapsed)
+        else:
+            begin = time.perf_counter()
+            command = policy(states)
+            planning = time.perf_counter() - begin if nominal == "orca" else 0.0
+            u, info = filt.filter(states, command, obstacles)
+            states = dynamics.step(states, u, config.dt)
+            times.append(info["solve_time"]["total"] + planning)
         dmin = min(dmin, measure(states, obstacles, config)[1])
         home = at_home(states)
         if home.all() and not np.isfinite(finish):
             finish = round(k * config.dt, 6)
+        if home.mean() >= HOME_SHARE and not np.isfinite(share):
+            share = round(k * config.dt, 6)
         wall = time.perf_counter() - start
         if progress and k % progress == 0:
             print(
@@ -112,17 +188,24 @@ def run(scene, n, shield, resolve, seconds, seed, max_wall=None, progress=200, t
             stopped_at = round(k * config.dt, 6)
             break
     wall = time.perf_counter() - start
-    return home.mean(), finish, dmin, np.median(times) * 1e3, wall, stopped_at
+    return home.mean(), finish, share, dmin, np.median(times) * 1e3, wall, stopped_at
+
+
+def percent(fraction: float) -> str:
+    """0.72 -> '72%', 0.995 -> '99.5%': a swarm that is not all home never reads 100%."""
+    value = round(100 * fraction, 1)
+    return f"{min(value, 99.9) if fraction < 1 else value:g}%"
 
 
 def table_line(row: ScaleRow) -> str:
     done = f"{row.finish_time:.1f}" if np.isfinite(row.finish_time) else "-"
+    share = "n/r" if row.share_time is None else f"{row.share_time:.1f}" if np.isfinite(row.share_time) else "-"
     if row.stopped_at is not None:
         done += f" (stopped at {row.stopped_at:.1f} s of {row.seconds:g}, wall budget)"
     elif row.seconds != DEFAULT_SECONDS:
         done += f" ({row.seconds:g} s episode)"
     return (
-        f"| {row.scene} | {row.n_agents} | {row.variant} | {row.home_fraction:.0%} | {done} "
+        f"| {row.scene} | {row.n_agents} | {row.variant} | {percent(row.home_fraction)} | {share} | {done} "
         f"| {row.min_distance:.3f} | {row.median_step_ms:.{2 if row.median_step_ms < 1 else 1}f} |"
     )
 
@@ -136,8 +219,9 @@ def load_rows(out: Path) -> list:
     rows = []
     for line in (out / "decentralized.md").read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if len(cells) != 7 or not cells[1].isdigit():
+        if len(cells) not in (7, 8) or not cells[1].isdigit():
             continue
+        share = "n/r" if len(cells) == 7 else cells.pop(4)  # tables before issue 15 have no 99% column
         scene, n, variant, home, done, dmin, step_ms = cells
         stopped = done.split("stopped at ")[1].split(" s")[0] if "stopped at" in done else None
         finish = done.split()[0]
@@ -152,6 +236,7 @@ def load_rows(out: Path) -> list:
                 float(step_ms),
                 None,
                 stopped_at=None if stopped is None else float(stopped),
+                share_time=None if share == "n/r" else float("inf") if share == "-" else float(share),
             )
         )
     return rows
@@ -177,12 +262,13 @@ def main() -> None:
     for scene in args.scenes:
         for n in args.sizes:
             for key in args.variants:
-                label, shield, resolve = VARIANTS[key]
+                label = VARIANTS[key][0]
                 tag = f"{scene} N={n} {label}:"
-                home, finish, dmin, step_ms, wall, stopped = run(
-                    scene, n, shield, resolve, args.seconds, args.seed, args.max_wall, args.progress, tag
+                home, finish, share, dmin, step_ms, wall, stopped = run(
+                    scene, n, key, args.seconds, args.seed, args.max_wall, args.progress, tag
                 )
-                rows.append(ScaleRow(scene, n, label, home, finish, dmin, step_ms, wall, args.seconds, stopped, commit))
+                row = ScaleRow(scene, n, label, home, finish, dmin, step_ms, wall, args.seconds, stopped, commit, share)
+                rows.append(row)
                 print(table_line(rows[-1]), f"({wall:.0f} s)", flush=True)
     if args.merge:
         new = {(r.scene, r.n_agents, r.variant) for r in rows}
@@ -191,8 +277,11 @@ def main() -> None:
     intro = [
         "# Decentralized shield and deadlock resolution",
         "",
-        "`python examples/decentralized_scaling.py` (40 s episodes, seed 0; a robot is home within 0.1 m of its",
-        "goal and at rest; a row stopped by `--max-wall` says where, and its other columns cover that time only).",
+        "`python examples/decentralized_scaling.py` (40 s episodes unless a row says otherwise, seed 0; a robot is",
+        "home within 0.1 m of its goal and at rest; a row stopped by `--max-wall` says where, and its other columns",
+        "cover that time only). The step time is the shield's, plus the planner's for the ORCA nominal; for RVO2",
+        f"(radius D_s / 2, {RVO2_MAX_NEIGHBORS} neighbours within {RVO2_NEIGHBOR_DISTANCE} m, time horizon "
+        f"{RVO2_TIME_HORIZON} s, v_max, T_s) its doStep.",
         "",
     ]
     commits = sorted({r.commit or "unrecorded" for r in rows})

@@ -1,0 +1,194 @@
+"""A velocity-obstacle nominal planner (ORCA, van den Berg et al. 2011) for unicycle swarms, in numpy.
+
+Each robot picks the velocity closest to its preferred one (towards its goal) among those that
+take at most half of the avoidance of every neighbour within ``neighbor_distance`` for
+``time_horizon`` seconds (the ORCA half-planes, built as RVO2's ``Agent::computeNewVelocity``
+builds them), and inside a polygon of radius ``max_speed``. ORCA's reciprocal share of every
+pair, with the preferred velocity turned consistently to the right when a neighbour is ahead,
+lets symmetric swarms unwind where a goal-seeking PD jams (ORCA alone stalls here: the robots lag
+its velocities, README "Decentralized shield and deadlock resolution"). The velocity becomes a
+Cartesian acceleration command ``k_v (v_orca - v)``; the shield underneath keeps the unicycle's
+limits and its guarantee, so this planner needs to be good, not safe.
+
+Every robot decides from its own goal and the positions and velocities of the robots it sees:
+the planner is decentralized. The per-robot velocity QPs are the planar QPs of the
+decentralized shield (``shields.decentralized.solve_planar_qps``); an infeasible robot takes
+the least-violating velocity, as ORCA's fallback linear program does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from shields.config import real_number
+from shields.decentralized import solve_planar_qps
+
+RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
+SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
+
+
+def orca_half_planes(positions, velocities, i, j, radius, time_horizon, dt):
+    """ORCA half-planes of robot i against robot j, for pairs (M,): G (M, 2), c (M,) with G . v + c >= 0.
+
+    positions, velocities (N, 2) [m, m/s]; radius [m] of each robot (so 2 radius is the pair's
+    combined radius); time_horizon [s]; dt [s] the step, used once a pair already overlaps. Robot i
+    takes half of the velocity change u that leaves the truncated velocity obstacle (RVO2's
+    ``Agent::computeNewVelocity``): the line through v_i + u / 2 with normal u.
+    """
+    rel_pos = positions[j] - positions[i]  # (M, 2)
+    rel_vel = velocities[i] - velocities[j]
+    dist_sq = np.einsum("md,md->m", rel_pos, rel_pos)
+    r = 2.0 * radius
+    r_sq = r * r
+    apart = dist_sq > r_sq
+    # cut-off circle (or, overlapping, the one-step circle): w from its centre, u pushes v out radially
+    inv = np.where(apart, 1.0 / time_horizon, 1.0 / dt)[:, None]
+    w = rel_vel - inv * rel_pos
+    w_len = np.maximum(np.hypot(w[:, 0], w[:, 1]), 1e-12)
+    unit_w = w / w_len[:, None]
+    circle_dir = np.column_stack((unit_w[:, 1], -unit_w[:, 0]))
+    circle_u = (r * inv[:, 0] - w_len)[:, None] * unit_w
+    dot1 = np.einsum("md,md->m", w, rel_pos)
+    on_circle = ~apart | ((dot1 < 0) & (dot1 * dot1 > r_sq * w_len * w_len))
+    # otherwise project on the nearer leg of the cone
+    leg = np.sqrt(np.maximum(dist_sq - r_sq, 0.0))
+    safe_sq = np.maximum(dist_sq, 1e-12)
+    x, y = rel_pos[:, 0], rel_pos[:, 1]
+    left = x * w[:, 1] - y * w[:, 0] > 0
+    left_dir = np.column_stack((x * leg - y * r, x * r + y * leg)) / safe_sq[:, None]
+    right_dir = -np.column_stack((x * leg + y * r, -x * r + y * leg)) / safe_sq[:, None]
+    leg_dir = np.where(left[:, None], left_dir, right_dir)
+    leg_u = np.einsum("md,md->m", rel_vel, leg_dir)[:, None] * leg_dir - rel_vel
+    direction = np.where(on_circle[:, None], circle_dir, leg_dir)
+    u = np.where(on_circle[:, None], circle_u, leg_u)
+    point = velocities[i] + 0.5 * u
+    # allowed: left of the directed line, det(direction, v - point) >= 0
+    G = np.column_stack((-direction[:, 1], direction[:, 0]))
+    c = direction[:, 1] * point[:, 0] - direction[:, 0] * point[:, 1]
+    return G, c
+
+
+@dataclass(frozen=True)
+class ORCAPlanner:
+    """``ORCAPlanner(goals)(states)``: Cartesian accelerations (N, 2) towards goals (N, 2) [m] via ORCA.
+
+    The neighbourhood is RVO2's of the issue-15 comparison (10 neighbours within 1.5 m); ``radius``
+    is D_s / 2 plus a margin, so ORCA keeps pairs clear of the shield's barrier most of the time;
+    the horizon, gains and bias are those measured best on the swaps and crossings of
+    ``examples/decentralized_scaling.py``. ``for_shield`` takes the limits from a ``ShieldConfig``.
+    """
+
+    goals: np.ndarray
+    """Goal position (N, 2) of each robot [m]."""
+    radius: float = 0.25
+    """ORCA's agent radius [m]; at least D_s / 2 (``for_shield``: D_s / 2 + ``RADIUS_MARGIN``)."""
+    max_speed: float = 1.0
+    """Speed of the preferred velocity and radius of the speed polygon [m/s]."""
+    neighbor_distance: float = 1.5
+    """A robot plans against the robots within this distance [m]."""
+    max_neighbors: int = 10
+    """... the nearest that many of them."""
+    time_horizon: float = 1.0
+    """ORCA's tau: velocities are collision-free for this long [s]."""
+    dt: float = 0.02
+    """Control period [s] (ORCA's step, used when a pair already overlaps)."""
+    velocity_gain: float = 4.0
+    """k_v of the command k_v (v_orca - v) [1/s]."""
+    goal_gain: float = 1.5
+    """Preferred speed is min(max_speed, goal_gain * distance to goal) [1/s], so robots stop there."""
+    max_accel: float = 1.0
+    """Each command's norm is scaled down to this [m/s^2]."""
+    right_bias: float = 0.5
+    """Clockwise turn [rad] of the preferred velocity of a robot with a neighbour ahead (within
+    ``neighbor_distance``, in the half-plane towards its goal) that is farther than ``bias_distance``
+    from its goal: every robot yielding to the same side turns a symmetric jam into a roundabout."""
+    bias_distance: float = 1.0
+    """Within this distance of its goal [m] a robot heads straight for it."""
+
+    def __post_init__(self) -> None:
+        goals = np.asarray(self.goals, dtype=float)
+        if goals.ndim != 2 or goals.shape[1] != 2 or not np.all(np.isfinite(goals)):
+            raise ValueError(f"ORCAPlanner.goals must be a finite (N, 2) array, got shape {goals.shape}")
+        object.__setattr__(self, "goals", goals)
+        positive = ("radius", "max_speed", "neighbor_distance", "time_horizon", "dt", "velocity_gain", "goal_gain")
+        for name in (*positive, "max_accel"):
+            number = real_number(getattr(self, name))
+            if number is None or not np.isfinite(number) or number <= 0:
+                raise ValueError(f"ORCAPlanner.{name} must be a finite number > 0, got {getattr(self, name)!r:.80}")
+        bias = real_number(self.right_bias)
+        if bias is None or not 0 <= bias < np.pi / 2:
+            raise ValueError(f"ORCAPlanner.right_bias must be in [0, pi/2) rad, got {self.right_bias!r:.80}")
+        if real_number(self.bias_distance) is None or not 0 <= self.bias_distance < np.inf:
+            raise ValueError(f"ORCAPlanner.bias_distance must be a finite number >= 0, got {self.bias_distance!r}")
+        count = self.max_neighbors
+        if isinstance(count, bool) or real_number(count) is None or int(count) != count or count < 1:
+            raise ValueError(f"ORCAPlanner.max_neighbors must be an integer >= 1, got {self.max_neighbors!r}")
+
+    @classmethod
+    def for_shield(cls, goals, config, **options) -> ORCAPlanner:
+        """The planner for a shield's ``ShieldConfig``: radius D_s / 2 + RADIUS_MARGIN, its v_max, a_max, T_s."""
+        limits = {
+            "radius": config.safe_distance / 2 + RADIUS_MARGIN,
+            "max_speed": config.v_max,
+            "max_accel": config.a_max,
+            "dt": config.dt,
+        }
+        return cls(goals, **(limits | options))
+
+    def preferred_velocity(self, positions: np.ndarray) -> np.ndarray:
+        """Towards the goal at min(max_speed, goal_gain * distance), (N, 2) [m/s]."""
+        to_goal = self.goals - positions
+        distance = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        speed = np.minimum(self.max_speed, self.goal_gain * distance)
+        return to_goal * (speed / np.maximum(distance, 1e-12))[:, None]
+
+    def velocities(self, states: np.ndarray) -> np.ndarray:
+        """ORCA's new velocity (N, 2) [m/s] for unicycle states (N, 4) [x, y, v, phi]."""
+        n = states.shape[0]
+        if self.goals.shape[0] != n:
+            raise ValueError(f"states has {n} robots, the planner's goals {self.goals.shape[0]}")
+        positions = states[:, :2]
+        velocities = states[:, 2:3] * np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3])))
+        preferred = self.preferred_velocity(positions)
+        k = int(min(self.max_neighbors, max(n - 1, 0)))
+        sides = SPEED_POLYGON_SIDES
+        angles = 2 * np.pi * np.arange(sides) / sides
+        normals = np.column_stack((np.cos(angles), np.sin(angles)))  # n . v <= max_speed
+        G = np.empty((n, k + sides, 2))
+        c = np.empty((n, k + sides))
+        mask = np.zeros((n, k + sides), dtype=bool)
+        G[:, k:] = -normals
+        c[:, k:] = self.max_speed
+        mask[:, k:] = True
+        if k:
+            distance, index = cKDTree(positions).query(positions, k=k + 1, distance_upper_bound=self.neighbor_distance)
+            distance, index = distance[:, 1:], index[:, 1:]  # (N, k), nearest first; itself dropped
+            seen = np.isfinite(distance)
+            rows, slots = np.nonzero(seen)
+            Gp, cp = orca_half_planes(
+                positions, velocities, rows, index[rows, slots], self.radius, self.time_horizon, self.dt
+            )
+            G[rows, slots], c[rows, slots], mask[rows, slots] = Gp, cp, True
+            if self.right_bias:
+                preferred = self._biased(positions, preferred, rows, index[rows, slots])
+        return solve_planar_qps(preferred, G, c, mask)[0]
+
+    def _biased(self, positions, preferred, i, j):
+        """The preferred velocities (N, 2), turned clockwise by right_bias where a neighbour is ahead."""
+        ahead = np.einsum("md,md->m", positions[j] - positions[i], preferred[i]) > 0
+        blocked = np.zeros(positions.shape[0], dtype=bool)
+        blocked[i[ahead]] = True
+        blocked &= np.hypot(*(self.goals - positions).T) > self.bias_distance
+        cos, sin = np.cos(self.right_bias), np.sin(self.right_bias)
+        turned = preferred @ np.array([[cos, -sin], [sin, cos]])  # row-vector form of R(-bias)
+        return np.where(blocked[:, None], turned, preferred)
+
+    def __call__(self, states: np.ndarray) -> np.ndarray:
+        """Cartesian accelerations (N, 2) [m/s^2]: k_v (v_orca - v), norm-limited to max_accel."""
+        velocities = states[:, 2:3] * np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3])))
+        u = self.velocity_gain * (self.velocities(states) - velocities)
+        norm = np.hypot(u[:, 0], u[:, 1])
+        return u * np.minimum(1.0, self.max_accel / np.maximum(norm, 1e-12))[:, None]
