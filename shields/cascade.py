@@ -21,7 +21,7 @@ from .barriers import (
 from .config import ShieldConfig
 from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
-from .mass_point import mass_point_qp
+from .mass_point import mass_point_problem, mass_point_qp
 from .qp import ActiveSetMemory, daqp_remembered, dense_when_warm, row_keys, solve_cbf_qp
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
@@ -91,27 +91,52 @@ class CascadedCBFShield:
         """
         return row_keys(rows.i, rows.j, n) if self.config.warm_start and len(rows) >= SMALL_ROWS else None
 
-    def interaction_radius(self, states: np.ndarray) -> float:
-        """Distance beyond which a pair row holds for every admissible input, so QP2 cannot need it.
+    def interaction_reach(self, states: np.ndarray) -> np.ndarray | None:
+        """Per-robot reach rho (N,) [m]: a robot pair farther apart than rho_i + rho_j has a row that holds for
+        every input QP2 (and the reachable QP1) may choose, so dropping it changes neither answer. None for the
+        braking barrier (no such bound is derived for (12)).
 
-        With S = 2 max|v|, a row is redundant once alpha(h) + drift >= tau (2 a_max + omega_max S);
-        using h >= d - D_s - tau S and drift >= -S (headway barrier) gives the radius below.
+        Proof, for the headway barrier (14) and a pair row r = drift + alpha(h) + tau n . (p_ddot_i - p_ddot_j)
+        at distance d. Let S = |v_i| + |v_j| >= |dv|. Then h = d - D_s + tau n . dv >= d - D_s - tau S, and
+        drift = n . dv + tau (|dv|^2 - (n . dv)^2) / d >= -S. Inside QP2's box, p_ddot_k = a e_k + v_k omega e_k_perp
+        with |a| <= a_max, |omega| <= omega_max, so |n . p_ddot_k| <= sqrt(a_max^2 + (omega_max v_k)^2) <= A_k =
+        sqrt(a_max^2 + max(omega_max |v_k|, a_max)^2), which also bounds it on QP1's reachable rectangle
+        (``mass_point.reachable_half_widths``). Hence r >= -S + alpha(d - D_s - tau S) - tau (A_i + A_j), and with
+        alpha(x) = c x^p increasing, r >= 0 once d >= D_s + tau S + ((S + tau (A_i + A_j)) / c)^(1/p). As
+        (x + y)^(1/p) <= x^(1/p) + y^(1/p) for p >= 1 (equality at p = 1), that distance is at most rho_i + rho_j
+        with rho_k = D_s / 2 + tau |v_k| + ((|v_k| + tau A_k) / c)^(1/p). Only rows that hold for every input in
+        the box are dropped, so the QP restricted to the kept rows has the same feasible set and optimum
+        (as in ``unicycle.redundant``). The paper's unbounded QP1 (qp1_bounds "none" or "scaled") may still
+        violate a dropped row; QP2 enforces it.
         """
         cfg = self.config
         if cfg.barrier != "headway":
-            return float("inf")
-        speed = 2 * float(np.max(np.abs(states[:, 2]), initial=0.0))
-        need = (speed + cfg.headway * (2 * cfg.a_max + cfg.omega_max * speed)) / cfg.alpha
-        need = need ** (1 / cfg.alpha_exponent)
-        return cfg.safe_distance + cfg.headway * speed + need
+            return None
+        speed = np.abs(states[:, 2])
+        lateral = np.maximum(cfg.omega_max * speed, cfg.a_max)
+        reach = np.sqrt(cfg.a_max**2 + lateral**2)
+        need = ((speed + cfg.headway * reach) / cfg.alpha) ** (1 / cfg.alpha_exponent)
+        return cfg.safe_distance / 2 + cfg.headway * speed + need
+
+    def interaction_radius(self, states: np.ndarray) -> float:
+        """Distance beyond which every pair row holds for every admissible input: 2 max_k rho_k
+        (``interaction_reach``), inf for the braking barrier."""
+        reach = self.interaction_reach(states)
+        return float("inf") if reach is None else 2 * float(reach.max(initial=0.0))
 
     def _rows(self, states: np.ndarray, obstacles: np.ndarray | None, n_swarms: int = 1, obstacle_pairs=None):
         cfg = self.config
         dense = states.shape[0] // n_swarms < cfg.dense_below
-        radius = None if dense else self.interaction_radius(states)
+        reach = None if dense else self.interaction_reach(states)
+        radius = None if reach is None else 2 * float(reach.max(initial=0.0))
         if radius is not None and cfg.mode == "decentralized":
             radius = min(radius, cfg.communication_radius)
         i, j = candidate_pairs(states[:, :2], radius, cfg.dense_below, n_swarms)
+        if reach is not None and i.shape[0]:  # each pair's own reach (the k-d tree searched the largest)
+            d = states[i, :2] - states[j, :2]
+            keep = d[:, 0] ** 2 + d[:, 1] ** 2 <= (reach[i] + reach[j]) ** 2
+            if not keep.all():
+                i, j = i[keep], j[keep]
         if cfg.barrier == "headway":
             return headway_rows_of_states(states, i, j, obstacles, cfg.safe_distance, cfg.headway, obstacle_pairs)
         positions, velocities = cartesian(states)
@@ -219,7 +244,7 @@ class CascadedCBFShield:
         keys = self._keys(rows, n)
         if cfg.mode == "cascaded":
             memory = self._memory[0] if keys is not None else None
-            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=memory, keys=keys)
+            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=memory, keys=keys, states=states)
             u_qp1 = u_nominal if qp1.x is None else qp1.x
             qp1_status, qp1_slack = qp1.status, qp1.max_slack
         else:
@@ -259,14 +284,18 @@ class CascadedCBFShield:
         u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
         if cfg.mode == "cascaded":
             qp1_status = "optimal"
-            a = rows.gain * rows.normal
-            if kernels.any_violated(rows.i, rows.j, a, -a, c, u_nominal):
-                ones, low, high = _unbounded(n)
-                x = daqp_remembered(rows.i, rows.j, a, -a, c, ones, u_nominal.ravel(), low, high, n, memory1, keys)
+            problem = mass_point_problem(rows, u_nominal, cfg, states)
+            u_qp1 = problem.world(problem.reference)
+            a, b = problem.cons.a, problem.cons.b
+            if kernels.any_violated(rows.i, rows.j, a, b, c, problem.reference):
+                ones = _unbounded(n)[0]
+                low, high = problem.lo.ravel(), problem.hi.ravel()
+                r = problem.reference.ravel()
+                x = daqp_remembered(rows.i, rows.j, a, b, c, ones, r, low, high, n, memory1, keys)
                 if x is not None:
-                    u_qp1 = x.reshape(n, 2)
+                    u_qp1 = problem.world(x.reshape(n, 2))
                 else:  # the rest of the ladder, as the generic path walks it
-                    qp1 = mass_point_qp(rows, u_nominal, cfg, exact_failed=True)
+                    qp1 = mass_point_qp(rows, u_nominal, cfg, exact_failed=True, states=states)
                     u_qp1 = u_nominal if qp1.x is None else qp1.x
                     qp1_status, qp1_slack = qp1.status, qp1.max_slack
         t_qp1 = time.perf_counter()

@@ -17,6 +17,7 @@ MODES = ("cascaded", "fl_qp2", "decentralized")
 BARRIER_TOLERANCE = 0.02  # [m] the barrier has units of distance
 DISTANCE_TOLERANCE = 0.01  # [m] a pair closer than D_s - this (or an obstacle overlap beyond it) is a violation
 BARRIERS = ("headway", "braking")
+QP1_BOUNDS = ("reachable", "scaled", "none")
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,12 @@ class ShieldConfig:
     """Start each call's QPs from the active sets of the shield's previous call (consecutive control steps of
     one swarm pose nearly the same QPs): the same optima in fewer daqp iterations. ``False``: every call is
     independent of the ones before. ``CascadedCBFShield.reset()`` forgets the sets (the envs call it on reset)."""
+    qp1_bounds: str = "reachable"
+    """What QP1 (16) may ask of a robot (mode "cascaded"). "reachable": QP1 keeps its answer in the robot's
+    reachable Cartesian acceleration set of (11), p_ddot = a e + v omega e_perp with |a| <= a_max, |omega| <=
+    omega_max (a rectangle a_max x max(omega_max |v|, a_max) in the heading frame); "scaled": the nominal is scaled
+    into that rectangle (direction kept), QP1 unbounded; "none": the paper's QP1, the raw nominal and no bound.
+    See ``shields.mass_point`` and README "Speed" for what each costs and changes."""
 
     def __post_init__(self) -> None:
         positive = {
@@ -99,6 +106,8 @@ class ShieldConfig:
             raise ValueError(f"ShieldConfig.alpha_exponent must be a positive odd integer, got {p!r}")
         if len(self.H) != 2 or not all(math.isfinite(w) and w > 0 for w in self.H):
             raise ValueError(f"ShieldConfig.H must be two finite positive weights, got {self.H!r}")
+        if self.qp1_bounds not in QP1_BOUNDS:
+            raise ValueError(f"ShieldConfig.qp1_bounds must be one of {QP1_BOUNDS}, got {self.qp1_bounds!r}")
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"ShieldConfig.warm_start must be True or False, got {self.warm_start!r}")
         if not isinstance(self.dense_below, int) or self.dense_below < 2:

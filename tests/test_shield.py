@@ -112,7 +112,7 @@ def test_output_equals_reference_when_no_constraint_is_active(config):
 def test_backends_agree_with_the_default_per_layer(rng, solver):
     import qpsolvers
 
-    from shields.mass_point import mass_point_qp
+    from shields.mass_point import mass_point_problem, mass_point_qp
     from shields.unicycle import unicycle_qp
 
     if solver not in qpsolvers.available_solvers:
@@ -128,7 +128,14 @@ def test_backends_agree_with_the_default_per_layer(rng, solver):
         rows = shield._rows(states, None)
         _, info = shield.filter(states, u_nominal)
         for layer, ref, a, b in [
-            ("qp1", u_nominal, mass_point_qp(rows, u_nominal, base), mass_point_qp(rows, u_nominal, other)),
+            (
+                "qp1",
+                mass_point_problem(rows, u_nominal, base, states).world(
+                    mass_point_problem(rows, u_nominal, base, states).reference
+                ),
+                mass_point_qp(rows, u_nominal, base, states=states),
+                mass_point_qp(rows, u_nominal, other, states=states),
+            ),
             (
                 "qp2",
                 info["u_fl"],
@@ -391,32 +398,36 @@ def test_validation_accepts_huge_finite_values_whose_sum_overflows():
 
 def _layer_problems(shield, states, u_nominal, cull=False):
     """QP1 and QP2 of one filter call as (constraints, reference, lb, ub); QP2 culled as the shield does."""
-    from shields.barriers import double_integrator_constraints, unicycle_constraints
+    from shields.barriers import unicycle_constraints
+    from shields.mass_point import mass_point_problem
     from shields.unicycle import drop_redundant, input_bounds
 
-    config, n = shield.config, states.shape[0]
+    config = shield.config
     rows = shield._rows(states, None)
     alpha_h = config.alpha_fn(rows.h)
     lo, hi = input_bounds(states, config)
-    free = np.full((n, 2), np.inf)
+    qp1 = mass_point_problem(rows, u_nominal, config, states)
     qp2 = unicycle_constraints(rows, states, alpha_h)
     u_fl = shield.filter(states, u_nominal)[1]["u_fl"]
     return {
-        "qp1": (double_integrator_constraints(rows, alpha_h), u_nominal, -free, free),
+        "qp1": (qp1.cons, qp1.reference, qp1.lo, qp1.hi),
         "qp2": (drop_redundant(qp2, lo, hi) if cull else qp2, u_fl, lo, hi),
     }
 
 
+@pytest.mark.parametrize("qp1_bounds", ["reachable", "none"])
 @pytest.mark.parametrize("n", [25, 40])
-def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
-    """Many rows: warm-started daqp rounds over the violated rows give the full QP's answer (quadprog, every row)."""
+def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n, qp1_bounds):
+    """Many rows: warm-started daqp rounds over the violated rows give the full QP's answer (quadprog, every row),
+    for QP1 in the heading frame with its reachable box and for the paper's unbounded QP1. (After the reachable
+    QP1, QP2 seldom has the many violated rows this test needs: its QP2s come from the unbounded QP1.)"""
     import qpsolvers
 
     from shields.qp import solve_cbf_qp
 
     if "quadprog" not in qpsolvers.available_solvers:
         pytest.skip("quadprog (an exact active-set reference) not installed")
-    config = ShieldConfig()
+    config = ShieldConfig(qp1_bounds=qp1_bounds)
     shield = CascadedCBFShield(config)
     compared = {"qp1": 0, "qp2": 0}
     for _ in range(40):
@@ -424,6 +435,8 @@ def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
         u_nominal = 2.0 * (states[:, :2].mean(0) - states[:, :2])
         problems = _layer_problems(shield, states, u_nominal)
         for layer, (cons, ref, lb, ub) in problems.items():
+            if layer == "qp2" and qp1_bounds != "none":
+                continue
             if compared[layer] == 4 or (cons.residual(np.clip(ref, lb, ub)) < 0).sum() <= 10:
                 continue  # constraint generation needs >= 64 rows (all pairs: 300+) and some violated
             full = solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "quadprog", 1e6, all_rows_below=10**9)
@@ -435,7 +448,7 @@ def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
             assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full), layer
             np.testing.assert_allclose(ours.x, full.x, atol=1e-6, err_msg=layer)
             compared[layer] += 1
-    assert compared == {"qp1": 4, "qp2": 4}
+    assert compared == {"qp1": 4, "qp2": 4 if qp1_bounds == "none" else 0}
 
 
 def test_independent_clusters_solved_apart_give_the_full_qp(rng):

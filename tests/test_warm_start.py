@@ -12,9 +12,9 @@ from shields import CascadedCBFShield, ShieldConfig, qp
 from shields.barriers import PairConstraints
 
 
-def _trajectory(name, n, steps, seed=0):
+def _trajectory(name, n, steps, seed=0, qp1_bounds="reachable"):
     """States and unbounded PD nominals of a cascaded rollout: consecutive control steps."""
-    config = ShieldConfig(warm_start=False)
+    config = ShieldConfig(warm_start=False, qp1_bounds=qp1_bounds)
     scenario = make_scenario(name, np.random.default_rng(seed), n)
     traj = rollout(scenario, scenario_policy(scenario), config, "cascaded", steps=steps)
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
@@ -36,18 +36,25 @@ def _count_iterations(monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "name, n, steps",
-    [("antipodal", 12, 200), ("antipodal", 20, 160), ("random", 14, 120), ("antipodal", 80, 50)],
+    "name, n, steps, qp1_bounds",
+    [
+        ("antipodal", 12, 200, "reachable"),
+        ("antipodal", 20, 160, "reachable"),
+        ("random", 14, 120, "reachable"),
+        ("antipodal", 80, 50, "none"),
+    ],
 )
-def test_warm_started_calls_give_the_independent_calls_answers(monkeypatch, name, n, steps):
+def test_warm_started_calls_give_the_independent_calls_answers(monkeypatch, name, n, steps, qp1_bounds):
     """Along a rollout (one dense QP per layer, constraint generation with all pairs, obstacles, k-d tree
     neighbours), a shield carrying its active sets returns what a fresh shield returns per call,
     with the same statuses, in fewer daqp iterations. The independent calls use daqp for every
     QP (exact, like the warm path; "auto" would give N = 80's first rounds to piqp, whose
-    interior-point answers were up to 1.6e-3 off the exact optimum there)."""
-    traj, obstacles = _trajectory(name, n, steps)
-    cold = CascadedCBFShield(ShieldConfig(warm_start=False, solver="daqp"))
-    warm = CascadedCBFShield(ShieldConfig())
+    interior-point answers were up to 1.6e-3 off the exact optimum there). N = 80 runs the paper's
+    unbounded QP1 (qp1_bounds="none"): its first 50 steps pose large QP1s, where the reachable QP1's
+    scaled nominal poses none yet."""
+    traj, obstacles = _trajectory(name, n, steps, qp1_bounds=qp1_bounds)
+    cold = CascadedCBFShield(ShieldConfig(warm_start=False, solver="daqp", qp1_bounds=qp1_bounds))
+    warm = CascadedCBFShield(ShieldConfig(qp1_bounds=qp1_bounds))
     counts = _count_iterations(monkeypatch)
     iterations = {"cold": 0, "warm": 0}
     for t in range(steps):
@@ -179,7 +186,7 @@ def test_certificate_accepts_the_true_active_set_and_rejects_wrong_ones(layer):
 
     if not kernels.ENABLED:
         pytest.skip("the certificate is a compiled kernel")
-    traj, _ = _trajectory("antipodal", 20, 160)
+    traj, _ = _trajectory("antipodal", 20, 160, qp1_bounds="none")  # the paper's QP1: QP2's bounds bind more
     config = ShieldConfig()
     shield = CascadedCBFShield(ShieldConfig(warm_start=False))
     checked = bounded = repaired = tried = 0

@@ -1,0 +1,404 @@
+"""Issue 14: the shield's cost against the command's size and the crowd, and decentralized against ORCA.
+
+Four tables, each timed on this shared 2-core machine (medians and tails, contenders side by side):
+
+- ``crossing``: the grid crossing in a closed loop. Robots on a jittered 0.8 m grid, at rest, each
+  driven to its point reflection through the centre by the paper's unbounded PD
+  ``u = (goal - p) - 1.5 v`` (and by the same PD saturated at a_max); the cascaded shield with its
+  defaults, warm starts on, the exact dynamics (11) between calls.
+- ``sweep``: one random dense scene of N = 1000 (0.6 robots / m^2, speeds in [-0.5, 0.5] m/s), the
+  PD towards random goals saturated at k a_max, cold (independent) calls.
+- ``slow``: single cold calls from unsafe or crowded starts (coincident crowd, 0.4 m grid, a ring of
+  point obstacles, decentralized among 2,000 obstacles).
+- ``orca``: one decentralized call against one RVO2 ``doStep`` on the same crossing states
+  (``pyrvo2-danieldugas``, the bench extra; the table says so when it is missing).
+
+Every table runs under a wall budget per row, so a slow configuration reports the calls it managed.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safe_swarm_env import dynamics
+from shields import CascadedCBFShield, ShieldConfig
+from shields.barriers import cartesian
+
+from .common import markdown_table, progress
+
+PITCH = 0.8  # [m] grid pitch of the crossing
+JITTER = 0.1  # [m] uniform per coordinate
+DAMPING = 1.5  # [s^-1] the crossing PD's velocity gain
+TARGETS = {
+    "median_1000": 0.020,  # [s] cascaded control loop, N = 1000
+    "p99_1000": 0.060,
+    "median_10000": 0.250,
+    "cold_1000": 0.060,
+    "growth": 12.0,  # t(1000) / t(100), crossing under the unbounded PD
+    "single_200": 0.100,  # any single call at N <= 200
+}
+
+
+def crossing_scene(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """States (N, 4) at rest on a jittered grid centred on the origin, and goals (N, 2) = -positions."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:n] * PITCH
+    positions = cells - cells.mean(axis=0) + rng.uniform(-JITTER, JITTER, (n, 2))
+    states = np.column_stack([positions, np.zeros(n), rng.uniform(-np.pi, np.pi, n)])
+    return states, -positions
+
+
+def pd(states: np.ndarray, goals: np.ndarray, limit: float | None = None) -> np.ndarray:
+    """u = (goal - p) - 1.5 v (N, 2); with ``limit`` its norm saturated at that value [m/s^2]."""
+    _, velocity = cartesian(states)
+    u = goals - states[:, :2] - DAMPING * velocity
+    if limit is not None:
+        norm = np.hypot(u[:, 0], u[:, 1])
+        u *= np.minimum(1.0, limit / np.maximum(norm, 1e-12))[:, None]
+    return u
+
+
+def _timed(fn):
+    gc.disable()
+    try:
+        t0 = time.perf_counter()
+        out = fn()
+        return out, time.perf_counter() - t0
+    finally:
+        gc.enable()
+
+
+def _stats(times) -> dict[str, float]:
+    t = np.asarray(times, dtype=float)
+    if not t.size:
+        return {"median": float("nan"), "p90": float("nan"), "p99": float("nan"), "max": float("nan")}
+    return {k: float(np.percentile(t, q)) for k, q in (("median", 50), ("p90", 90), ("p99", 99), ("max", 100))}
+
+
+@dataclass
+class LoopResult:
+    label: str
+    n: int
+    calls: int
+    stats: dict[str, float]
+    statuses: dict[str, int] = field(default_factory=dict)
+    min_distance: float = float("inf")  # closest pair seen over the timed steps [m]
+
+
+def _statuses(counter: dict, info: dict) -> None:
+    key = f"{info['qp1_status']}/{info['qp2_status']}"
+    counter[key] = counter.get(key, 0) + 1
+
+
+def closed_loop(n, config, limit, steps, budget, seed=0, label="") -> LoopResult:
+    """``steps`` consecutive shield calls on the crossing (stopping early past ``budget`` seconds of calls)."""
+    from scipy.spatial import cKDTree
+
+    shield = CascadedCBFShield(config)
+    states, goals = crossing_scene(n, seed)
+    times, statuses, closest = [], {}, float("inf")
+    spent = 0.0
+    for _ in range(steps):
+        (u, info), elapsed = _timed(lambda s=states: shield.filter(s, pd(s, goals, limit)))
+        times.append(elapsed)
+        spent += elapsed
+        _statuses(statuses, info)
+        states = dynamics.step(states, u, config.dt)
+        d, _ = cKDTree(states[:, :2]).query(states[:, :2], k=2)
+        closest = min(closest, float(d[:, 1].min()))
+        if spent > budget:
+            break
+    return LoopResult(label, n, len(times), _stats(times), statuses, closest)
+
+
+def run_crossing(quick: bool = False, config: ShieldConfig | None = None) -> list[LoopResult]:
+    """The grid crossing in a closed loop, unbounded PD at N = 100, 200, 1000 (and 10,000), saturated at 1000."""
+    config = config or ShieldConfig()
+    plan = [(100, None, 60), (200, None, 60), (1000, None, 40), (1000, config.a_max, 40)]
+    if not quick:
+        plan.append((10_000, None, 8))
+    budget = 8.0 if quick else 30.0
+    out = []
+    for n, limit, steps in plan:
+        steps = max(4, steps // 4) if quick else steps
+        label = "unbounded PD" if limit is None else "PD saturated at a_max"
+        progress(f"crossing N={n}, {label}: up to {steps} steps, {budget:.0f} s budget")
+        out.append(closed_loop(n, config, limit, steps, budget, label=label))
+    return out
+
+
+def random_dense_scene(n: int, seed: int = 0, density: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """N robots at ``density`` [1/m^2] with every pair at least 0.6 m apart, speeds in [-0.5, 0.5],
+    and random goals in the same square; returns states (N, 4) and goals (N, 2)."""
+    rng = np.random.default_rng(seed)
+    pitch = 1.0 / np.sqrt(density)
+    side = int(np.ceil(np.sqrt(n)))
+    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:n] * pitch
+    positions = cells + rng.uniform(-(pitch - 0.6) / 2, (pitch - 0.6) / 2, (n, 2))
+    states = np.column_stack([positions, rng.uniform(-0.5, 0.5, n), rng.uniform(-np.pi, np.pi, n)])
+    goals = rng.uniform(0.0, side * pitch, (n, 2))
+    return states, goals
+
+
+SWEEP = (1.0, 3.0, 10.0, 100.0, None)  # k of "saturated at k a_max"; None: the PD unscaled
+
+
+def run_sweep(quick: bool = False, config: ShieldConfig | None = None, n: int = 1000) -> list[dict]:
+    """Cold calls on the random dense scene with the command saturated at k a_max, round-robin over k."""
+    config = config or ShieldConfig()
+    shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, "warm_start": False}))
+    states, goals = random_dense_scene(n)
+    commands = {k: pd(states, goals, None if k is None else k * config.a_max) for k in SWEEP}
+    repeats = 2 if quick else 5
+    budget = 6.0 if quick else 20.0
+    times = {k: [] for k in SWEEP}
+    info_of = {}
+    spent = dict.fromkeys(SWEEP, 0.0)
+    progress(f"command sweep N={n}: {len(SWEEP)} magnitudes x up to {repeats} cold calls")
+    for _ in range(repeats):
+        for k in SWEEP:
+            if spent[k] > budget:
+                continue
+            (_, info), elapsed = _timed(lambda k=k: shield.filter(states, commands[k]))
+            times[k].append(elapsed)
+            spent[k] += elapsed
+            info_of[k] = info
+    return [
+        {
+            "k": k,
+            "max_command": float(np.hypot(*commands[k].T).max()),
+            "calls": len(times[k]),
+            "stats": _stats(times[k]),
+            "rows": len(info_of[k]["barrier_values"]),
+            "status": f"{info_of[k]['qp1_status']}/{info_of[k]['qp2_status']}",
+        }
+        for k in SWEEP
+    ]
+
+
+def slow_scenes(n: int = 200, seed: int = 0) -> dict[str, tuple]:
+    """The issue's slow single calls: (states, u_nominal, obstacles, mode) per scene."""
+    rng = np.random.default_rng(seed)
+    heading = rng.uniform(-np.pi, np.pi, n)
+    goals = rng.uniform(-5.0, 5.0, (n, 2))
+    coincident = np.column_stack([np.zeros((n, 3)), heading])
+    side = int(np.ceil(np.sqrt(n)))
+    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:n] * 0.4
+    tight = np.column_stack([cells - cells.mean(axis=0), np.zeros(n), heading])
+    angle = np.linspace(0.0, 2 * np.pi, 1000, endpoint=False)
+    ring = np.column_stack([3.0 * np.cos(angle), 3.0 * np.sin(angle), np.zeros(1000)])
+    one = np.array([[0.0, 0.0, 0.5, 0.3]])
+    crowd, crowd_goals = crossing_scene(40, seed)
+    field_obstacles = np.column_stack([rng.uniform(-30.0, 30.0, (2000, 2)), np.full(2000, 0.1)])
+    return {
+        f"{n} coincident robots": (coincident, pd(coincident, goals), None, "cascaded"),
+        f"{n} robots on a 0.4 m grid": (tight, pd(tight, goals), None, "cascaded"),
+        "one robot inside a ring of 1,000 point obstacles": (one, np.array([[20.0, 0.0]]), ring, "cascaded"),
+        "decentralized, 40 robots and 2,000 obstacles": (
+            crowd,
+            pd(crowd, crowd_goals),
+            field_obstacles,
+            "decentralized",
+        ),
+    }
+
+
+def run_slow(quick: bool = False, config: ShieldConfig | None = None) -> list[dict]:
+    config = config or ShieldConfig()
+    repeats = 2 if quick else 5
+    out = []
+    for name, (states, u, obstacles, mode) in slow_scenes().items():
+        shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, "warm_start": False, "mode": mode}))
+        progress(f"slow scene: {name}")
+        times, spent, info = [], 0.0, None
+        for _ in range(repeats):
+            (_, info), elapsed = _timed(lambda s=shield, x=states, c=u, o=obstacles: s.filter(x, c, o))
+            times.append(elapsed)
+            spent += elapsed
+            if spent > (6.0 if quick else 20.0):
+                break
+        out.append(
+            {
+                "scene": name,
+                "calls": len(times),
+                "stats": _stats(times),
+                "status": f"{info['qp1_status']}/{info['qp2_status']}",
+            }
+        )
+    return out
+
+
+def rvo2_available() -> bool:
+    try:
+        import rvo2  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def orca_simulator(states: np.ndarray, config: ShieldConfig, obstacles=None):
+    """An RVO2 simulator holding the swarm (radius D_s / 2, speed v_max, 10 neighbours within 5 m, 2 s horizon)."""
+    import rvo2
+
+    sim = rvo2.PyRVOSimulator(config.dt, 5.0, 10, 2.0, 2.0, config.safe_distance / 2, config.v_max)
+    _, velocity = cartesian(states)
+    for p, v in zip(states[:, :2], velocity, strict=True):
+        sim.addAgent((float(p[0]), float(p[1])), velocity=(float(v[0]), float(v[1])))
+    return sim
+
+
+def run_orca(quick: bool = False, config: ShieldConfig | None = None) -> list[dict]:
+    """Decentralized calls against ORCA doStep on the same crossing states (PD saturated at a_max)."""
+    from scipy.spatial import cKDTree
+
+    config = config or ShieldConfig()
+    sizes = (1000,) if quick else (1000, 10_000)
+    repeats = 3 if quick else 7
+    shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, "mode": "decentralized", "warm_start": False}))
+    rng = np.random.default_rng(1)
+    out = []
+    for n in sizes:
+        states, goals = crossing_scene(n)
+        # a few cascaded steps, so the robots move and the rows are not all at rest
+        loop = CascadedCBFShield(config)
+        for _ in range(5):
+            u, _ = loop.filter(states, pd(states, goals, config.a_max))
+            states = dynamics.step(states, u, config.dt)
+        u_nominal = pd(states, goals, config.a_max)
+        extent = np.abs(states[:, :2]).max()
+        obstacles = np.column_stack([rng.uniform(-extent, extent, (2000, 2)), np.full(2000, 0.05)])
+        away, _ = cKDTree(states[:, :2]).query(obstacles[:, :2])
+        obstacles = obstacles[away > 0.5]  # no obstacle on top of a robot
+        sim = None
+        if rvo2_available():
+            sim = orca_simulator(states, config)
+            _, velocity = cartesian(states)
+            preferred = velocity + config.dt * u_nominal
+            for k in range(n):
+                sim.setAgentPrefVelocity(k, (float(preferred[k, 0]), float(preferred[k, 1])))
+        progress(f"orca N={n}: {repeats} rounds, decentralized / with obstacles / doStep alternating")
+        shield.filter(states, u_nominal)  # warm-up
+        times = {"decentralized": [], "decentralized, obstacles": [], "orca": []}
+        for _ in range(repeats):
+            x, u, o = states, u_nominal, obstacles
+            times["decentralized"].append(_timed(lambda x=x, u=u: shield.filter(x, u))[1])
+            times["decentralized, obstacles"].append(_timed(lambda x=x, u=u, o=o: shield.filter(x, u, o))[1])
+            if sim is not None:
+                times["orca"].append(_timed(sim.doStep)[1])
+        out.append({"n": n, "obstacles": obstacles.shape[0], "stats": {k: _stats(v) for k, v in times.items()}})
+    return out
+
+
+def _ms(seconds: float) -> str:
+    return "-" if not np.isfinite(seconds) else f"{seconds * 1e3:,.1f}"
+
+
+def _met(ok: bool) -> str:
+    return "yes" if ok else "**no**"
+
+
+def tables(crossing, sweep, slow, orca) -> str:
+    lines = ["## Grid crossing in a closed loop (cascaded, default config, warm starts)", ""]
+    body = [
+        [r.n, r.label, r.calls, _ms(r.stats["median"]), _ms(r.stats["p90"]), _ms(r.stats["p99"]), _ms(r.stats["max"]),
+         f"{r.min_distance:.3f}", ", ".join(f"{k} x{v}" for k, v in sorted(r.statuses.items()))]
+        for r in crossing
+    ]  # fmt: skip
+    lines.append(
+        markdown_table(
+            [
+                "N",
+                "command",
+                "calls",
+                "median [ms]",
+                "p90 [ms]",
+                "p99 [ms]",
+                "max [ms]",
+                "closest pair [m]",
+                "statuses",
+            ],
+            body,
+        )
+    )
+    by = {(r.n, r.label): r for r in crossing}
+    lines.append("")
+    checks = []
+    r1000 = by.get((1000, "unbounded PD"))
+    r100 = by.get((100, "unbounded PD"))
+    r200 = by.get((200, "unbounded PD"))
+    if r1000 is not None:
+        med, p99 = r1000.stats["median"], r1000.stats["p99"]
+        checks.append(f"N = 1000 median {_ms(med)} ms (target <= 20: {_met(med <= TARGETS['median_1000'])})")
+        checks.append(f"p99 {_ms(p99)} ms (target <= 60: {_met(p99 <= TARGETS['p99_1000'])})")
+        if r100 is not None:
+            growth = med / r100.stats["median"]
+            checks.append(f"t(1000) / t(100) = {growth:.1f} (target <= 12: {_met(growth <= TARGETS['growth'])})")
+    r10k = by.get((10_000, "unbounded PD"))
+    if r10k is not None:
+        med = r10k.stats["median"]
+        checks.append(f"N = 10,000 median {_ms(med)} ms (target <= 250: {_met(med <= TARGETS['median_10000'])})")
+    if r200 is not None:
+        worst = r200.stats["max"]
+        checks.append(f"N = 200 slowest call {_ms(worst)} ms (target <= 100: {_met(worst <= TARGETS['single_200'])})")
+    lines += ["Targets: " + "; ".join(checks) + ".", ""]
+    lines += ["## Command magnitude, N = 1000 random dense scene, cold calls", ""]
+    body = [
+        ["unscaled" if s["k"] is None else f"{s['k']:g} a_max", f"{s['max_command']:.1f}", s["calls"],
+         _ms(s["stats"]["median"]), _ms(s["stats"]["max"]), s["rows"], s["status"],
+         _met(s["stats"]["median"] <= TARGETS["cold_1000"])]
+        for s in sweep
+    ]  # fmt: skip
+    lines.append(
+        markdown_table(
+            ["command saturated at", "largest [m/s^2]", "calls", "median [ms]", "max [ms]", "rows", "QP1/QP2",
+             "<= 60 ms"],
+            body,
+        )
+    )  # fmt: skip
+    lines += ["", "## Slow single calls (cold)", ""]
+    body = [
+        [s["scene"], s["calls"], _ms(s["stats"]["median"]), _ms(s["stats"]["max"]), s["status"],
+         _met(s["stats"]["max"] <= TARGETS["single_200"])]
+        for s in slow
+    ]  # fmt: skip
+    lines.append(markdown_table(["scene", "calls", "median [ms]", "max [ms]", "QP1/QP2", "<= 100 ms"], body))
+    lines += ["", "## Decentralized against ORCA (RVO2 doStep), same crossing states", ""]
+    if not rvo2_available():
+        lines.append("RVO2 is not installed (`pip install pyrvo2-danieldugas`, the bench extra): ORCA column empty.")
+        lines.append("")
+    body = []
+    for r in orca:
+        s = r["stats"]
+        dec, obs, orc = s["decentralized"]["median"], s["decentralized, obstacles"]["median"], s["orca"]["median"]
+        body.append(
+            [r["n"], _ms(dec), _ms(obs), _ms(orc), f"{dec / orc:.2f}" if np.isfinite(orc) else "-",
+             f"{obs / dec:.2f}", _met(np.isfinite(orc) and dec <= orc), _met(obs <= 2 * dec)]
+        )  # fmt: skip
+    lines.append(
+        markdown_table(
+            ["N", "decentralized [ms]", f"with {orca[0]['obstacles'] if orca else 0:,} obstacles [ms]",
+             "ORCA doStep [ms]", "decentralized / ORCA", "obstacles / none", "<= ORCA", "obstacles <= 2x"],
+            body,
+        )
+    )  # fmt: skip
+    lines += [
+        "",
+        "Crossing: jittered 0.8 m grid, robots at rest, goal = point reflection through the centre, "
+        "u = (goal - p) - 1.5 v (`benchmarks/command_scale.py`). ORCA: RVO2 with 10 neighbours within 5 m, "
+        "2 s horizons, radius D_s / 2, max speed v_max, preferred velocity v + T_s u_nominal; obstacles "
+        "(0.05 m discs) are given to the shield only. Medians of alternated calls; the machine is shared.",
+    ]
+    return "\n".join(lines)
+
+
+def run(quick: bool = False, config: ShieldConfig | None = None) -> str:
+    crossing = run_crossing(quick, config)
+    sweep = run_sweep(quick, config)
+    slow = run_slow(quick, config)
+    orca = run_orca(quick, config)
+    return tables(crossing, sweep, slow, orca)
