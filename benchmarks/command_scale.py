@@ -88,6 +88,7 @@ class LoopResult:
     stats: dict[str, float]
     statuses: dict[str, int] = field(default_factory=dict)
     min_distance: float = float("inf")  # closest pair seen over the timed steps [m]
+    skip: int = 0  # untimed control steps before the timed ones
 
 
 def _statuses(counter: dict, info: dict) -> None:
@@ -95,40 +96,61 @@ def _statuses(counter: dict, info: dict) -> None:
     counter[key] = counter.get(key, 0) + 1
 
 
-def closed_loop(n, config, limit, steps, budget, seed=0, label="") -> LoopResult:
-    """``steps`` consecutive shield calls on the crossing (stopping early past ``budget`` seconds of calls)."""
+def closed_loop(n, config, limit, steps, budget, seed=0, label="", skip=0) -> LoopResult:
+    """``steps`` consecutive shield calls on the crossing after ``skip`` untimed ones (the same closed loop),
+    stopping early once the timed calls took ``budget`` seconds."""
     from scipy.spatial import cKDTree
 
     shield = CascadedCBFShield(config)
     states, goals = crossing_scene(n, seed)
     times, statuses, closest = [], {}, float("inf")
     spent = 0.0
-    for _ in range(steps):
+    for step in range(skip + steps):
         (u, info), elapsed = _timed(lambda s=states: shield.filter(s, pd(s, goals, limit)))
+        states = dynamics.step(states, u, config.dt)
+        if step < skip:
+            continue
         times.append(elapsed)
         spent += elapsed
         _statuses(statuses, info)
-        states = dynamics.step(states, u, config.dt)
         d, _ = cKDTree(states[:, :2]).query(states[:, :2], k=2)
         closest = min(closest, float(d[:, 1].min()))
         if spent > budget:
             break
-    return LoopResult(label, n, len(times), _stats(times), statuses, closest)
+    return LoopResult(label, n, len(times), _stats(times), statuses, closest, skip)
+
+
+QP1_VARIANTS = {"reachable": "reachable (default)", "none": "none (the paper's QP1)"}
 
 
 def run_crossing(quick: bool = False, config: ShieldConfig | None = None) -> list[LoopResult]:
-    """The grid crossing in a closed loop, unbounded PD at N = 100, 200, 1000 (and 10,000), saturated at 1000."""
+    """The grid crossing in a closed loop under the unbounded PD (and the PD saturated at a_max), for the
+    default QP1 and the paper's unbounded one, from rest (steps 0..) and, for the default, from t = 4 s."""
     config = config or ShieldConfig()
-    plan = [(100, None, 60), (200, None, 60), (1000, None, 40), (1000, config.a_max, 40)]
+    plan = [  # (N, command limit, timed steps, untimed steps first, qp1_bounds)
+        (100, None, 60, 0, "reachable"),
+        (100, None, 60, 200, "reachable"),
+        (100, None, 60, 0, "none"),
+        (200, None, 60, 0, "reachable"),
+        (200, None, 60, 200, "reachable"),
+        (200, None, 60, 0, "none"),
+        (1000, None, 40, 0, "reachable"),
+        (1000, None, 40, 200, "reachable"),
+        (1000, None, 40, 0, "none"),
+        (1000, config.a_max, 40, 0, "reachable"),
+        (1000, config.a_max, 40, 0, "none"),
+    ]
     if not quick:
-        plan.append((10_000, None, 8))
-    budget = 8.0 if quick else 30.0
+        plan.append((10_000, None, 8, 0, "reachable"))
+    budget = 8.0 if quick else 20.0
     out = []
-    for n, limit, steps in plan:
-        steps = max(4, steps // 4) if quick else steps
-        label = "unbounded PD" if limit is None else "PD saturated at a_max"
-        progress(f"crossing N={n}, {label}: up to {steps} steps, {budget:.0f} s budget")
-        out.append(closed_loop(n, config, limit, steps, budget, label=label))
+    for n, limit, steps, skip, bounds in plan:
+        if quick:
+            steps, skip = max(4, steps // 4), skip // 4
+        label = ("unbounded PD" if limit is None else "PD saturated at a_max") + f", QP1 {QP1_VARIANTS[bounds]}"
+        cfg = ShieldConfig(**{**config.__dict__, "qp1_bounds": bounds})
+        progress(f"crossing N={n}, {label}: {skip} untimed steps, up to {steps} timed, {budget:.0f} s budget")
+        out.append(closed_loop(n, cfg, limit, steps, budget, label=label, skip=skip))
     return out
 
 
@@ -189,9 +211,9 @@ def slow_scenes(n: int = 200, seed: int = 0) -> dict[str, tuple]:
     coincident = np.column_stack([np.zeros((n, 3)), heading])
     side = int(np.ceil(np.sqrt(n)))
     cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:n] * 0.4
-    tight = np.column_stack([cells - cells.mean(axis=0), np.zeros(n), heading])
+    tight = np.column_stack([cells - cells.mean(axis=0), rng.uniform(-0.5, 0.5, n), heading])
     angle = np.linspace(0.0, 2 * np.pi, 1000, endpoint=False)
-    ring = np.column_stack([3.0 * np.cos(angle), 3.0 * np.sin(angle), np.zeros(1000)])
+    ring = np.column_stack([0.25 * np.cos(angle), 0.25 * np.sin(angle), np.zeros(1000)])  # inside D_s / 2 + r
     one = np.array([[0.0, 0.0, 0.5, 0.3]])
     crowd, crowd_goals = crossing_scene(40, seed)
     field_obstacles = np.column_stack([rng.uniform(-30.0, 30.0, (2000, 2)), np.full(2000, 0.1)])
@@ -305,7 +327,8 @@ def _met(ok: bool) -> str:
 def tables(crossing, sweep, slow, orca) -> str:
     lines = ["## Grid crossing in a closed loop (cascaded, default config, warm starts)", ""]
     body = [
-        [r.n, r.label, r.calls, _ms(r.stats["median"]), _ms(r.stats["p90"]), _ms(r.stats["p99"]), _ms(r.stats["max"]),
+        [r.n, r.label, f"{r.skip * 0.02:g}", r.calls,
+         *(_ms(r.stats[k]) for k in ("median", "p90", "p99", "max")),
          f"{r.min_distance:.3f}", ", ".join(f"{k} x{v}" for k, v in sorted(r.statuses.items()))]
         for r in crossing
     ]  # fmt: skip
@@ -325,12 +348,12 @@ def tables(crossing, sweep, slow, orca) -> str:
             body,
         )
     )
-    by = {(r.n, r.label): r for r in crossing}
+    default = ", QP1 " + QP1_VARIANTS["reachable"]
+    by = {(r.n, r.label.replace(default, "")): r for r in crossing if r.label.endswith(default) and r.skip == 0}
     lines.append("")
     checks = []
     r1000 = by.get((1000, "unbounded PD"))
     r100 = by.get((100, "unbounded PD"))
-    r200 = by.get((200, "unbounded PD"))
     if r1000 is not None:
         med, p99 = r1000.stats["median"], r1000.stats["p99"]
         checks.append(f"N = 1000 median {_ms(med)} ms (target <= 20: {_met(med <= TARGETS['median_1000'])})")
@@ -342,10 +365,13 @@ def tables(crossing, sweep, slow, orca) -> str:
     if r10k is not None:
         med = r10k.stats["median"]
         checks.append(f"N = 10,000 median {_ms(med)} ms (target <= 250: {_met(med <= TARGETS['median_10000'])})")
-    if r200 is not None:
-        worst = r200.stats["max"]
-        checks.append(f"N = 200 slowest call {_ms(worst)} ms (target <= 100: {_met(worst <= TARGETS['single_200'])})")
-    lines += ["Targets: " + "; ".join(checks) + ".", ""]
+    worst_200 = [r for r in crossing if r.n <= 200 and r.label.endswith(default)]
+    if worst_200:
+        worst = max(r.stats["max"] for r in worst_200)
+        checks.append(
+            f"slowest call at N <= 200 {_ms(worst)} ms (target <= 100: {_met(worst <= TARGETS['single_200'])})"
+        )
+    lines += ["Targets (default QP1, from rest): " + "; ".join(checks) + ".", ""]
     lines += ["## Command magnitude, N = 1000 random dense scene, cold calls", ""]
     body = [
         ["unscaled" if s["k"] is None else f"{s['k']:g} a_max", f"{s['max_command']:.1f}", s["calls"],

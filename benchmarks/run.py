@@ -4,6 +4,8 @@ Suites, each a Markdown file in benchmarks/results/: shield_speed (one filter ca
 solvers (every qpsolvers backend on QP1/QP2), profile (cProfile: N = 6, and N = 20 and 100 in the
 control loop), robotarium (vs the Robotarium unicycle barrier certificate, N = 6, 20, 100), scale
 (N = 10 ... 1000 at 1 robot / m^2, and modes.md: decentralized against centralized cascaded at N = 100 and 1000),
+command_scale (issue 14: the grid crossing under the unbounded PD, the command-magnitude sweep, slow single calls,
+decentralized against ORCA),
 env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6). Then
 summary.md: the issue's targets beside the measured ratios. Tables go to stdout, progress to stderr.
 Reference tools are optional (``pip install robotarium-python-simulator mpe2`` and ``vmas``);
@@ -17,13 +19,13 @@ import os
 import time
 from pathlib import Path
 
-from . import env_throughput, profile_shield, robotarium, scale, shield_speed, solvers, vmas_compare
+from . import command_scale, env_throughput, profile_shield, robotarium, scale, shield_speed, solvers, vmas_compare
 from .common import SIZES, machine_summary, markdown_table, progress, sample_pool
 
 RESULTS = Path(__file__).parent / "results"
 POOL_SIZE = {6: 40, 20: 40, 100: 12}
 QUICK_POOL_SIZE = {6: 10, 20: 10, 100: 3}
-SUITES = ("shield_speed", "solvers", "profile", "robotarium", "scale", "env_throughput", "vmas")
+SUITES = ("shield_speed", "solvers", "profile", "robotarium", "scale", "command_scale", "env_throughput", "vmas")
 
 
 def write(name: str, title: str, body: str, quick: bool) -> None:
@@ -162,6 +164,9 @@ def main(argv: list[str] | None = None) -> None:
         found["scale"] = scale.run(quick)
         title = "Scale: N = 10 ... 1000 robots at 1 robot / m^2, per layer"
         write("scale.md", title, scale.table(found["scale"]), quick)
+    if "command_scale" in only:
+        title = "Issue 14: cost against the command's size and the crowd; decentralized against ORCA"
+        write("command_scale.md", title, command_scale.run(quick), quick)
     if "env_throughput" in only:
         progress("env_throughput: shielded billiard vs MPE2 simple_spread")
         found["env_throughput"] = env_throughput.run(*((300, 2) if quick else (2000, 5)))

@@ -285,9 +285,10 @@ class CascadedCBFShield:
         if cfg.mode == "cascaded":
             qp1_status = "optimal"
             problem = mass_point_problem(rows, u_nominal, cfg, states)
-            u_qp1 = problem.world(problem.reference)
+            start = problem.start
+            u_qp1 = problem.world(start)
             a, b = problem.cons.a, problem.cons.b
-            if kernels.any_violated(rows.i, rows.j, a, b, c, problem.reference):
+            if kernels.any_violated(rows.i, rows.j, a, b, c, start):
                 ones = _unbounded(n)[0]
                 low, high = problem.lo.ravel(), problem.hi.ravel()
                 r = problem.reference.ravel()

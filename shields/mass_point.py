@@ -70,6 +70,12 @@ class MassPointProblem:
     def world(self, x: np.ndarray) -> np.ndarray:
         return x if self.states is None else to_world_frame(self.states, x)
 
+    @property
+    def start(self) -> np.ndarray:
+        """The reference clipped into the box: QP1's answer when it satisfies every row (the reference itself
+        when QP1 is unbounded)."""
+        return self.reference if self.states is None else np.minimum(np.maximum(self.reference, self.lo), self.hi)
+
 
 def mass_point_problem(
     rows: BarrierRows, u_nominal: np.ndarray, config: ShieldConfig, states: np.ndarray | None = None

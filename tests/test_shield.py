@@ -510,3 +510,106 @@ def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkey
     assert cons.residual(ours.x).min() >= -1e-6 * (1 + np.abs(cons.c).max())
     f_ours, f_full = (0.5 * np.sum((x - u_nominal) ** 2) for x in (ours.x, full.x))
     assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full)
+
+
+# --- issue 14: QP1 bounded by the reachable set, per-pair interaction reach -------------------
+
+
+def _reachable_qp1_reference(states, u_nominal, rows, config, solver):
+    """QP1 with its reachable rectangle, posed independently in the world frame: the CBF rows and, per robot,
+    -a_max <= e . u <= a_max and -w <= e_perp . u <= w, w = max(omega_max |v|, a_max); one generic solve."""
+    import qpsolvers
+
+    from shields.barriers import double_integrator_matrix
+
+    n = states.shape[0]
+    A = double_integrator_matrix(rows, n)  # (M, 2N)
+    c = rows.drift + config.alpha_fn(rows.h)
+    e = np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3])))
+    e_perp = np.column_stack((-e[:, 1], e[:, 0]))
+    width = np.maximum(config.omega_max * np.abs(states[:, 2]), config.a_max)
+    box = np.zeros((4 * n, 2 * n))
+    limit = np.empty(4 * n)
+    for k in range(n):
+        for r, (direction, half) in enumerate(((e[k], config.a_max), (e_perp[k], width[k]))):
+            box[4 * k + 2 * r, 2 * k : 2 * k + 2] = direction
+            box[4 * k + 2 * r + 1, 2 * k : 2 * k + 2] = -direction
+            limit[4 * k + 2 * r : 4 * k + 2 * r + 2] = half
+    G = np.vstack((-A, box))  # G u <= h
+    h = np.concatenate((c, limit))
+    return qpsolvers.solve_qp(np.eye(2 * n), -u_nominal.ravel(), G, h, solver=solver)
+
+
+@pytest.mark.parametrize("n", [6, 30])
+def test_reachable_qp1_equals_a_generic_solver_on_the_same_problem(rng, n):
+    """The shield's QP1 (heading-frame box; N = 6: the small path's dense daqp, N = 30: constraint generation)
+    equals quadprog (else clarabel) on the same QP written in the world frame with the box as rows."""
+    import qpsolvers
+
+    solver = "quadprog" if "quadprog" in qpsolvers.available_solvers else "clarabel"
+    config = ShieldConfig(warm_start=False)
+    shield = CascadedCBFShield(config)
+    compared = bounded = 0
+    for _ in range(30):
+        states = random_states(rng, n, side=0.35 * np.sqrt(n) + 0.5, min_gap=0.35)
+        u_nominal = 4.0 * (states[:, :2].mean(0) - states[:, :2])  # up to several a_max: the box binds
+        _, info = shield.filter(states, u_nominal)
+        if info["qp1_status"] != "optimal":
+            continue
+        x = _reachable_qp1_reference(states, u_nominal, shield._rows(states, None), config, solver)
+        if x is None:
+            continue
+        np.testing.assert_allclose(info["u_qp1"].ravel(), x, atol=1e-4)
+        y = np.abs(np.column_stack([np.einsum("ij,ij->i", info["u_qp1"], d) for d in (
+            np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3]))),
+            np.column_stack((-np.sin(states[:, 3]), np.cos(states[:, 3]))),
+        )]))  # fmt: skip
+        assert (y[:, 0] <= config.a_max + 1e-6).all()
+        bounded += bool(np.isclose(y[:, 0], config.a_max).any())
+        compared += 1
+    assert compared >= 10 and bounded >= 5, (compared, bounded)
+
+
+def test_qp1_bounds_none_is_the_papers_unbounded_qp1():
+    """qp1_bounds="none": QP1 is (16) as printed, no bound, so a 10 a_max command passes it unchanged; the
+    reachable QP1 clips it into the robot's rectangle (a_max along its heading)."""
+    states = np.array([[0.0, 0.0, 0.0, 0.0], [5.0, 5.0, 0.0, 0.0]])
+    u_nominal = np.array([[-10.0, 0.0], [10.0, 0.0]])  # apart: no row binds
+    _, paper = CascadedCBFShield(ShieldConfig(qp1_bounds="none")).filter(states, u_nominal)
+    np.testing.assert_array_equal(paper["u_qp1"], u_nominal)
+    _, bounded = CascadedCBFShield(ShieldConfig()).filter(states, u_nominal)
+    np.testing.assert_allclose(bounded["u_qp1"], [[-1.0, 0.0], [1.0, 0.0]])
+    with pytest.raises(ValueError, match="qp1_bounds"):
+        ShieldConfig(qp1_bounds="box")
+
+
+def test_pairs_beyond_their_reach_hold_for_every_admissible_input(rng):
+    """A pair farther apart than rho_i + rho_j (``interaction_reach``) gives a row that holds for every input in
+    QP2's box and in QP1's reachable rectangle (exact worst case over the box, ``unicycle.redundant``); some
+    pairs are that far, so the test sees dropped rows."""
+    from shields.barriers import unicycle_constraints
+    from shields.mass_point import mass_point_problem
+    from shields.unicycle import redundant
+
+    dropped = 0
+    for alpha, p in ((1.0, 1), (0.5, 3)):
+        config = ShieldConfig(alpha=alpha, alpha_exponent=p)
+        shield = CascadedCBFShield(config)
+        for _ in range(5):
+            states = random_states(rng, 120, side=6.0)
+            states[:, 2] *= rng.choice([0.0, 0.1, 1.0], 120)  # robots at rest, slow and at speed together
+            i, j = np.triu_indices(120, k=1)
+            p_, v_ = cartesian(states)
+            rows = headway_rows(p_, v_, i, j, None, config.safe_distance, config.headway)
+            reach = shield.interaction_reach(states)
+            far = np.hypot(*(states[i, :2] - states[j, :2]).T) > reach[i] + reach[j]
+            lo, hi = input_bounds(states, config)
+            assert redundant(unicycle_constraints(rows, states, config.alpha_fn(rows.h)), lo, hi)[far].all()
+            qp1 = mass_point_problem(rows, np.zeros((120, 2)), config, states)
+            assert redundant(qp1.cons, qp1.lo, qp1.hi)[far].all()
+            dropped += int(far.sum())
+            # the shield's own rows keep every pair within reach
+            built = shield._rows(states, None)
+            kept = set(zip(built.i.tolist(), built.j.tolist(), strict=True))
+            assert all((a, b) in kept for a, b in zip(i[~far].tolist(), j[~far].tolist(), strict=True))
+    assert dropped > 1000
