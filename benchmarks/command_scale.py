@@ -255,6 +255,20 @@ def run_slow(quick: bool = False, config: ShieldConfig | None = None) -> list[di
     return out
 
 
+def scattered_obstacles(states: np.ndarray, m: int, rng: np.random.Generator, radius: float = 0.05) -> np.ndarray:
+    """m discs (m, 3) [x, y, r] uniformly over the swarm's square, none within 0.3 m of a robot's centre."""
+    from scipy.spatial import cKDTree
+
+    extent = float(np.abs(states[:, :2]).max()) + 1.0
+    tree, found = cKDTree(states[:, :2]), []
+    while sum(len(f) for f in found) < m:
+        points = rng.uniform(-extent, extent, (4 * m, 2))
+        away, _ = tree.query(points)
+        found.append(points[away > 0.3])
+    points = np.concatenate(found)[:m]
+    return np.column_stack([points, np.full(m, radius)])
+
+
 def rvo2_available() -> bool:
     try:
         import rvo2  # noqa: F401
@@ -276,8 +290,6 @@ def orca_simulator(states: np.ndarray, config: ShieldConfig, obstacles=None):
 
 def run_orca(quick: bool = False, config: ShieldConfig | None = None) -> list[dict]:
     """Decentralized calls against ORCA doStep on the same crossing states (PD saturated at a_max)."""
-    from scipy.spatial import cKDTree
-
     config = config or ShieldConfig()
     sizes = (1000,) if quick else (1000, 10_000)
     repeats = 3 if quick else 7
@@ -292,10 +304,7 @@ def run_orca(quick: bool = False, config: ShieldConfig | None = None) -> list[di
             u, _ = loop.filter(states, pd(states, goals, config.a_max))
             states = dynamics.step(states, u, config.dt)
         u_nominal = pd(states, goals, config.a_max)
-        extent = np.abs(states[:, :2]).max()
-        obstacles = np.column_stack([rng.uniform(-extent, extent, (2000, 2)), np.full(2000, 0.05)])
-        away, _ = cKDTree(states[:, :2]).query(obstacles[:, :2])
-        obstacles = obstacles[away > 0.5]  # no obstacle on top of a robot
+        obstacles = scattered_obstacles(states, 2000, rng)
         sim = None
         if rvo2_available():
             sim = orca_simulator(states, config)
@@ -336,7 +345,8 @@ def tables(crossing, sweep, slow, orca) -> str:
         markdown_table(
             [
                 "N",
-                "command",
+                "command, QP1",
+                "from t [s]",
                 "calls",
                 "median [ms]",
                 "p90 [ms]",

@@ -38,6 +38,9 @@ def _checked(name: str, value, columns: int, n_rows: int | None = None) -> np.nd
     return array
 
 
+# robot x obstacle rows from which only the obstacles within each robot's reach get rows (a k-d tree); below,
+# every robot is paired with every obstacle (a cached layout, cheaper than the tree for a few obstacles)
+OBSTACLE_TREE_FROM = 2_000
 SMALL_ROWS = 64  # fewer rows than this: each QP is one dense daqp problem (as in ``qp.solve_cbf_qp``)
 
 
@@ -124,10 +127,31 @@ class CascadedCBFShield:
         reach = self.interaction_reach(states)
         return float("inf") if reach is None else 2 * float(reach.max(initial=0.0))
 
+    def _near_obstacles(self, states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray):
+        """(robot, obstacle) index pairs (robot-major, as the full layout) within rho_i + r of each other.
+
+        A farther obstacle row holds for every admissible input: ``interaction_reach``'s argument with the
+        obstacle at rest (S = |v_i|, A_j = 0) and D_s / 2 + r in place of D_s / 2 + rho_j.
+        """
+        from scipy.spatial import cKDTree
+
+        limit = float(reach.max(initial=0.0) + obstacles[:, 2].max(initial=0.0))
+        near = cKDTree(states[:, :2]).sparse_distance_matrix(
+            cKDTree(obstacles[:, :2]), limit, output_type="ndarray"
+        )  # (K,) records i, j, v
+        robot, obstacle, dist = near["i"].astype(np.intp), near["j"].astype(np.intp), near["v"]
+        keep = dist <= reach[robot] + obstacles[obstacle, 2]
+        robot, obstacle = robot[keep], obstacle[keep]
+        order = np.argsort(robot * obstacles.shape[0] + obstacle, kind="stable")
+        return robot[order], obstacle[order]
+
     def _rows(self, states: np.ndarray, obstacles: np.ndarray | None, n_swarms: int = 1, obstacle_pairs=None):
         cfg = self.config
         dense = states.shape[0] // n_swarms < cfg.dense_below
         reach = None if dense else self.interaction_reach(states)
+        many_obstacles = obstacles is not None and states.shape[0] * obstacles.shape[0] >= OBSTACLE_TREE_FROM
+        if obstacle_pairs is None and many_obstacles and cfg.barrier == "headway":
+            obstacle_pairs = self._near_obstacles(states, obstacles, self.interaction_reach(states))
         radius = None if reach is None else 2 * float(reach.max(initial=0.0))
         if radius is not None and cfg.mode == "decentralized":
             radius = min(radius, cfg.communication_radius)

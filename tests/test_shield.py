@@ -613,3 +613,44 @@ def test_pairs_beyond_their_reach_hold_for_every_admissible_input(rng):
             kept = set(zip(built.i.tolist(), built.j.tolist(), strict=True))
             assert all((a, b) in kept for a, b in zip(i[~far].tolist(), j[~far].tolist(), strict=True))
     assert dropped > 1000
+
+
+def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monkeypatch):
+    """With many obstacles only those within rho_i + r of robot i get rows (a k-d tree); every (robot, obstacle)
+    row left out holds for every input in QP2's box and QP1's rectangle, and the filter's answer is that of the
+    full set of rows."""
+    from shields.barriers import unicycle_constraints
+    from shields.mass_point import mass_point_problem
+    from shields.unicycle import redundant
+
+    config = ShieldConfig(warm_start=False)
+    shield = CascadedCBFShield(config)
+    states = random_states(rng, 80, side=5.0, min_gap=0.4)
+    states[:, 2] *= 0.5
+    obstacles = np.column_stack([rng.uniform(-7.0, 7.0, (400, 2)), rng.uniform(0.0, 0.1, 400)])
+    gap = np.hypot(*(states[None, :, :2] - obstacles[:, None, :2]).transpose(2, 0, 1)) - obstacles[:, 2:3]
+    obstacles = obstacles[gap.min(axis=1) > 0.3]
+    m = obstacles.shape[0]
+    robot, obstacle = shield._near_obstacles(states, obstacles, shield.interaction_reach(states))
+    kept = np.zeros((80, m), dtype=bool)
+    kept[robot, obstacle] = True
+    assert 0 < kept.sum() < kept.size // 4
+    p, v = cartesian(states)
+    none = np.zeros(0, dtype=int)
+    rows = headway_rows(p, v, none, none, obstacles, config.safe_distance, config.headway)  # robot-major
+    far = ~kept.ravel()
+    lo, hi = input_bounds(states, config)
+    assert redundant(unicycle_constraints(rows, states, config.alpha_fn(rows.h)), lo, hi)[far].all()
+    qp1 = mass_point_problem(rows, np.zeros((80, 2)), config, states)
+    assert redundant(qp1.cons, qp1.lo, qp1.hi)[far].all()
+    u_nominal = 3.0 * rng.uniform(-1.0, 1.0, (80, 2))
+    u, info = shield.filter(states, u_nominal, obstacles)
+    assert len(info["barrier_values"]) < len(shield._rows(states, None)) + 80 * m
+    from shields import cascade
+
+    monkeypatch.setattr(cascade, "OBSTACLE_TREE_FROM", 10**9)  # no k-d tree: every robot x every obstacle
+    full = CascadedCBFShield(dataclasses.replace(config, dense_below=10**6))  # and every pair
+    u_full, info_full = full.filter(states, u_nominal, obstacles)
+    assert len(info_full["barrier_values"]) == 80 * 79 // 2 + 80 * m
+    assert info["qp2_status"] == info_full["qp2_status"] == "optimal"
+    np.testing.assert_allclose(u, u_full, atol=1e-5)
