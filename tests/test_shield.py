@@ -654,3 +654,60 @@ def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monke
     assert len(info_full["barrier_values"]) == 80 * 79 // 2 + 80 * m
     assert info["qp2_status"] == info_full["qp2_status"] == "optimal"
     np.testing.assert_allclose(u, u_full, atol=1e-5)
+
+
+def test_coincident_crowd_relaxes_instead_of_braking():
+    """A crowd on one point poses infeasible QPs (every pair row asks for the same separation); the relaxed rung
+    is always feasible, so each layer ends "relaxed" (slack reported), never "failed" with braking."""
+    rng = np.random.default_rng(7)
+    n = 120
+    states = np.column_stack([np.zeros((n, 3)), rng.uniform(-np.pi, np.pi, n)])
+    u_nominal = rng.uniform(-5.0, 5.0, (n, 2)) - 1.5 * states[:, :2]
+    config = ShieldConfig(warm_start=False)
+    for bounds in ("reachable", "none"):
+        u, info = CascadedCBFShield(dataclasses.replace(config, qp1_bounds=bounds)).filter(states, u_nominal)
+        assert info["qp2_status"] == "relaxed" and not info["braking_fallback"], bounds
+        assert info["qp1_status"] in ("optimal", "relaxed") and np.isfinite(info["qp2_slack"]), bounds
+        lo, hi = input_bounds(states, config)
+        assert np.isfinite(u).all() and (u >= lo - 1e-9).all() and (u <= hi + 1e-9).all()
+
+
+def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
+    """``qp.relaxed_newton`` (the generic path's relaxed rung, over the inputs only) gives the optimum of the
+    relaxed QP with one slack per row, solved by quadprog (else clarabel), on infeasible QP1s and QP2s."""
+    import qpsolvers
+
+    from shields import qp
+    from shields.barriers import unicycle_constraints
+    from shields.mass_point import mass_point_problem
+
+    solver = "quadprog" if "quadprog" in qpsolvers.available_solvers else "clarabel"
+    config = ShieldConfig()
+    shield = CascadedCBFShield(config)
+    for k in range(4):
+        n = 25
+        states = np.column_stack([rng.normal(0.0, 0.02, (n, 2)), rng.uniform(-0.3, 0.3, n), rng.uniform(-3, 3, n)])
+        u_nominal = rng.uniform(-3.0, 3.0, (n, 2))
+        rows = shield._rows(states, None)
+        if k % 2:
+            problem = mass_point_problem(rows, u_nominal, config, states)
+            cons, ref, lo, hi, w = problem.cons, problem.reference, problem.lo, problem.hi, np.ones((n, 2))
+        else:
+            cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+            (lo, hi), ref, w = input_bounds(states, config), u_nominal, np.ones((n, 2))
+        ours = qp.relaxed_newton(cons, w, ref, lo, hi, config.relax_penalty)
+        assert ours is not None
+        A = cons.dense(n_robots=n)
+        theirs = qp._solve_matrix(
+            A, cons.c, w.ravel(), ref.ravel(), lo.ravel(), hi.ravel(), solver, config.relax_penalty
+        )
+        assert theirs is not None
+
+        def cost(x):
+            return 0.5 * np.sum(w.ravel() * (x - ref.ravel()) ** 2) + 0.5 * config.relax_penalty * np.sum(
+                np.minimum(0.0, A @ x + cons.c) ** 2
+            )
+
+        assert cons.residual(np.clip(ref, lo, hi)).min() < -0.1  # infeasible enough to need slack
+        assert cost(ours.ravel()) <= cost(theirs) * (1 + 1e-7) + 1e-9
+        np.testing.assert_allclose(ours.ravel(), theirs, atol=1e-4)
