@@ -703,9 +703,9 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
         )
         assert theirs is not None
 
-        def cost(x):
+        def cost(x, w=w, ref=ref, A=A, c=cons.c):
             return 0.5 * np.sum(w.ravel() * (x - ref.ravel()) ** 2) + 0.5 * config.relax_penalty * np.sum(
-                np.minimum(0.0, A @ x + cons.c) ** 2
+                np.minimum(0.0, A @ x + c) ** 2
             )
 
         assert cons.residual(np.clip(ref, lo, hi)).min() < -0.1  # infeasible enough to need slack
