@@ -432,9 +432,47 @@ def tables(crossing, sweep, slow, orca) -> str:
     return "\n".join(lines)
 
 
-def run(quick: bool = False, config: ShieldConfig | None = None) -> str:
-    crossing = run_crossing(quick, config)
-    sweep = run_sweep(quick, config)
-    slow = run_slow(quick, config)
-    orca = run_orca(quick, config)
-    return tables(crossing, sweep, slow, orca)
+def run(quick: bool = False, config: ShieldConfig | None = None) -> dict:
+    """Every table's results: {"crossing", "sweep", "slow", "orca"} (``tables`` renders them)."""
+    return {
+        "crossing": run_crossing(quick, config),
+        "sweep": run_sweep(quick, config),
+        "slow": run_slow(quick, config),
+        "orca": run_orca(quick, config),
+    }
+
+
+def summary_rows(found: dict) -> list[list[str]]:
+    """Issue 14's targets beside this run's figures, rows of ``run.summary``'s table."""
+    rows = []
+    default = ", QP1 " + QP1_VARIANTS["reachable"]
+    start = {r.n: r for r in found["crossing"] if r.label == "unbounded PD" + default and r.skip == 0}
+    for n, key, target in (
+        (1000, "median", "median_1000"),
+        (1000, "p99", "p99_1000"),
+        (10_000, "median", "median_10000"),
+    ):
+        if n in start:
+            value = start[n].stats[key]
+            label = f"crossing, unbounded PD, N = {n}, {key} call (from rest)"
+            limit = f"<= {TARGETS[target] * 1e3:.0f} ms"
+            rows.append([label, limit, f"{_ms(value)} ms", _met(value <= TARGETS[target])])
+    if 100 in start and 1000 in start:
+        growth = start[1000].stats["median"] / start[100].stats["median"]
+        rows.append(["crossing, unbounded PD, t(1000) / t(100)", f"<= {TARGETS['growth']:.0f}", f"{growth:.1f}",
+                     _met(growth <= TARGETS["growth"])])  # fmt: skip
+    worst = max((s["stats"]["median"] for s in found["sweep"]), default=float("nan"))
+    rows.append(["random dense N = 1000, cold call, any command (worst median)", "<= 60 ms", f"{_ms(worst)} ms",
+                 _met(worst <= TARGETS["cold_1000"])])  # fmt: skip
+    for s in found["slow"]:
+        rows.append([f"single call: {s['scene']}", "<= 100 ms", f"{_ms(s['stats']['max'])} ms (max), {s['status']}",
+                     _met(s["stats"]["max"] <= TARGETS["single_200"])])  # fmt: skip
+    for r in found["orca"]:
+        dec, orc = r["stats"]["decentralized"]["median"], r["stats"]["orca"]["median"]
+        obs = r["stats"]["decentralized, obstacles"]["median"]
+        rows.append([f"decentralized vs ORCA doStep, N = {r['n']}", "<= 1x",
+                     f"{dec / orc:.2f}x ({_ms(dec)} vs {_ms(orc)} ms)" if np.isfinite(orc) else "ORCA not installed",
+                     _met(np.isfinite(orc) and dec <= orc)])  # fmt: skip
+        rows.append([f"decentralized with {r['obstacles']:,} obstacles vs none, N = {r['n']}", "<= 2x",
+                     f"{obs / dec:.2f}x", _met(obs <= 2 * dec)])  # fmt: skip
+    return rows

@@ -119,6 +119,8 @@ def summary(found: dict) -> str:
                 "yes" if ratio >= 1.0 else "**no**",
             ]
         )
+    if "command_scale" in found:
+        rows += command_scale.summary_rows(found["command_scale"])
     if not rows:
         return "No comparison suite ran."
     return "\n".join(
@@ -166,7 +168,8 @@ def main(argv: list[str] | None = None) -> None:
         write("scale.md", title, scale.table(found["scale"]), quick)
     if "command_scale" in only:
         title = "Issue 14: cost against the command's size and the crowd; decentralized against ORCA"
-        write("command_scale.md", title, command_scale.run(quick), quick)
+        found["command_scale"] = command_scale.run(quick)
+        write("command_scale.md", title, command_scale.tables(**found["command_scale"]), quick)
     if "env_throughput" in only:
         progress("env_throughput: shielded billiard vs MPE2 simple_spread")
         found["env_throughput"] = env_throughput.run(*((300, 2) if quick else (2000, 5)))
@@ -177,7 +180,7 @@ def main(argv: list[str] | None = None) -> None:
         title = "Batched swarms: vector_env vs VMAS navigation, 256 x 6"
         write("vmas.md", title, vmas_compare.table(found["vmas"]), quick)
     if found:
-        write("summary.md", "Targets of issue 5 and this run's ratios", summary(found), quick)
+        write("summary.md", "Targets of issues 5, 7 and 14 and this run's figures", summary(found), quick)
     progress(f"done in {time.perf_counter() - start:.0f} s")
 
 

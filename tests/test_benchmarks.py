@@ -38,3 +38,22 @@ def test_robotarium_comparison_reports_loop_and_independent_calls(pool):
     text = run.summary({"robotarium": [result]})
     assert "N = 6, nominal `pd`, control loop" in text and "N = 6, nominal `pd`, independent calls" in text
     assert "control loop" in robotarium.table([result]) and "independent calls" in robotarium.table([result])
+
+
+def test_issue_14_tables_render_a_small_run():
+    """The command-scale suite's pieces on tiny inputs: a closed-loop crossing, the sweep, the tables, the summary."""
+    from benchmarks import command_scale
+
+    config = ShieldConfig()
+    crossing = [
+        command_scale.closed_loop(n, config, None, 3, 5.0, label="unbounded PD, QP1 reachable (default)")
+        for n in (100, 1000)
+    ]
+    assert all(r.calls == 3 and np.isfinite(r.stats["median"]) for r in crossing)
+    assert all(r.min_distance > config.safe_distance - 0.01 for r in crossing)
+    sweep = command_scale.run_sweep(True, config, n=64)
+    assert [s["k"] for s in sweep] == list(command_scale.SWEEP)
+    found = {"crossing": crossing, "sweep": sweep, "slow": [], "orca": []}
+    text = command_scale.tables(**found)
+    assert "Grid crossing" in text and "Command magnitude" in text and "t(1000) / t(100)" in text
+    assert "random dense N = 1000" in run.summary({"command_scale": found})
