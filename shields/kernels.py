@@ -143,6 +143,44 @@ def unicycle_coefficients(i, j, normal, states, gain):
 
 
 @_jit
+def reachable_qp1(i, j, normal, states, gain, u_nominal, a_max, omega_max):
+    """``mass_point.mass_point_problem`` for qp1_bounds "reachable": the rows' heading-frame coefficients
+    (a, b) = gain [n . e_k, n . e_k_perp] (b negated), the nominal in each robot's heading frame y (N, 2) and the
+    rectangle's half-widths (N, 2) [a_max, max(omega_max |v|, a_max)]."""
+    m, n = i.shape[0], states.shape[0]
+    cos, sin = np.empty(n), np.empty(n)
+    y, half = np.empty((n, 2)), np.empty((n, 2))
+    for k in range(n):
+        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
+        cos[k], sin[k] = c, s
+        y[k, 0] = c * u_nominal[k, 0] + s * u_nominal[k, 1]
+        y[k, 1] = c * u_nominal[k, 1] - s * u_nominal[k, 0]
+        half[k, 0] = a_max
+        half[k, 1] = max(omega_max * abs(states[k, 2]), a_max)
+    a = np.empty((m, 2))
+    b = np.empty((m, 2))
+    for r in range(m):
+        nx, ny = normal[r, 0], normal[r, 1]
+        p, q = i[r], max(j[r], 0)
+        a0, a1 = _unicycle_row(nx, ny, cos[p], sin[p], 1.0, gain)
+        b0, b1 = _unicycle_row(nx, ny, cos[q], sin[q], 1.0, gain)
+        a[r, 0], a[r, 1], b[r, 0], b[r, 1] = a0, a1, -b0, -b1
+    return a, b, y, half
+
+
+@_jit
+def heading_to_world(states, y):
+    """``mass_point.to_world_frame``: y (N, 2) [along e_k, along e_k_perp] -> Cartesian (N, 2)."""
+    n = states.shape[0]
+    out = np.empty((n, 2))
+    for k in range(n):
+        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
+        out[k, 0] = c * y[k, 0] - s * y[k, 1]
+        out[k, 1] = s * y[k, 0] + c * y[k, 1]
+    return out
+
+
+@_jit
 def feedback_linearize(states, accel, singular_speed, dt, align_gain, align_tolerance):
     """``linearization.feedback_linearize``: (10) for |v| >= singular_speed, else (18)-(19)."""
     n = states.shape[0]
@@ -618,6 +656,7 @@ def warm_up() -> None:
     flags, box = np.ones(2, dtype=np.int32), np.zeros(4, dtype=np.int32)
     certify(rows_i, rows_j, a, b, h, np.ones(4), u.ravel(), lo.ravel(), hi.ravel(), flags, box, 1e-6, 2)
     feedback_linearize(states, u, 0.05, 0.02, 5.0, 0.1)
+    heading_to_world(states, reachable_qp1(rows_i, rows_j, normal, states, 0.8, u, 1.0, 6.0)[2])
     unicycle_step(states, u, 0.02, np.zeros((2, 4)), 0.5, 14)
 
 

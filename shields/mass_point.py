@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .barriers import BarrierRows, PairConstraints, double_integrator_constraints, unicycle_constraints
 from .config import ShieldConfig
 from .qp import QPResult, solve_cbf_qp
@@ -68,7 +69,9 @@ class MassPointProblem:
     states: np.ndarray | None  # (N, 4), set when x is in the heading frame
 
     def world(self, x: np.ndarray) -> np.ndarray:
-        return x if self.states is None else to_world_frame(self.states, x)
+        if self.states is None:
+            return x
+        return kernels.heading_to_world(self.states, x) if kernels.ENABLED else to_world_frame(self.states, x)
 
     @property
     def start(self) -> np.ndarray:
@@ -87,6 +90,11 @@ def mass_point_problem(
         return MassPointProblem(double_integrator_constraints(rows, alpha_h), u_nominal, -free, free, None)
     if states is None:
         raise ValueError(f"qp1_bounds={config.qp1_bounds!r} needs the robots' states")
+    if config.qp1_bounds == "reachable" and kernels.ENABLED:  # the same problem, one compiled pass
+        a, b, y, half = kernels.reachable_qp1(
+            rows.i, rows.j, rows.normal, states, rows.gain, u_nominal, config.a_max, config.omega_max
+        )
+        return MassPointProblem(PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_h), y, -half, half, states)
     half = reachable_half_widths(states, config)
     y = to_heading_frame(states, u_nominal)
     if config.qp1_bounds == "scaled":

@@ -63,6 +63,17 @@ def test_every_kernel_matches_its_numpy_reference(monkeypatch, seed):
     (lo_k, hi_k), (lo_n, hi_n) = both(monkeypatch, lambda: input_bounds(states, config))
     np.testing.assert_array_equal(lo_k, lo_n)
     np.testing.assert_array_equal(hi_k, hi_n)
+    from shields.mass_point import mass_point_problem
+
+    qp1_k, qp1_n = both(monkeypatch, lambda: mass_point_problem(rows_n, u, config, states))  # reachable QP1
+    for field in ("reference", "lo", "hi"):
+        np.testing.assert_allclose(getattr(qp1_k, field), getattr(qp1_n, field), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(qp1_k.cons.a, qp1_n.cons.a, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(qp1_k.cons.b[cons_n.j >= 0], qp1_n.cons.b[cons_n.j >= 0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(qp1_k.cons.c, qp1_n.cons.c, rtol=1e-12, atol=1e-12)
+    world_k, world_n = both(monkeypatch, lambda: qp1_n.world(qp1_n.reference))
+    np.testing.assert_allclose(world_k, world_n, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(world_n, u, rtol=1e-12, atol=1e-12)  # the heading frame's inverse
 
 
 def test_violation_kernel_is_the_largest_row_or_bound_violation_each_against_its_own_size():
