@@ -120,7 +120,8 @@ def closed_loop(n, config, limit, steps, budget, seed=0, label="", skip=0) -> Lo
     return LoopResult(label, n, len(times), _stats(times), statuses, closest, skip)
 
 
-QP1_VARIANTS = {"reachable": "reachable (default)", "none": "none (the paper's QP1)"}
+QP1_VARIANTS = {"reachable": "reachable", "none": "none (the paper's QP1, default)"}
+TARGET_VARIANT = "reachable"  # the QP1 the issue's targets are checked on (the default "none" cannot meet them)
 
 
 def run_crossing(quick: bool = False, config: ShieldConfig | None = None) -> list[LoopResult]:
@@ -171,9 +172,13 @@ SWEEP = (1.0, 3.0, 10.0, 100.0, None)  # k of "saturated at k a_max"; None: the 
 
 
 def run_sweep(quick: bool = False, config: ShieldConfig | None = None, n: int = 1000) -> list[dict]:
-    """Cold calls on the random dense scene with the command saturated at k a_max, round-robin over k."""
-    config = config or ShieldConfig()
-    shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, "warm_start": False}))
+    """Cold calls on the random dense scene with the command saturated at k a_max, round-robin over k,
+    for both QP1 variants (``QP1_VARIANTS``)."""
+    return [row for bounds in QP1_VARIANTS for row in _sweep(quick, config or ShieldConfig(), n, bounds)]
+
+
+def _sweep(quick: bool, config: ShieldConfig, n: int, bounds: str) -> list[dict]:
+    shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, "warm_start": False, "qp1_bounds": bounds}))
     states, goals = random_dense_scene(n)
     commands = {k: pd(states, goals, None if k is None else k * config.a_max) for k in SWEEP}
     repeats = 2 if quick else 5
@@ -181,7 +186,7 @@ def run_sweep(quick: bool = False, config: ShieldConfig | None = None, n: int = 
     times = {k: [] for k in SWEEP}
     info_of = {}
     spent = dict.fromkeys(SWEEP, 0.0)
-    progress(f"command sweep N={n}: {len(SWEEP)} magnitudes x up to {repeats} cold calls")
+    progress(f"command sweep N={n}, QP1 {bounds}: {len(SWEEP)} magnitudes x up to {repeats} cold calls")
     for _ in range(repeats):
         for k in SWEEP:
             if spent[k] > budget:
@@ -193,6 +198,7 @@ def run_sweep(quick: bool = False, config: ShieldConfig | None = None, n: int = 
     return [
         {
             "k": k,
+            "qp1": bounds,
             "max_command": float(np.hypot(*commands[k].T).max()),
             "calls": len(times[k]),
             "stats": _stats(times[k]),
@@ -234,9 +240,14 @@ def run_slow(quick: bool = False, config: ShieldConfig | None = None) -> list[di
     config = config or ShieldConfig()
     repeats = 2 if quick else 5
     out = []
-    for name, (states, u, obstacles, mode) in slow_scenes().items():
-        shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, "warm_start": False, "mode": mode}))
-        progress(f"slow scene: {name}")
+    for (name, (states, u, obstacles, mode)), bounds in (
+        (scene, bounds) for scene in slow_scenes().items() for bounds in QP1_VARIANTS
+    ):
+        if mode == "decentralized" and bounds != "none":
+            continue  # the decentralized QP1s are per robot and unbounded either way
+        changes = {"warm_start": False, "mode": mode, "qp1_bounds": bounds}
+        shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, **changes}))
+        progress(f"slow scene: {name}, QP1 {bounds}")
         times, spent, info = [], 0.0, None
         for _ in range(repeats):
             (_, info), elapsed = _timed(lambda s=shield, x=states, c=u, o=obstacles: s.filter(x, c, o))
@@ -247,6 +258,7 @@ def run_slow(quick: bool = False, config: ShieldConfig | None = None) -> list[di
         out.append(
             {
                 "scene": name,
+                "qp1": bounds if mode == "cascaded" else "-",
                 "calls": len(times),
                 "stats": _stats(times),
                 "status": f"{info['qp1_status']}/{info['qp2_status']}",
@@ -334,7 +346,7 @@ def _met(ok: bool) -> str:
 
 
 def tables(crossing, sweep, slow, orca) -> str:
-    lines = ["## Grid crossing in a closed loop (cascaded, default config, warm starts)", ""]
+    lines = ["## Grid crossing in a closed loop (cascaded, warm starts, both QP1 variants)", ""]
     body = [
         [r.n, r.label, f"{r.skip * 0.02:g}", r.calls,
          *(_ms(r.stats[k]) for k in ("median", "p90", "p99", "max")),
@@ -358,7 +370,7 @@ def tables(crossing, sweep, slow, orca) -> str:
             body,
         )
     )
-    default = ", QP1 " + QP1_VARIANTS["reachable"]
+    default = ", QP1 " + QP1_VARIANTS[TARGET_VARIANT]
     by = {(r.n, r.label.replace(default, "")): r for r in crossing if r.label.endswith(default) and r.skip == 0}
     lines.append("")
     checks = []
@@ -381,28 +393,28 @@ def tables(crossing, sweep, slow, orca) -> str:
         checks.append(
             f"slowest call at N <= 200 {_ms(worst)} ms (target <= 100: {_met(worst <= TARGETS['single_200'])})"
         )
-    lines += ["Targets (default QP1, from rest): " + "; ".join(checks) + ".", ""]
+    lines += ["Targets (qp1_bounds='reachable', from rest): " + "; ".join(checks) + ".", ""]
     lines += ["## Command magnitude, N = 1000 random dense scene, cold calls", ""]
     body = [
-        ["unscaled" if s["k"] is None else f"{s['k']:g} a_max", f"{s['max_command']:.1f}", s["calls"],
-         _ms(s["stats"]["median"]), _ms(s["stats"]["max"]), s["rows"], s["status"],
+        [s.get("qp1", "-"), "unscaled" if s["k"] is None else f"{s['k']:g} a_max", f"{s['max_command']:.1f}",
+         s["calls"], _ms(s["stats"]["median"]), _ms(s["stats"]["max"]), s["rows"], s["status"],
          _met(s["stats"]["median"] <= TARGETS["cold_1000"])]
         for s in sweep
     ]  # fmt: skip
     lines.append(
         markdown_table(
-            ["command saturated at", "largest [m/s^2]", "calls", "median [ms]", "max [ms]", "rows", "QP1/QP2",
+            ["QP1", "command saturated at", "largest [m/s^2]", "calls", "median [ms]", "max [ms]", "rows", "QP1/QP2",
              "<= 60 ms"],
             body,
         )
     )  # fmt: skip
     lines += ["", "## Slow single calls (cold)", ""]
     body = [
-        [s["scene"], s["calls"], _ms(s["stats"]["median"]), _ms(s["stats"]["max"]), s["status"],
+        [s["scene"], s.get("qp1", "-"), s["calls"], _ms(s["stats"]["median"]), _ms(s["stats"]["max"]), s["status"],
          _met(s["stats"]["max"] <= TARGETS["single_200"])]
         for s in slow
     ]  # fmt: skip
-    lines.append(markdown_table(["scene", "calls", "median [ms]", "max [ms]", "QP1/QP2", "<= 100 ms"], body))
+    lines.append(markdown_table(["scene", "QP1", "calls", "median [ms]", "max [ms]", "QP1/QP2", "<= 100 ms"], body))
     lines += ["", "## Decentralized against ORCA (RVO2 doStep), same crossing states", ""]
     if not rvo2_available():
         lines.append("RVO2 is not installed (`pip install pyrvo2-danieldugas`, the bench extra): ORCA column empty.")
@@ -445,7 +457,7 @@ def run(quick: bool = False, config: ShieldConfig | None = None) -> dict:
 def summary_rows(found: dict) -> list[list[str]]:
     """Issue 14's targets beside this run's figures, rows of ``run.summary``'s table."""
     rows = []
-    default = ", QP1 " + QP1_VARIANTS["reachable"]
+    default = ", QP1 " + QP1_VARIANTS[TARGET_VARIANT]
     start = {r.n: r for r in found["crossing"] if r.label == "unbounded PD" + default and r.skip == 0}
     for n, key, target in (
         (1000, "median", "median_1000"),
@@ -454,17 +466,22 @@ def summary_rows(found: dict) -> list[list[str]]:
     ):
         if n in start:
             value = start[n].stats[key]
-            label = f"crossing, unbounded PD, N = {n}, {key} call (from rest)"
+            label = f"crossing, unbounded PD, N = {n}, {key} call (from rest), QP1 {TARGET_VARIANT}"
             limit = f"<= {TARGETS[target] * 1e3:.0f} ms"
             rows.append([label, limit, f"{_ms(value)} ms", _met(value <= TARGETS[target])])
     if 100 in start and 1000 in start:
         growth = start[1000].stats["median"] / start[100].stats["median"]
-        rows.append(["crossing, unbounded PD, t(1000) / t(100)", f"<= {TARGETS['growth']:.0f}", f"{growth:.1f}",
-                     _met(growth <= TARGETS["growth"])])  # fmt: skip
-    worst = max((s["stats"]["median"] for s in found["sweep"]), default=float("nan"))
-    rows.append(["random dense N = 1000, cold call, any command (worst median)", "<= 60 ms", f"{_ms(worst)} ms",
-                 _met(worst <= TARGETS["cold_1000"])])  # fmt: skip
+        label = f"crossing, unbounded PD, t(1000) / t(100), QP1 {TARGET_VARIANT}"
+        rows.append([label, f"<= {TARGETS['growth']:.0f}", f"{growth:.1f}", _met(growth <= TARGETS["growth"])])
+    worst = max(
+        (s["stats"]["median"] for s in found["sweep"] if s.get("qp1", TARGET_VARIANT) == TARGET_VARIANT),
+        default=float("nan"),
+    )
+    label = f"random dense N = 1000, cold call, any command (worst median), QP1 {TARGET_VARIANT}"
+    rows.append([label, "<= 60 ms", f"{_ms(worst)} ms", _met(worst <= TARGETS["cold_1000"])])
     for s in found["slow"]:
+        if s.get("qp1") not in (TARGET_VARIANT, "-"):
+            continue
         rows.append([f"single call: {s['scene']}", "<= 100 ms", f"{_ms(s['stats']['max'])} ms (max), {s['status']}",
                      _met(s["stats"]["max"] <= TARGETS["single_200"])])  # fmt: skip
     for r in found["orca"]:

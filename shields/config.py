@@ -17,7 +17,7 @@ MODES = ("cascaded", "fl_qp2", "decentralized")
 BARRIER_TOLERANCE = 0.02  # [m] the barrier has units of distance
 DISTANCE_TOLERANCE = 0.01  # [m] a pair closer than D_s - this (or an obstacle overlap beyond it) is a violation
 BARRIERS = ("headway", "braking")
-QP1_BOUNDS = ("reachable", "scaled", "none")
+QP1_BOUNDS = ("none", "reachable", "scaled")
 
 
 @dataclass(frozen=True)
@@ -70,12 +70,13 @@ class ShieldConfig:
     """Start each call's QPs from the active sets of the shield's previous call (consecutive control steps of
     one swarm pose nearly the same QPs): the same optima in fewer daqp iterations. ``False``: every call is
     independent of the ones before. ``CascadedCBFShield.reset()`` forgets the sets (the envs call it on reset)."""
-    qp1_bounds: str = "reachable"
-    """What QP1 (16) may ask of a robot (mode "cascaded"). "reachable": QP1 keeps its answer in the robot's
-    reachable Cartesian acceleration set of (11), p_ddot = a e + v omega e_perp with |a| <= a_max, |omega| <=
-    omega_max (a rectangle a_max x max(omega_max |v|, a_max) in the heading frame); "scaled": the nominal is scaled
-    into that rectangle (direction kept), QP1 unbounded; "none": the paper's QP1, the raw nominal and no bound.
-    See ``shields.mass_point`` and README "Speed" for what each costs and changes."""
+    qp1_bounds: str = "none"
+    """What QP1 (16) may ask of a robot (mode "cascaded"). "none": the paper's QP1, the raw nominal and no bound;
+    "reachable": QP1 keeps its answer in the robot's reachable Cartesian acceleration set of (11), p_ddot = a e +
+    v omega e_perp with |a| <= a_max, |omega| <= omega_max (a rectangle a_max x max(omega_max |v|, a_max) in the
+    heading frame), so its cost no longer grows with the command's size; "scaled": the nominal is scaled into that
+    rectangle (direction kept), QP1 unbounded. "none" stays the default: with "reachable" the stress campaign's
+    worst episode left the sampled-data tolerances (README "Limits"). See ``shields.mass_point`` and README "Speed"."""
 
     def __post_init__(self) -> None:
         positive = {

@@ -44,15 +44,14 @@ def test_issue_14_tables_render_a_small_run():
     """The command-scale suite's pieces on tiny inputs: a closed-loop crossing, the sweep, the tables, the summary."""
     from benchmarks import command_scale
 
-    config = ShieldConfig()
+    config = ShieldConfig(qp1_bounds="reachable")
     crossing = [
-        command_scale.closed_loop(n, config, None, 3, 5.0, label="unbounded PD, QP1 reachable (default)")
-        for n in (100, 1000)
+        command_scale.closed_loop(n, config, None, 3, 5.0, label="unbounded PD, QP1 reachable") for n in (100, 1000)
     ]
     assert all(r.calls == 3 and np.isfinite(r.stats["median"]) for r in crossing)
     assert all(r.min_distance > config.safe_distance - 0.01 for r in crossing)
     sweep = command_scale.run_sweep(True, config, n=64)
-    assert [s["k"] for s in sweep] == list(command_scale.SWEEP)
+    assert [s["k"] for s in sweep] == list(command_scale.SWEEP) * len(command_scale.QP1_VARIANTS)
     found = {"crossing": crossing, "sweep": sweep, "slow": [], "orca": []}
     text = command_scale.tables(**found)
     assert "Grid crossing" in text and "Command magnitude" in text and "t(1000) / t(100)" in text

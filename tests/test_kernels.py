@@ -1,5 +1,7 @@
 """The compiled kernels (shields.kernels) against their numpy references, and the shield with and without them."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -65,7 +67,8 @@ def test_every_kernel_matches_its_numpy_reference(monkeypatch, seed):
     np.testing.assert_array_equal(hi_k, hi_n)
     from shields.mass_point import mass_point_problem
 
-    qp1_k, qp1_n = both(monkeypatch, lambda: mass_point_problem(rows_n, u, config, states))  # reachable QP1
+    reachable = dataclasses.replace(config, qp1_bounds="reachable")
+    qp1_k, qp1_n = both(monkeypatch, lambda: mass_point_problem(rows_n, u, reachable, states))
     for field in ("reference", "lo", "hi"):
         np.testing.assert_allclose(getattr(qp1_k, field), getattr(qp1_n, field), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(qp1_k.cons.a, qp1_n.cons.a, rtol=1e-12, atol=1e-12)

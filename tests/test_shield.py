@@ -547,7 +547,7 @@ def test_reachable_qp1_equals_a_generic_solver_on_the_same_problem(rng, n):
     import qpsolvers
 
     solver = "quadprog" if "quadprog" in qpsolvers.available_solvers else "clarabel"
-    config = ShieldConfig(warm_start=False)
+    config = ShieldConfig(warm_start=False, qp1_bounds="reachable")
     shield = CascadedCBFShield(config)
     compared = bounded = 0
     for _ in range(30):
@@ -577,7 +577,7 @@ def test_qp1_bounds_none_is_the_papers_unbounded_qp1():
     u_nominal = np.array([[-10.0, 0.0], [10.0, 0.0]])  # apart: no row binds
     _, paper = CascadedCBFShield(ShieldConfig(qp1_bounds="none")).filter(states, u_nominal)
     np.testing.assert_array_equal(paper["u_qp1"], u_nominal)
-    _, bounded = CascadedCBFShield(ShieldConfig()).filter(states, u_nominal)
+    _, bounded = CascadedCBFShield(ShieldConfig(qp1_bounds="reachable")).filter(states, u_nominal)
     np.testing.assert_allclose(bounded["u_qp1"], [[-1.0, 0.0], [1.0, 0.0]])
     with pytest.raises(ValueError, match="qp1_bounds"):
         ShieldConfig(qp1_bounds="box")
@@ -593,7 +593,7 @@ def test_pairs_beyond_their_reach_hold_for_every_admissible_input(rng):
 
     dropped = 0
     for alpha, p in ((1.0, 1), (0.5, 3)):
-        config = ShieldConfig(alpha=alpha, alpha_exponent=p)
+        config = ShieldConfig(alpha=alpha, alpha_exponent=p, qp1_bounds="reachable")
         shield = CascadedCBFShield(config)
         for _ in range(5):
             states = random_states(rng, 120, side=6.0)
@@ -623,7 +623,7 @@ def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monke
     from shields.mass_point import mass_point_problem
     from shields.unicycle import redundant
 
-    config = ShieldConfig(warm_start=False)
+    config = ShieldConfig(warm_start=False, qp1_bounds="reachable")
     shield = CascadedCBFShield(config)
     states = random_states(rng, 80, side=5.0, min_gap=0.4)
     states[:, 2] *= 0.5
@@ -682,7 +682,7 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
     from shields.mass_point import mass_point_problem
 
     solver = "quadprog" if "quadprog" in qpsolvers.available_solvers else "clarabel"
-    config = ShieldConfig()
+    config = ShieldConfig(qp1_bounds="reachable")  # its QP1s in the heading frame, with the box
     shield = CascadedCBFShield(config)
     for k in range(4):
         n = 25

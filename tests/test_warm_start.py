@@ -12,7 +12,7 @@ from shields import CascadedCBFShield, ShieldConfig, qp
 from shields.barriers import PairConstraints
 
 
-def _trajectory(name, n, steps, seed=0, qp1_bounds="reachable"):
+def _trajectory(name, n, steps, seed=0, qp1_bounds="none"):
     """States and unbounded PD nominals of a cascaded rollout: consecutive control steps."""
     config = ShieldConfig(warm_start=False, qp1_bounds=qp1_bounds)
     scenario = make_scenario(name, np.random.default_rng(seed), n)
