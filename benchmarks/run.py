@@ -5,6 +5,8 @@ solvers (every qpsolvers backend on QP1/QP2), profile (cProfile: N = 6, and N = 
 control loop), robotarium (vs the Robotarium unicycle barrier certificate, N = 6, 20, 100), sampled
 (the sampled-data rows against the paper's continuous-time rows, control loop, N = 6, 20, 100), scale
 (N = 10 ... 1000 at 1 robot / m^2, and modes.md: decentralized against centralized cascaded at N = 100 and 1000),
+command_scale (issue 14: the grid crossing under the unbounded PD, the command-magnitude sweep, slow single calls,
+decentralized against ORCA),
 env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6), vector_api
 (gym.make_vec's vector entry point vs SyncVectorEnv and the SB3 vector_env, 16 and 256 x 6). Then
 summary.md: the issue's targets beside the measured ratios. Tables go to stdout, progress to stderr.
@@ -20,6 +22,7 @@ import time
 from pathlib import Path
 
 from . import (
+    command_scale,
     env_throughput,
     profile_shield,
     robotarium,
@@ -42,6 +45,7 @@ SUITES = (
     "robotarium",
     "sampled",
     "scale",
+    "command_scale",
     "env_throughput",
     "vmas",
     "vector_api",
@@ -139,6 +143,8 @@ def summary(found: dict) -> str:
                 "yes" if ratio >= 1.0 else "**no**",
             ]
         )
+    if "command_scale" in found:
+        rows += command_scale.summary_rows(found["command_scale"])
     if not rows:
         return "No comparison suite ran."
     return "\n".join(
@@ -187,6 +193,10 @@ def main(argv: list[str] | None = None) -> None:
         found["scale"] = scale.run(quick)
         title = "Scale: N = 10 ... 1000 robots at 1 robot / m^2, per layer"
         write("scale.md", title, scale.table(found["scale"]), quick)
+    if "command_scale" in only:
+        title = "Issue 14: cost against the command's size and the crowd; decentralized against ORCA"
+        found["command_scale"] = command_scale.run(quick)
+        write("command_scale.md", title, command_scale.tables(**found["command_scale"]), quick)
     if "env_throughput" in only:
         progress("env_throughput: shielded billiard vs MPE2 simple_spread")
         found["env_throughput"] = env_throughput.run(*((300, 2) if quick else (2000, 5)))
@@ -200,7 +210,7 @@ def main(argv: list[str] | None = None) -> None:
         title = "Gymnasium's vector API: vector entry point vs SyncVectorEnv and the SB3 vector_env"
         write("vector_api.md", title, vector_api.table(vector_api.run(quick)), quick)
     if found:
-        write("summary.md", "Targets of issue 5 and this run's ratios", summary(found), quick)
+        write("summary.md", "Targets of issues 5, 7 and 14 and this run's figures", summary(found), quick)
     progress(f"done in {time.perf_counter() - start:.0f} s")
 
 

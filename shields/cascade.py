@@ -22,7 +22,7 @@ from .barriers import (
 from .config import MAX_MAGNITUDE, ShieldConfig
 from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
-from .mass_point import mass_point_qp
+from .mass_point import mass_point_problem, mass_point_qp
 from .qp import ActiveSetMemory, daqp_remembered, dense_when_warm, row_keys, solve_cbf_qp
 from .sampled import class_k_term, far_margin
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
@@ -65,6 +65,9 @@ def _checked(name: str, value, columns: int, n_rows: int | None = None, bound: f
 
 
 _PER_ROBOT = ("u_nominal", "u_qp1", "u_fl", "u_qp2", "intervention", "intervention_qp1")  # info arrays over robots
+# robot x obstacle rows from which only the obstacles within each robot's reach get rows (a k-d tree); below,
+# every robot is paired with every obstacle (a cached layout, cheaper than the tree for a few obstacles)
+OBSTACLE_TREE_FROM = 2_000
 SMALL_ROWS = 64  # fewer rows than this: each QP is one dense daqp problem (as in ``qp.solve_cbf_qp``)
 
 
@@ -118,34 +121,83 @@ class CascadedCBFShield:
         """
         return row_keys(rows.i, rows.j, n) if self.config.warm_start and len(rows) >= SMALL_ROWS else None
 
-    def interaction_radius(self, states: np.ndarray) -> float:
-        """Distance beyond which a pair row holds for every admissible input, so QP2 cannot need it.
+    def interaction_reach(self, states: np.ndarray) -> np.ndarray | None:
+        """Per-robot reach rho (N,) [m]: a robot pair farther apart than rho_i + rho_j has a row that holds for
+        every input QP2 (and the reachable QP1) may choose, so dropping it changes neither answer. None for the
+        braking barrier (no such bound is derived for (12)).
 
-        With S = 2 max|v|, the box moves a row's value by at most tau (2 a_max + omega_max S), and
-        h >= d - D_s - tau S, drift >= -S (headway barrier). The row's constant is alpha(h) (continuous
-        time), or with the sampled-data rows min(alpha(h'), h'/T_s - mu), h' = h - tau w_p (``shields.sampled``),
-        with mu at most ``sampled.far_margin`` beyond the first radius; the larger radius covers both.
+        Proof, for the headway barrier (14) and a pair row r = drift + alpha(h) + tau n . (p_ddot_i - p_ddot_j)
+        at distance d. Let S = |v_i| + |v_j| >= |dv|. Then h = d - D_s + tau n . dv >= d - D_s - tau S, and
+        drift = n . dv + tau (|dv|^2 - (n . dv)^2) / d >= -S. Inside QP2's box, p_ddot_k = a e_k + v_k omega e_k_perp
+        with |a| <= a_max, |omega| <= omega_max, so |n . p_ddot_k| <= sqrt(a_max^2 + (omega_max v_k)^2) <= A_k =
+        sqrt(a_max^2 + max(omega_max |v_k|, a_max)^2), which also bounds it on QP1's reachable rectangle
+        (``mass_point.reachable_half_widths``). Hence r >= -S + alpha(d - D_s - tau S) - tau (A_i + A_j), and with
+        alpha(x) = c x^p increasing, r >= 0 once d >= D_s + tau S + ((S + tau (A_i + A_j)) / c)^(1/p). As
+        (x + y)^(1/p) <= x^(1/p) + y^(1/p) for p >= 1 (equality at p = 1), that distance is at most rho_i + rho_j
+        with rho_k = D_s / 2 + tau |v_k| + ((|v_k| + tau A_k) / c)^(1/p). Only rows that hold for every input in
+        the box are dropped, so the QP restricted to the kept rows has the same feasible set and optimum
+        (as in ``unicycle.redundant``). The paper's unbounded QP1 (qp1_bounds "none" or "scaled") may still
+        violate a dropped row; QP2 enforces it.
+
+        With the sampled-data rows (``shields.sampled``) the row's constant is min(alpha(h'), h'/T_s - mu) with
+        h' = h - tau w, w = 2 |w_p| for a pair (|w_p| for an obstacle). The same argument then needs h' >= the
+        alpha part above and h' >= T_s (S + tau (A_i + A_j) + mu); with mu <= mu_bar for every pair beyond the
+        reach (``sampled.far_margin`` at the smallest alpha-reach, mu falling with the gap), each robot adds
+        tau |w_p| and takes the larger of its alpha part and T_s (|v_k| + tau A_k + mu_bar).
         """
         cfg = self.config
         if cfg.barrier != "headway":
-            return float("inf")
-        top = float(np.max(np.abs(states[:, 2]), initial=0.0))
-        speed = 2 * top
-        reach = cfg.headway * (2 * cfg.a_max + cfg.omega_max * speed)  # what the box can take from a row
-        need = ((speed + reach) / cfg.alpha) ** (1 / cfg.alpha_exponent)
+            return None
+        speed = np.abs(states[:, 2])
+        lateral = np.maximum(cfg.omega_max * speed, cfg.a_max)
+        reach = np.sqrt(cfg.a_max**2 + lateral**2)
+        need = ((speed + cfg.headway * reach) / cfg.alpha) ** (1 / cfg.alpha_exponent)
         if not cfg.sampled_data:
-            return cfg.safe_distance + cfg.headway * speed + need
-        shift = cfg.safe_distance + cfg.headway * speed + 2 * cfg.headway * math.hypot(*cfg.disturbance[:2])
-        radius = shift + need
-        return max(radius, shift + cfg.dt * (speed + reach + far_margin(radius, top, cfg)))
+            return cfg.safe_distance / 2 + cfg.headway * speed + need
+        base = cfg.safe_distance / 2 + cfg.headway * (speed + math.hypot(*cfg.disturbance[:2]))
+        mu_bar = far_margin(float((base + need).min(initial=cfg.safe_distance)), float(speed.max(initial=0.0)), cfg)
+        return base + np.maximum(need, cfg.dt * (speed + cfg.headway * reach + mu_bar))
+
+    def interaction_radius(self, states: np.ndarray) -> float:
+        """Distance beyond which every pair row holds for every admissible input: 2 max_k rho_k
+        (``interaction_reach``), inf for the braking barrier."""
+        reach = self.interaction_reach(states)
+        return float("inf") if reach is None else 2 * float(reach.max(initial=0.0))
+
+    def _near_obstacles(self, states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray):
+        """(robot, obstacle) index pairs (robot-major, as the full layout) within rho_i + r of each other.
+
+        A farther obstacle row holds for every admissible input: ``interaction_reach``'s argument with the
+        obstacle at rest (S = |v_i|, A_j = 0) and D_s / 2 + r in place of D_s / 2 + rho_j.
+        """
+        from scipy.spatial import cKDTree
+
+        limit = float(reach.max(initial=0.0) + obstacles[:, 2].max(initial=0.0))
+        near = cKDTree(states[:, :2]).sparse_distance_matrix(
+            cKDTree(obstacles[:, :2]), limit, output_type="ndarray"
+        )  # (K,) records i, j, v
+        robot, obstacle, dist = near["i"].astype(np.intp), near["j"].astype(np.intp), near["v"]
+        keep = dist <= reach[robot] + obstacles[obstacle, 2]
+        robot, obstacle = robot[keep], obstacle[keep]
+        order = np.argsort(robot * obstacles.shape[0] + obstacle, kind="stable")
+        return robot[order], obstacle[order]
 
     def _rows(self, states: np.ndarray, obstacles: np.ndarray | None, n_swarms: int = 1, obstacle_pairs=None):
         cfg = self.config
         dense = states.shape[0] // n_swarms < cfg.dense_below
-        radius = None if dense else self.interaction_radius(states)
+        reach = None if dense else self.interaction_reach(states)
+        many_obstacles = obstacles is not None and states.shape[0] * obstacles.shape[0] >= OBSTACLE_TREE_FROM
+        if obstacle_pairs is None and many_obstacles and cfg.barrier == "headway":
+            obstacle_pairs = self._near_obstacles(states, obstacles, self.interaction_reach(states))
+        radius = None if reach is None else 2 * float(reach.max(initial=0.0))
         if radius is not None and cfg.mode == "decentralized":
             radius = min(radius, cfg.communication_radius)
         i, j = candidate_pairs(states[:, :2], radius, cfg.dense_below, n_swarms)
+        if reach is not None and i.shape[0]:  # each pair's own reach (the k-d tree searched the largest)
+            d = states[i, :2] - states[j, :2]
+            keep = d[:, 0] ** 2 + d[:, 1] ** 2 <= (reach[i] + reach[j]) ** 2
+            if not keep.all():
+                i, j = i[keep], j[keep]
         if cfg.barrier == "headway":
             return headway_rows_of_states(states, i, j, obstacles, cfg.safe_distance, cfg.headway, obstacle_pairs)
         positions, velocities = cartesian(states)
@@ -272,7 +324,7 @@ class CascadedCBFShield:
         keys = self._keys(rows, n)
         if cfg.mode == "cascaded":
             memory = self._memory[0] if keys is not None else None
-            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=memory, keys=keys, alpha_values=alpha_h)
+            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=memory, keys=keys, states=states, alpha_values=alpha_h)
             u_qp1 = u_nominal if qp1.x is None else qp1.x
             qp1_status, qp1_slack = qp1.status, qp1.max_slack
         else:
@@ -312,14 +364,19 @@ class CascadedCBFShield:
         u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
         if cfg.mode == "cascaded":
             qp1_status = "optimal"
-            a = rows.gain * rows.normal
-            if kernels.any_violated(rows.i, rows.j, a, -a, c, u_nominal):
-                ones, low, high = _unbounded(n)
-                x = daqp_remembered(rows.i, rows.j, a, -a, c, ones, u_nominal.ravel(), low, high, n, memory1, keys)
+            problem = mass_point_problem(rows, u_nominal, cfg, states, alpha_h)
+            start = problem.start
+            u_qp1 = problem.world(start)
+            a, b = problem.cons.a, problem.cons.b
+            if kernels.any_violated(rows.i, rows.j, a, b, c, start):
+                ones = _unbounded(n)[0]
+                low, high = problem.lo.ravel(), problem.hi.ravel()
+                r = problem.reference.ravel()
+                x = daqp_remembered(rows.i, rows.j, a, b, c, ones, r, low, high, n, memory1, keys)
                 if x is not None:
-                    u_qp1 = x.reshape(n, 2)
+                    u_qp1 = problem.world(x.reshape(n, 2))
                 else:  # the rest of the ladder, as the generic path walks it
-                    qp1 = mass_point_qp(rows, u_nominal, cfg, exact_failed=True, alpha_values=alpha_h)
+                    qp1 = mass_point_qp(rows, u_nominal, cfg, exact_failed=True, states=states, alpha_values=alpha_h)
                     u_qp1 = u_nominal if qp1.x is None else qp1.x
                     qp1_status, qp1_slack = qp1.status, qp1.max_slack
         t_qp1 = time.perf_counter()

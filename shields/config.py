@@ -52,6 +52,9 @@ def _caller_level() -> int:
     return level
 
 
+QP1_BOUNDS = ("none", "reachable", "scaled")
+
+
 @dataclass(frozen=True)
 class ShieldConfig:
     """Physical limits, barrier parameters and solver choice of the shield.
@@ -84,6 +87,7 @@ class ShieldConfig:
     warm_start            -          start each call's QPs from the previous call's active sets
     sampled_data          -          rows that hold between samples (``shields.sampled``)
     disturbance_bound     m/s, m/s^2, rad/s   |w| on [x_dot, y_dot, v_dot, phi_dot] the rows cover
+    qp1_bounds            -          "none" (the paper's QP1), "reachable" or "scaled" (``shields.mass_point``)
     ====================  =========  ==================================================================
     """
 
@@ -136,6 +140,13 @@ class ShieldConfig:
     disturbance_bound: float | tuple[float, float, float, float] = 0.0
     """Declared bound of an additive disturbance w on x_dot (Remark 5), |w| <= [w_x, w_y (m/s), w_v (m/s^2),
     w_phi (rad/s)] componentwise; one number applies to all four. The sampled-data rows then also cover it."""
+    qp1_bounds: str = "none"
+    """What QP1 (16) may ask of a robot (mode "cascaded"). "none": the paper's QP1, the raw nominal and no bound;
+    "reachable": QP1 keeps its answer in the robot's reachable Cartesian acceleration set of (11), p_ddot = a e +
+    v omega e_perp with |a| <= a_max, |omega| <= omega_max (a rectangle a_max x max(omega_max |v|, a_max) in the
+    heading frame), so its cost no longer grows with the command's size; "scaled": the nominal is scaled into that
+    rectangle (direction kept), QP1 unbounded. "none" stays the default: with "reachable" the stress campaign's
+    worst episode left the sampled-data tolerances (README "Limits"). See ``shields.mass_point`` and README "Speed"."""
 
     def __post_init__(self) -> None:
         positive = {
@@ -183,6 +194,8 @@ class ShieldConfig:
                 f"[{1 / MAX_MAGNITUDE:g}, {MAX_MAGNITUDE:g}], got {self.H!r:.80}"
             )
         object.__setattr__(self, "H", tuple(float(w) for w in H))  # a copy: the caller's list stays theirs
+        if not isinstance(self.qp1_bounds, str) or self.qp1_bounds not in QP1_BOUNDS:
+            raise ValueError(f"ShieldConfig.qp1_bounds must be one of {QP1_BOUNDS}, got {self.qp1_bounds!r}")
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"ShieldConfig.warm_start must be True or False, got {self.warm_start!r}")
         if not isinstance(self.dense_below, int) or self.dense_below < 2:

@@ -46,3 +46,21 @@ def test_sampled_cost_times_both_variants_on_the_same_windows(pool):
     assert [r.variant for r in results] == [label for label, _ in sampled_cost.VARIANTS]
     assert all(r.calls == calls and 0 < r.median <= r.p90 <= r.p99 for r in results)
     assert "median vs continuous" in sampled_cost.table(results)
+
+
+def test_issue_14_tables_render_a_small_run():
+    """The command-scale suite's pieces on tiny inputs: a closed-loop crossing, the sweep, the tables, the summary."""
+    from benchmarks import command_scale
+
+    config = ShieldConfig(qp1_bounds="reachable")
+    crossing = [
+        command_scale.closed_loop(n, config, None, 3, 5.0, label="unbounded PD, QP1 reachable") for n in (100, 1000)
+    ]
+    assert all(r.calls == 3 and np.isfinite(r.stats["median"]) for r in crossing)
+    assert all(r.min_distance > config.safe_distance - 0.01 for r in crossing)
+    sweep = command_scale.run_sweep(True, config, n=64)
+    assert [s["k"] for s in sweep] == list(command_scale.SWEEP) * len(command_scale.QP1_VARIANTS)
+    found = {"crossing": crossing, "sweep": sweep, "slow": [], "orca": []}
+    text = command_scale.tables(**found)
+    assert "Grid crossing" in text and "Command magnitude" in text and "t(1000) / t(100)" in text
+    assert "random dense N = 1000" in run.summary({"command_scale": found})

@@ -113,7 +113,7 @@ def test_output_equals_reference_when_no_constraint_is_active(config):
 def test_backends_agree_with_the_default_per_layer(rng, solver):
     import qpsolvers
 
-    from shields.mass_point import mass_point_qp
+    from shields.mass_point import mass_point_problem, mass_point_qp
     from shields.unicycle import unicycle_qp
 
     if solver not in qpsolvers.available_solvers:
@@ -129,7 +129,14 @@ def test_backends_agree_with_the_default_per_layer(rng, solver):
         rows = shield._rows(states, None)
         _, info = shield.filter(states, u_nominal)
         for layer, ref, a, b in [
-            ("qp1", u_nominal, mass_point_qp(rows, u_nominal, base), mass_point_qp(rows, u_nominal, other)),
+            (
+                "qp1",
+                mass_point_problem(rows, u_nominal, base, states).world(
+                    mass_point_problem(rows, u_nominal, base, states).reference
+                ),
+                mass_point_qp(rows, u_nominal, base, states=states),
+                mass_point_qp(rows, u_nominal, other, states=states),
+            ),
             (
                 "qp2",
                 info["u_fl"],
@@ -401,32 +408,36 @@ def test_validation_accepts_huge_finite_values_whose_sum_overflows():
 
 def _layer_problems(shield, states, u_nominal, cull=False):
     """QP1 and QP2 of one filter call as (constraints, reference, lb, ub); QP2 culled as the shield does."""
-    from shields.barriers import double_integrator_constraints, unicycle_constraints
+    from shields.barriers import unicycle_constraints
+    from shields.mass_point import mass_point_problem
     from shields.unicycle import drop_redundant, input_bounds
 
-    config, n = shield.config, states.shape[0]
+    config = shield.config
     rows = shield._rows(states, None)
     alpha_h = class_k_term(rows, states, config)  # the shield's own rows
     lo, hi = input_bounds(states, config)
-    free = np.full((n, 2), np.inf)
+    qp1 = mass_point_problem(rows, u_nominal, config, states)
     qp2 = unicycle_constraints(rows, states, alpha_h)
     u_fl = shield.filter(states, u_nominal)[1]["u_fl"]
     return {
-        "qp1": (double_integrator_constraints(rows, alpha_h), u_nominal, -free, free),
+        "qp1": (qp1.cons, qp1.reference, qp1.lo, qp1.hi),
         "qp2": (drop_redundant(qp2, lo, hi) if cull else qp2, u_fl, lo, hi),
     }
 
 
+@pytest.mark.parametrize("qp1_bounds", ["reachable", "none"])
 @pytest.mark.parametrize("n", [25, 40])
-def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
-    """Many rows: warm-started daqp rounds over the violated rows give the full QP's answer (quadprog, every row)."""
+def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n, qp1_bounds):
+    """Many rows: warm-started daqp rounds over the violated rows give the full QP's answer (quadprog, every row),
+    for QP1 in the heading frame with its reachable box and for the paper's unbounded QP1. (After the reachable
+    QP1, QP2 seldom has the many violated rows this test needs: its QP2s come from the unbounded QP1.)"""
     import qpsolvers
 
     from shields.qp import solve_cbf_qp
 
     if "quadprog" not in qpsolvers.available_solvers:
         pytest.skip("quadprog (an exact active-set reference) not installed")
-    config = ShieldConfig()
+    config = ShieldConfig(qp1_bounds=qp1_bounds)
     shield = CascadedCBFShield(config)
     compared = {"qp1": 0, "qp2": 0}
     for _ in range(40):
@@ -434,6 +445,8 @@ def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
         u_nominal = 2.0 * (states[:, :2].mean(0) - states[:, :2])
         problems = _layer_problems(shield, states, u_nominal)
         for layer, (cons, ref, lb, ub) in problems.items():
+            if layer == "qp2" and qp1_bounds != "none":
+                continue
             if compared[layer] == 4 or (cons.residual(np.clip(ref, lb, ub)) < 0).sum() <= 10:
                 continue  # constraint generation needs >= 64 rows (all pairs: 300+) and some violated
             full = solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "quadprog", 1e6, all_rows_below=10**9)
@@ -445,7 +458,7 @@ def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n):
             assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full), layer
             np.testing.assert_allclose(ours.x, full.x, atol=1e-6, err_msg=layer)
             compared[layer] += 1
-    assert compared == {"qp1": 4, "qp2": 4}
+    assert compared == {"qp1": 4, "qp2": 4 if qp1_bounds == "none" else 0}
 
 
 def test_independent_clusters_solved_apart_give_the_full_qp(rng):
@@ -507,3 +520,204 @@ def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkey
     assert cons.residual(ours.x).min() >= -1e-6 * (1 + np.abs(cons.c).max())
     f_ours, f_full = (0.5 * np.sum((x - u_nominal) ** 2) for x in (ours.x, full.x))
     assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full)
+
+
+# --- issue 14: QP1 bounded by the reachable set, per-pair interaction reach -------------------
+
+
+def _reachable_qp1_reference(states, u_nominal, rows, config, solver):
+    """QP1 with its reachable rectangle, posed independently in the world frame: the CBF rows and, per robot,
+    -a_max <= e . u <= a_max and -w <= e_perp . u <= w, w = max(omega_max |v|, a_max); one generic solve."""
+    import qpsolvers
+
+    from shields.barriers import double_integrator_matrix
+
+    n = states.shape[0]
+    A = double_integrator_matrix(rows, n)  # (M, 2N)
+    c = rows.drift + config.alpha_fn(rows.h)
+    e = np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3])))
+    e_perp = np.column_stack((-e[:, 1], e[:, 0]))
+    width = np.maximum(config.omega_max * np.abs(states[:, 2]), config.a_max)
+    box = np.zeros((4 * n, 2 * n))
+    limit = np.empty(4 * n)
+    for k in range(n):
+        for r, (direction, half) in enumerate(((e[k], config.a_max), (e_perp[k], width[k]))):
+            box[4 * k + 2 * r, 2 * k : 2 * k + 2] = direction
+            box[4 * k + 2 * r + 1, 2 * k : 2 * k + 2] = -direction
+            limit[4 * k + 2 * r : 4 * k + 2 * r + 2] = half
+    G = np.vstack((-A, box))  # G u <= h
+    h = np.concatenate((c, limit))
+    return qpsolvers.solve_qp(np.eye(2 * n), -u_nominal.ravel(), G, h, solver=solver)
+
+
+@pytest.mark.parametrize("n", [6, 30])
+def test_reachable_qp1_equals_a_generic_solver_on_the_same_problem(rng, n):
+    """The shield's QP1 (heading-frame box; N = 6: the small path's dense daqp, N = 30: constraint generation)
+    equals quadprog (else clarabel) on the same QP written in the world frame with the box as rows."""
+    import qpsolvers
+
+    solver = "quadprog" if "quadprog" in qpsolvers.available_solvers else "clarabel"
+    config = ShieldConfig(warm_start=False, qp1_bounds="reachable")
+    shield = CascadedCBFShield(config)
+    compared = bounded = 0
+    for _ in range(30):
+        states = random_states(rng, n, side=0.35 * np.sqrt(n) + 0.5, min_gap=0.35)
+        u_nominal = 4.0 * (states[:, :2].mean(0) - states[:, :2])  # up to several a_max: the box binds
+        _, info = shield.filter(states, u_nominal)
+        if info["qp1_status"] != "optimal":
+            continue
+        x = _reachable_qp1_reference(states, u_nominal, shield._rows(states, None), config, solver)
+        if x is None:
+            continue
+        np.testing.assert_allclose(info["u_qp1"].ravel(), x, atol=1e-4)
+        y = np.abs(np.column_stack([np.einsum("ij,ij->i", info["u_qp1"], d) for d in (
+            np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3]))),
+            np.column_stack((-np.sin(states[:, 3]), np.cos(states[:, 3]))),
+        )]))  # fmt: skip
+        assert (y[:, 0] <= config.a_max + 1e-6).all()
+        bounded += bool(np.isclose(y[:, 0], config.a_max).any())
+        compared += 1
+    assert compared >= 10 and bounded >= 5, (compared, bounded)
+
+
+def test_qp1_bounds_none_is_the_papers_unbounded_qp1():
+    """qp1_bounds="none": QP1 is (16) as printed, no bound, so a 10 a_max command passes it unchanged; the
+    reachable QP1 clips it into the robot's rectangle (a_max along its heading)."""
+    states = np.array([[0.0, 0.0, 0.0, 0.0], [5.0, 5.0, 0.0, 0.0]])
+    u_nominal = np.array([[-10.0, 0.0], [10.0, 0.0]])  # apart: no row binds
+    _, paper = CascadedCBFShield(ShieldConfig(qp1_bounds="none")).filter(states, u_nominal)
+    np.testing.assert_array_equal(paper["u_qp1"], u_nominal)
+    _, bounded = CascadedCBFShield(ShieldConfig(qp1_bounds="reachable")).filter(states, u_nominal)
+    np.testing.assert_allclose(bounded["u_qp1"], [[-1.0, 0.0], [1.0, 0.0]])
+    with pytest.raises(ValueError, match="qp1_bounds"):
+        ShieldConfig(qp1_bounds="box")
+
+
+def test_pairs_beyond_their_reach_hold_for_every_admissible_input(rng):
+    """A pair farther apart than rho_i + rho_j (``interaction_reach``) gives a row that holds for every input in
+    QP2's box and in QP1's reachable rectangle (exact worst case over the box, ``unicycle.redundant``); some
+    pairs are that far, so the test sees dropped rows."""
+    from shields.barriers import unicycle_constraints
+    from shields.mass_point import mass_point_problem
+    from shields.unicycle import redundant
+
+    dropped = 0
+    for alpha, p in ((1.0, 1), (0.5, 3)):
+        config = ShieldConfig(alpha=alpha, alpha_exponent=p, qp1_bounds="reachable")
+        shield = CascadedCBFShield(config)
+        for _ in range(5):
+            states = random_states(rng, 120, side=6.0)
+            states[:, 2] *= rng.choice([0.0, 0.1, 1.0], 120)  # robots at rest, slow and at speed together
+            i, j = np.triu_indices(120, k=1)
+            p_, v_ = cartesian(states)
+            rows = headway_rows(p_, v_, i, j, None, config.safe_distance, config.headway)
+            reach = shield.interaction_reach(states)
+            far = np.hypot(*(states[i, :2] - states[j, :2]).T) > reach[i] + reach[j]
+            lo, hi = input_bounds(states, config)
+            assert redundant(unicycle_constraints(rows, states, config.alpha_fn(rows.h)), lo, hi)[far].all()
+            qp1 = mass_point_problem(rows, np.zeros((120, 2)), config, states)
+            assert redundant(qp1.cons, qp1.lo, qp1.hi)[far].all()
+            dropped += int(far.sum())
+            # the shield's own rows keep every pair within reach
+            built = shield._rows(states, None)
+            kept = set(zip(built.i.tolist(), built.j.tolist(), strict=True))
+            assert all((a, b) in kept for a, b in zip(i[~far].tolist(), j[~far].tolist(), strict=True))
+    assert dropped > 1000
+
+
+def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monkeypatch):
+    """With many obstacles only those within rho_i + r of robot i get rows (a k-d tree); every (robot, obstacle)
+    row left out holds for every input in QP2's box and QP1's rectangle, and the filter's answer is that of the
+    full set of rows."""
+    from shields.barriers import unicycle_constraints
+    from shields.mass_point import mass_point_problem
+    from shields.unicycle import redundant
+
+    config = ShieldConfig(warm_start=False, qp1_bounds="reachable")
+    shield = CascadedCBFShield(config)
+    states = random_states(rng, 80, side=5.0, min_gap=0.4)
+    states[:, 2] *= 0.5
+    obstacles = np.column_stack([rng.uniform(-7.0, 7.0, (400, 2)), rng.uniform(0.0, 0.1, 400)])
+    gap = np.hypot(*(states[None, :, :2] - obstacles[:, None, :2]).transpose(2, 0, 1)) - obstacles[:, 2:3]
+    obstacles = obstacles[gap.min(axis=1) > 0.3]
+    m = obstacles.shape[0]
+    robot, obstacle = shield._near_obstacles(states, obstacles, shield.interaction_reach(states))
+    kept = np.zeros((80, m), dtype=bool)
+    kept[robot, obstacle] = True
+    assert 0 < kept.sum() < kept.size // 4
+    p, v = cartesian(states)
+    none = np.zeros(0, dtype=int)
+    rows = headway_rows(p, v, none, none, obstacles, config.safe_distance, config.headway)  # robot-major
+    far = ~kept.ravel()
+    lo, hi = input_bounds(states, config)
+    assert redundant(unicycle_constraints(rows, states, config.alpha_fn(rows.h)), lo, hi)[far].all()
+    qp1 = mass_point_problem(rows, np.zeros((80, 2)), config, states)
+    assert redundant(qp1.cons, qp1.lo, qp1.hi)[far].all()
+    u_nominal = 3.0 * rng.uniform(-1.0, 1.0, (80, 2))
+    u, info = shield.filter(states, u_nominal, obstacles)
+    assert len(info["barrier_values"]) < len(shield._rows(states, None)) + 80 * m
+    from shields import cascade
+
+    monkeypatch.setattr(cascade, "OBSTACLE_TREE_FROM", 10**9)  # no k-d tree: every robot x every obstacle
+    full = CascadedCBFShield(dataclasses.replace(config, dense_below=10**6))  # and every pair
+    u_full, info_full = full.filter(states, u_nominal, obstacles)
+    assert len(info_full["barrier_values"]) == 80 * 79 // 2 + 80 * m
+    assert info["qp2_status"] == info_full["qp2_status"] == "optimal"
+    np.testing.assert_allclose(u, u_full, atol=1e-5)
+
+
+def test_coincident_crowd_relaxes_instead_of_braking():
+    """A crowd on one point poses infeasible QPs (every pair row asks for the same separation); the relaxed rung
+    is always feasible, so each layer ends "relaxed" (slack reported), never "failed" with braking."""
+    rng = np.random.default_rng(7)
+    n = 120
+    states = np.column_stack([np.zeros((n, 3)), rng.uniform(-np.pi, np.pi, n)])
+    u_nominal = rng.uniform(-5.0, 5.0, (n, 2)) - 1.5 * states[:, :2]
+    config = ShieldConfig(warm_start=False)
+    for bounds in ("reachable", "none"):
+        u, info = CascadedCBFShield(dataclasses.replace(config, qp1_bounds=bounds)).filter(states, u_nominal)
+        assert info["qp2_status"] == "relaxed" and not info["braking_fallback"], bounds
+        assert info["qp1_status"] in ("optimal", "relaxed") and np.isfinite(info["qp2_slack"]), bounds
+        lo, hi = input_bounds(states, config)
+        assert np.isfinite(u).all() and (u >= lo - 1e-9).all() and (u <= hi + 1e-9).all()
+
+
+def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
+    """``qp.relaxed_newton`` (the generic path's relaxed rung, over the inputs only) gives the optimum of the
+    relaxed QP with one slack per row, solved by quadprog (else clarabel), on infeasible QP1s and QP2s."""
+    import qpsolvers
+
+    from shields import qp
+    from shields.barriers import unicycle_constraints
+    from shields.mass_point import mass_point_problem
+
+    solver = "quadprog" if "quadprog" in qpsolvers.available_solvers else "clarabel"
+    config = ShieldConfig(qp1_bounds="reachable")  # its QP1s in the heading frame, with the box
+    shield = CascadedCBFShield(config)
+    for k in range(4):
+        n = 25
+        states = np.column_stack([rng.normal(0.0, 0.02, (n, 2)), rng.uniform(-0.3, 0.3, n), rng.uniform(-3, 3, n)])
+        u_nominal = rng.uniform(-3.0, 3.0, (n, 2))
+        rows = shield._rows(states, None)
+        if k % 2:
+            problem = mass_point_problem(rows, u_nominal, config, states)
+            cons, ref, lo, hi, w = problem.cons, problem.reference, problem.lo, problem.hi, np.ones((n, 2))
+        else:
+            cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+            (lo, hi), ref, w = input_bounds(states, config), u_nominal, np.ones((n, 2))
+        ours = qp.relaxed_newton(cons, w, ref, lo, hi, config.relax_penalty)
+        assert ours is not None
+        A = cons.dense(n_robots=n)
+        theirs = qp._solve_matrix(
+            A, cons.c, w.ravel(), ref.ravel(), lo.ravel(), hi.ravel(), solver, config.relax_penalty
+        )
+        assert theirs is not None
+
+        def cost(x, w=w, ref=ref, A=A, c=cons.c):
+            return 0.5 * np.sum(w.ravel() * (x - ref.ravel()) ** 2) + 0.5 * config.relax_penalty * np.sum(
+                np.minimum(0.0, A @ x + c) ** 2
+            )
+
+        assert cons.residual(np.clip(ref, lo, hi)).min() < -0.1  # infeasible enough to need slack
+        assert cost(ours.ravel()) <= cost(theirs) * (1 + 1e-7) + 1e-9
+        np.testing.assert_allclose(ours.ravel(), theirs, atol=1e-4)
