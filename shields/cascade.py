@@ -143,7 +143,9 @@ class CascadedCBFShield:
         h' = h - tau w, w = 2 |w_p| for a pair (|w_p| for an obstacle). The same argument then needs h' >= the
         alpha part above and h' >= T_s (S + tau (A_i + A_j) + mu); with mu <= mu_bar for every pair beyond the
         reach (``sampled.far_margin`` at the smallest alpha-reach, mu falling with the gap), each robot adds
-        tau |w_p| and takes the larger of its alpha part and T_s (|v_k| + tau A_k + mu_bar).
+        tau |w_p| and takes the larger of its alpha part and T_s (|v_k| + tau A_k + mu_bar). A reach rho is kept
+        only when ``far_margin`` at min(rho) is at most the mu_bar it was built with (then every row beyond it is
+        covered); a few such steps tighten mu_bar from its value at the smallest alpha-reach.
         """
         cfg = self.config
         if cfg.barrier != "headway":
@@ -155,8 +157,23 @@ class CascadedCBFShield:
         if not cfg.sampled_data:
             return cfg.safe_distance / 2 + cfg.headway * speed + need
         base = cfg.safe_distance / 2 + cfg.headway * (speed + math.hypot(*cfg.disturbance[:2]))
-        mu_bar = far_margin(float((base + need).min(initial=cfg.safe_distance)), float(speed.max(initial=0.0)), cfg)
-        return base + np.maximum(need, cfg.dt * (speed + cfg.headway * reach + mu_bar))
+        top = float(speed.max(initial=0.0))
+
+        def bound(distance: float) -> float:  # mu_bar for rows at least ``distance`` apart
+            return far_margin(distance, top, cfg)
+
+        def reach_for(mu_bar: float) -> np.ndarray:
+            return base + np.maximum(need, cfg.dt * (speed + cfg.headway * reach + mu_bar))
+
+        mu_bar = bound(float((base + need).min(initial=cfg.safe_distance)))  # every row beyond is at least this far
+        rho = reach_for(mu_bar)
+        for _ in range(3):  # tighten: rows beyond a reach are at least min(rho) apart, where mu is smaller
+            tighter = bound(float(rho.min(initial=cfg.safe_distance)))
+            candidate = reach_for(tighter)
+            if bound(float(candidate.min(initial=cfg.safe_distance))) > tighter:
+                break  # the smaller reach would let closer rows through than ``tighter`` covers
+            rho, mu_bar = candidate, tighter
+        return rho
 
     def interaction_radius(self, states: np.ndarray) -> float:
         """Distance beyond which every pair row holds for every admissible input: 2 max_k rho_k

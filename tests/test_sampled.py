@@ -193,3 +193,27 @@ def test_forty_robot_random_scene_with_flipping_commands_stays_out(mode):
     episode = run_episode(config, "sideways", 3.0, states, 40, rng, substeps=5)
     assert episode.exact_steps == episode.steps
     assert episode.min_pair_gap >= -DISTANCE_TOLERANCE, episode
+
+
+def test_rows_beyond_the_interaction_reach_hold_for_every_input_with_the_sampled_constant(rng):
+    """With a large alpha and a long dt the sampled term (h/T_s - mu), not alpha(h), decides how far a row can
+    bind: every pair beyond rho_i + rho_j (and every obstacle beyond rho_i + r) must still be redundant."""
+    from shields.barriers import cartesian
+    from shields.unicycle import redundant
+
+    config = ShieldConfig(alpha=10.0, dt=0.1, alpha_exponent=1)
+    shield = CascadedCBFShield(config)
+    far_rows = 0
+    for _ in range(5):
+        xy = rng.uniform(-20, 20, (120, 2))  # room beyond the (long, at dt = 0.1) reach
+        v = rng.uniform(-1, 1, 120) * rng.choice([0.0, 1.0], 120)
+        states = np.column_stack((xy, v, rng.uniform(-3, 3, 120)))
+        i, j = np.triu_indices(120, k=1)
+        rows = headway_rows(*cartesian(states), i, j, None, config.safe_distance, config.headway)
+        reach = shield.interaction_reach(states)
+        far = np.hypot(*(states[i, :2] - states[j, :2]).T) > reach[i] + reach[j]
+        lo, hi = input_bounds(states, config)
+        cons = unicycle_constraints(rows, states, class_k_term(rows, states, config))
+        assert redundant(cons, lo, hi)[far].all()
+        far_rows += int(far.sum())
+    assert far_rows > 1000

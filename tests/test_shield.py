@@ -534,7 +534,7 @@ def _reachable_qp1_reference(states, u_nominal, rows, config, solver):
 
     n = states.shape[0]
     A = double_integrator_matrix(rows, n)  # (M, 2N)
-    c = rows.drift + config.alpha_fn(rows.h)
+    c = rows.drift + class_k_term(rows, states, config)  # the shield's own rows
     e = np.column_stack((np.cos(states[:, 3]), np.sin(states[:, 3])))
     e_perp = np.column_stack((-e[:, 1], e[:, 0]))
     width = np.maximum(config.omega_max * np.abs(states[:, 2]), config.a_max)
@@ -614,8 +614,9 @@ def test_pairs_beyond_their_reach_hold_for_every_admissible_input(rng):
             reach = shield.interaction_reach(states)
             far = np.hypot(*(states[i, :2] - states[j, :2]).T) > reach[i] + reach[j]
             lo, hi = input_bounds(states, config)
-            assert redundant(unicycle_constraints(rows, states, config.alpha_fn(rows.h)), lo, hi)[far].all()
-            qp1 = mass_point_problem(rows, np.zeros((120, 2)), config, states)
+            alpha_h = class_k_term(rows, states, config)  # the shield's own (sampled-data) rows
+            assert redundant(unicycle_constraints(rows, states, alpha_h), lo, hi)[far].all()
+            qp1 = mass_point_problem(rows, np.zeros((120, 2)), config, states, alpha_h)
             assert redundant(qp1.cons, qp1.lo, qp1.hi)[far].all()
             dropped += int(far.sum())
             # the shield's own rows keep every pair within reach
@@ -650,8 +651,9 @@ def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monke
     rows = headway_rows(p, v, none, none, obstacles, config.safe_distance, config.headway)  # robot-major
     far = ~kept.ravel()
     lo, hi = input_bounds(states, config)
-    assert redundant(unicycle_constraints(rows, states, config.alpha_fn(rows.h)), lo, hi)[far].all()
-    qp1 = mass_point_problem(rows, np.zeros((80, 2)), config, states)
+    alpha_h = class_k_term(rows, states, config)  # the shield's own (sampled-data) rows
+    assert redundant(unicycle_constraints(rows, states, alpha_h), lo, hi)[far].all()
+    qp1 = mass_point_problem(rows, np.zeros((80, 2)), config, states, alpha_h)
     assert redundant(qp1.cons, qp1.lo, qp1.hi)[far].all()
     u_nominal = 3.0 * rng.uniform(-1.0, 1.0, (80, 2))
     u, info = shield.filter(states, u_nominal, obstacles)
