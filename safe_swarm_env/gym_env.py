@@ -12,6 +12,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from shields.config import real_array
+
 from .parallel_env import SafeSwarmParallelEnv
 
 
@@ -69,13 +71,7 @@ class SafeSwarmGymEnv(gym.Env):
         return self._joint(observations), self._joint_info(infos)
 
     def step(self, action):
-        try:
-            action = np.asarray(action)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"action must be a numeric array of shape ({2 * self.n},)") from err
-        if action.dtype.kind not in "biuf":  # words, objects, complex (its imaginary part would be dropped)
-            raise ValueError(f"action must be real numbers, got dtype {action.dtype}")
-        action = action.astype(np.float64, copy=False)
+        action = real_array("action", action).astype(np.float64, copy=False)
         if action.shape != (2 * self.n,):
             raise ValueError(f"action must have shape ({2 * self.n},), got {action.shape}")
         if not np.all(np.isfinite(action)):

@@ -14,6 +14,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
 from shields import ShieldConfig
+from shields.config import real_array
 
 from .batch import SwarmBatch, unshielded_batch
 
@@ -168,13 +169,7 @@ class SwarmVecEnv(VecEnv):
 
     def _commands(self, actions) -> np.ndarray:
         """Actions (B N, 2) -> clipped commands (B, N, 2) float64."""
-        try:
-            commands = np.asarray(actions)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"actions must be a numeric ({self.num_envs}, 2) array: {err}") from None
-        if commands.dtype.kind not in "biuf":  # words, objects, complex (its imaginary part would be dropped)
-            raise ValueError(f"actions must be real numbers, got dtype {commands.dtype}")
-        commands = commands.astype(np.float64, copy=False)
+        commands = real_array("actions", actions).astype(np.float64, copy=False)
         if commands.shape != (self.num_envs, 2):
             raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {commands.shape}")
         if not np.isfinite(commands).all():

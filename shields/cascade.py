@@ -19,7 +19,7 @@ from .barriers import (
     headway_rows_of_states,
     unicycle_constraints,
 )
-from .config import MAX_MAGNITUDE, ShieldConfig
+from .config import MAX_MAGNITUDE, ShieldConfig, real_array
 from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_problem, mass_point_qp
@@ -28,25 +28,9 @@ from .sampled import class_k_term, far_margin
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
-def _real_array(name: str, value) -> np.ndarray:
-    """``value`` as a float array, or a ValueError naming ``name`` (ragged, words, complex, None)."""
-    try:
-        array = np.asarray(value)
-    except ValueError as err:  # ragged nested lists
-        raise ValueError(f"{name} must be a rectangular numeric array: {err}") from None
-    if array.dtype.kind not in "biuf":  # words, complex (its imaginary part would be dropped), objects
-        if array.dtype.kind == "O":
-            try:
-                return np.asarray(array, dtype=float)
-            except (TypeError, ValueError):
-                pass
-        raise ValueError(f"{name} must be an array of real numbers, got dtype {array.dtype}: {value!r:.80}")
-    return array
-
-
 def _checked(name: str, value, columns: int, n_rows: int | None = None, bound: float = np.inf) -> np.ndarray:
     """``value`` as a C-contiguous float array (n, columns), every entry finite and |entry| <= ``bound``."""
-    array = np.ascontiguousarray(_real_array(name, value), dtype=float)  # one layout: the kernels compile once
+    array = np.ascontiguousarray(real_array(name, value), dtype=float)  # one layout: the kernels compile once
     if array.ndim != 2 or array.shape[1] != columns:
         raise ValueError(f"{name} must have shape (n, {columns}), got {array.shape}")
     if n_rows is not None and array.shape[0] != n_rows:
@@ -264,8 +248,8 @@ class CascadedCBFShield:
         "solve_time" of the joint call. When the joint call is not exact (one swarm infeasible), every
         swarm is re-solved alone, so the others' answers are not perturbed by its slack.
         """
-        states = _real_array("states", states)
-        u_nominal = _real_array("u_nominal", u_nominal)
+        states = real_array("states", states)
+        u_nominal = real_array("u_nominal", u_nominal)
         if states.ndim != 3 or states.shape[2] != 4 or states.shape[0] == 0 or states.shape[1] == 0:
             raise ValueError(f"states must have shape (B, N, 4) with B, N >= 1, got {states.shape}")
         if u_nominal.shape != (*states.shape[:2], 2):
@@ -277,7 +261,7 @@ class CascadedCBFShield:
             return obstacles if obstacles is None or obstacles.ndim == 2 else obstacles[b]
 
         if obstacles is not None:
-            obstacles = _real_array("obstacles", obstacles)
+            obstacles = real_array("obstacles", obstacles)
             if obstacles.ndim == 3:
                 if obstacles.shape[0] != n_swarms or obstacles.shape[2] != 3:
                     raise ValueError(f"obstacles must have shape (M, 3) or ({n_swarms}, M, 3), got {obstacles.shape}")

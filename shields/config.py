@@ -7,6 +7,8 @@ import numbers
 import warnings
 from dataclasses import dataclass
 
+import numpy as np
+
 MODES = ("cascaded", "fl_qp2", "decentralized")
 
 # The sampled-data rows (shields/sampled.py, docs/sampled_data.md) keep h >= 0 between samples, and so
@@ -36,6 +38,25 @@ def real_number(value) -> float | None:
         return float(value)
     except OverflowError:
         return math.inf if value > 0 else -math.inf
+
+
+def real_array(name: str, value):
+    """``value`` as a numpy array of real numbers, or a ValueError naming ``name`` (ragged, words, complex, None).
+
+    The one check of "numeric input" that the shield and the envs share.
+    """
+    try:
+        array = np.asarray(value)
+    except ValueError as err:  # ragged nested lists
+        raise ValueError(f"{name} must be a rectangular numeric array: {err}") from None
+    if array.dtype.kind not in "biuf":  # words, complex (its imaginary part would be dropped), objects
+        if array.dtype.kind == "O":
+            try:
+                return np.asarray(array, dtype=float)
+            except (TypeError, ValueError):
+                pass
+        raise ValueError(f"{name} must be an array of real numbers, got dtype {array.dtype}: {value!r:.80}")
+    return array
 
 
 def _caller_level() -> int:
