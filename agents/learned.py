@@ -15,7 +15,12 @@ import numpy as np
 
 from safe_swarm_env.rollout import PD_ANCHOR_GAIN, PD_DAMPING, PD_GAIN
 
-SHIPPED_CHECKPOINT = "billiard_ppo.zip"
+SHIPPED_CHECKPOINT = "swarm_ppo.zip"
+"""The checkpoint ``make_policy("learned", env)`` loads: the swarm-feature residual policy (``SwarmPolicy``)."""
+LEGACY_CHECKPOINT = "billiard_ppo.zip"
+"""The earlier billiard-only checkpoint (observation (67,), ``LearnedPolicy``), kept loadable by path."""
+SWARM_FEATURES = "swarm_v1"
+"""``features`` value in a model's metadata: it reads ``agents.features.robot_features``, not the env's observation."""
 META_KEY = "safe_swarm_meta"
 """Attribute of a saved model (kept in its zip by SB3) that says how its action is used; see ``LearnedPolicy``."""
 
@@ -185,8 +190,98 @@ class PriorPolicy:
         return dict(zip(agents, np.clip(u, self._low, self._high), strict=True))
 
 
+class SwarmPolicy:
+    """A saved SB3 model over ``agents.features`` as a policy ``observations -> actions`` for any swarm.
+
+    Each call reads the joint state (``env.state()``) and the scene (``env.scenario``: graph,
+    anchors, obstacles), builds every robot's permutation-invariant features
+    (``agents.features.robot_features``) and runs all robots as one batch of the shared network
+    (parameter sharing). The command is a bounded residual on PD (15) with the gains of
+    ``make_policy("pd", env)``: ``residual_command(prior, gate, action, residual_scale, bound)``,
+    i.e. bound_norm(u_PD + residual_scale * gate * clip(action, -1, 1)); the gate is zero inside the
+    goal tolerance, so at the formation the command is PD's. The observations only give the live agents.
+
+    The model's metadata (``META_KEY``) lists the scenarios and swarm sizes it was trained on; an
+    env outside them (or with unicycle actions, or another action bound) is a ``ValueError``.
+    """
+
+    def __init__(self, model, env) -> None:
+        from .features import feature_dim
+
+        self.model = model
+        self.env = env.unwrapped
+        meta = dict(getattr(model, META_KEY, None) or {})
+        self.metadata = meta
+        self.residual_scale = float(meta.get("residual_scale", 1.0))
+        self.k_robots = int(meta.get("k_robots", 4))
+        self.k_obstacles = int(meta.get("k_obstacles", 3))
+        self.pd_gains = dict(meta.get("pd_gains") or {})
+        check_swarm_support(meta, self.env)
+        if model.observation_space.shape != (feature_dim(self.k_robots, self.k_obstacles),):
+            raise ValueError(f"model observation space {model.observation_space} is not the swarm feature vector")
+        self.bound = float(self.env.options.accel_bound or self.env.shield_config.a_max)
+        self._task = None
+        self._scene = None
+
+    def task(self):
+        from .features import SwarmTask
+
+        scenario = self.env.scenario
+        if scenario is None:
+            raise ValueError("the env has no scene yet: call env.reset() before the policy")
+        if self._scene is not scenario:
+            self._task = SwarmTask.from_scenario(
+                scenario, self.env.shield_config.safe_distance, self.bound, **self.pd_gains
+            )
+            self._scene = scenario
+        return self._task
+
+    def commands(self, states: np.ndarray) -> np.ndarray:
+        """Commands (N, 2) [m/s^2] for the joint state (N, 4)."""
+        from .features import residual_command, robot_features
+
+        features, prior, gate = robot_features(states, self.task(), self.k_robots, self.k_obstacles)
+        out, _ = self.model.predict(features, deterministic=True)
+        return residual_command(prior, gate, out, self.residual_scale, self.bound)
+
+    def __call__(self, observations: dict) -> dict:
+        if not observations:
+            return {}
+        u = self.commands(self.env.state())
+        index = {a: k for k, a in enumerate(self.env.possible_agents)}
+        return {a: u[index[a]] for a in observations}
+
+
+def check_swarm_support(meta: dict, env) -> None:
+    """ValueError unless the swarm-feature model's metadata covers the env's scenario, size and actions."""
+    env = env.unwrapped
+    trained = meta.get("swarms") or []
+    scenarios = sorted({name for name, _ in trained})
+    name, n = env.options.scenario, env.n
+    sizes = sorted({int(size) for s, size in trained if s == name})
+    where = f"(trained on {', '.join(f'{s} N={k}' for s, k in trained)})"
+    if name not in scenarios:
+        raise ValueError(
+            f"this checkpoint does not support scenario {name!r}: it supports {scenarios} {where}; "
+            "train one for it with python -m train.ppo --swarms NAME:N ..."
+        )
+    if not sizes[0] <= n <= sizes[-1]:
+        raise ValueError(
+            f"this checkpoint supports scenario {name!r} with {sizes[0]}..{sizes[-1]} robots, not N = {n} {where}"
+        )
+    if env.action_type != "acceleration":
+        raise ValueError(
+            f"this checkpoint commands Cartesian accelerations; the env has action_type={env.action_type!r}"
+        )
+    bound = float(env.options.accel_bound or env.shield_config.a_max)
+    if not np.isclose(bound, float(meta.get("accel_bound", bound))):
+        raise ValueError(
+            f"this checkpoint was trained with action bound {meta['accel_bound']} m/s^2, the env has {bound}"
+        )
+
+
 def shipped_checkpoint() -> Path:
-    """Path of the checkpoint shipped in the package (agents/checkpoints/billiard_ppo.zip)."""
+    """Path of the checkpoint shipped in the package (agents/checkpoints/swarm_ppo.zip)."""
     return Path(str(resources.files("agents") / "checkpoints" / SHIPPED_CHECKPOINT))
 
 
@@ -240,22 +335,29 @@ def check_spaces(model, env) -> None:
         )
 
 
-def make_learned_policy(name, env, algo: str | None = None, device: str = "cpu") -> LearnedPolicy:
-    """``"learned"`` -> the shipped billiard checkpoint; a path -> that saved SB3 model. Loading runs
-    code from the file (pickle): load only files you trust."""
+def make_learned_policy(name, env, algo: str | None = None, device: str = "cpu"):
+    """``"learned"`` -> the shipped swarm checkpoint (``SwarmPolicy``); a path -> that saved SB3 model
+    (``SwarmPolicy`` if its metadata says ``features: swarm_v1``, else ``LearnedPolicy`` on the env's
+    observation). Loading runs code from the file (pickle): load only files you trust."""
     path = shipped_checkpoint() if name == "learned" else Path(name)
     model = load_model(path, algo=algo, device=device)
+    if (getattr(model, META_KEY, None) or {}).get("features") == SWARM_FEATURES:
+        return SwarmPolicy(model, env)
     check_spaces(model, env)
     return LearnedPolicy(model, env)
 
 
 __all__ = [
+    "LEGACY_CHECKPOINT",
     "META_KEY",
     "PRIORS",
     "SHIPPED_CHECKPOINT",
+    "SWARM_FEATURES",
     "LearnedPolicy",
     "PriorPolicy",
+    "SwarmPolicy",
     "check_spaces",
+    "check_swarm_support",
     "load_model",
     "make_learned_policy",
     "pass_right",

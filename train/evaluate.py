@@ -95,15 +95,18 @@ def evaluate(env, policy, seeds, progress: bool = True) -> dict:
 
 
 def _chunk(task: tuple) -> tuple[str, str, list[dict]]:
-    """Worker: episodes of one (policy, shield) row over a chunk of seeds."""
+    """Worker: episodes of one (policy, shield) row over a chunk of seeds; task[5] (optional) is the
+    swarm, ``NAME`` or ``NAME:N`` (default billiard)."""
     import torch
 
     import safe_swarm_env
     from agents import make_policy
+    from train.vec_env import parse_swarm
 
     torch.set_num_threads(1)
-    policy_name, shield, seeds, max_steps, checkpoint = task
-    env = safe_swarm_env.parallel_env(scenario="billiard", shield=shield, max_steps=max_steps)
+    policy_name, shield, seeds, max_steps, checkpoint = task[:5]
+    scenario, n_agents = parse_swarm(task[5] if len(task) > 5 else "billiard")
+    env = safe_swarm_env.parallel_env(scenario=scenario, n_agents=n_agents, shield=shield, max_steps=max_steps)
     if policy_name == "prior":  # the learned policy's hand-written prior with a zero residual
         from agents.learned import PriorPolicy
 
@@ -165,6 +168,79 @@ def save(results: dict, path: Path) -> None:
         if eps
     }
     path.write_text(json.dumps(rows, indent=1))
+
+
+SWARM_COLUMNS = (
+    ("success", "success", "{:.0%}"),
+    ("time", "time to formation [s]", "{:.1f}"),
+    ("collisions", "collisions / episode", "{:.2f}"),
+    ("intervention", "intervention [-]", "{:.3f}"),
+)
+
+
+def label(policy: str) -> str:
+    """Row label of a policy: its name, or a model file's stem."""
+    return Path(policy).stem if policy.endswith(".zip") else policy
+
+
+def swarm_markdown(rows: dict, seeds: list[int], max_steps: int, title: str) -> str:
+    """Table of (swarm, shield, policy) rows, and per swarm and shield the learned / PD time ratio."""
+    head = "| swarm | shield | policy | " + " | ".join(t for _, t, _ in SWARM_COLUMNS) + " | time / PD's |"
+    lines = [head, "|" + "---|" * (len(SWARM_COLUMNS) + 4)]
+    for (swarm, policy, shield), s in rows.items():
+        pd = rows.get((swarm, "pd", shield))
+        cells = ["-" if np.isnan(s[k]) else fmt.format(s[k]) for k, _, fmt in SWARM_COLUMNS]
+        ratio = "-" if pd is None or np.isnan(s["time"]) or np.isnan(pd["time"]) else f"{s['time'] / pd['time']:.2f}"
+        lines.append(f"| {swarm} | {shield} | {label(policy)} | " + " | ".join(cells) + f" | {ratio} |")
+    return (
+        f"# {title}\n\n"
+        f"{len(seeds)} seeded episodes per row (seeds {seeds[0]}..{seeds[-1]}, never used for training or tuning), "
+        f"at most {max_steps} steps ({max_steps * 0.02:.0f} s), deterministic policies, every row of one swarm "
+        "measured in the same run. Time to formation over the successful episodes; a collision is the onset "
+        "of one pair's violation; intervention is |u - unshielded u| per robot-step.\n\n" + "\n".join(lines) + "\n"
+    )
+
+
+def run_swarms(argv: list[str] | None = None) -> dict:
+    """``python -m train.evaluate --swarms billiard antipodal:8 ...``: one row per swarm, policy, shield."""
+    parser = argparse.ArgumentParser(description="PD vs learned per swarm (the generalisation table)")
+    parser.add_argument("--swarms", nargs="+", required=True, help="NAME or NAME:N each")
+    parser.add_argument("--policies", nargs="+", default=["pd", "learned"])
+    parser.add_argument("--shields", nargs="+", default=["cascaded"])
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--max-steps", type=int, default=4000)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default="docs/generalization", help="path stem of the .md and .json written")
+    parser.add_argument("--title", default="Generalisation: PD vs the learned policy per swarm")
+    args = parser.parse_args(argv)
+    from tqdm import tqdm
+
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+    chunk = max(1, min(10, args.episodes // max(args.workers, 1)))
+    keys = [(w, p, s) for w in args.swarms for s in args.shields for p in args.policies]
+    results: dict[tuple, list[dict]] = {key: [] for key in keys}
+    tasks = [
+        (p, s, seeds[i : i + chunk], args.max_steps, "", w) for w, p, s in keys for i in range(0, len(seeds), chunk)
+    ]
+    start = time.time()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tqdm(total=len(keys) * len(seeds), desc="episodes", unit="ep") as bar:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(max(args.workers, 1)) as pool:
+            for task, (_, _, episodes) in zip(tasks, pool.imap(_chunk, tasks), strict=True):
+                results[(task[5], task[0], task[1])].extend(episodes)
+                bar.update(len(episodes))
+    rows = {key: summarize(sorted(eps, key=lambda e: e["seed"])) for key, eps in results.items()}
+    text = swarm_markdown(rows, seeds, args.max_steps, args.title)
+    out.with_suffix(".md").write_text(text + f"\nwall {time.time() - start:.0f} s, {args.workers} workers\n")
+    payload = {"/".join(k): {"summary": rows[k], "episodes": results[k]} for k in keys}
+    out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
+    print(text)
+    print(f"wall {time.time() - start:.0f} s -> {out}.md")
+    return rows
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -231,4 +307,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    if "--swarms" in sys.argv[1:]:
+        run_swarms(sys.argv[1:])
+    else:
+        main(sys.argv[1:])

@@ -67,8 +67,17 @@ class Args:
     """Entropy bonus."""
     log_std_init: float = -2.0
     """Initial log std of the Gaussian policy (std 0.14 on the residual: explore near the prior)."""
+    swarms: tuple[str, ...] = ()
+    """Train the swarm-feature policy (``agents.features``, any N) on these swarms, ``NAME`` or ``NAME:N``
+    each (one parallel env per swarm); empty = the env-observation policy on ``scenario`` (67 for billiard)."""
+    time_penalty: float = 0.0
+    """Swarm-feature runs: subtracted from the team reward every step until the episode ends."""
+    cost_penalty: float = 0.0
+    """Swarm-feature runs: subtracted per step from robot i's reward while it is in a violation (safe-RL penalty)."""
     net_arch: tuple[int, ...] = (64, 64)
     """Hidden layers of the policy and value networks."""
+    time_budget_s: float = 0.0
+    """Stop training after this wall time [s] even before total_timesteps (0 = no limit)."""
     checkpoint_freq: int = 100_000
     """Save a checkpoint every this many robot transitions."""
     eval_episodes: int = 20
@@ -118,12 +127,15 @@ def parse_dataclass(cls, argv: list[str] | None = None, description: str | None 
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=docs[f.name])
         elif f.name == "net_arch":
             parser.add_argument(flag, type=int, nargs="+", default=list(f.default), help=docs[f.name])
+        elif str(f.type).startswith("tuple[str"):
+            parser.add_argument(flag, type=str, nargs="*", default=list(f.default), help=docs[f.name])
         else:
             kind = {"int": int, "float": float, "str": str}[str(f.type)]
             parser.add_argument(flag, type=kind, default=f.default, help=docs[f.name])
     values = vars(parser.parse_args(argv))
-    if "net_arch" in values:
-        values["net_arch"] = tuple(values["net_arch"])
+    for name, value in values.items():
+        if isinstance(value, list):
+            values[name] = tuple(value)
     return cls(**values)
 
 
@@ -165,8 +177,11 @@ def make_callbacks(run_dir: Path, args: Args, vec_env):
                 self._recent = [*self._recent[-19:], (episode["cost"], episode["success"])]
                 self.logger.record("rollout/ep_cost_mean", float(np.mean([c for c, _ in self._recent])))
                 self.logger.record("rollout/success_rate", float(np.mean([s for _, s in self._recent])))
+                if "intervention" in episode:
+                    self._interventions = [*getattr(self, "_interventions", [])[-19:], episode["intervention"]]
+                    self.logger.record("safety/shield_intervention", float(np.mean(self._interventions)))
             self.logger.record("safety/total_cost", vec_env.total_cost)
-            return True
+            return not (args.time_budget_s and time.time() - self._t0 > args.time_budget_s)
 
         def _on_training_end(self) -> None:
             self._file.close()
@@ -235,6 +250,26 @@ def build_model(args: Args, vec_env, tensorboard_log: str | None):
         device="cpu",
         verbose=0,
     )
+    if args.swarms:
+        from agents.features import K_OBSTACLES, K_ROBOTS
+        from agents.learned import SWARM_FEATURES
+
+        meta = {
+            "features": SWARM_FEATURES,
+            "prior": "pd",
+            "residual_scale": args.residual_scale,
+            "gate": True,
+            "k_robots": K_ROBOTS,
+            "k_obstacles": K_OBSTACLES,
+            "accel_bound": vec_env.bound,
+            "pd_gains": {"gain": PD_GAIN, "anchor_gain": PD_ANCHOR_GAIN, "damping": PD_DAMPING},
+            "swarms": [[name, int(n)] for (name, _), n in zip(vec_env.specs, vec_env.sizes, strict=True)],
+            "trained_with_shield": args.shield,
+            "time_penalty": args.time_penalty,
+            "cost_penalty": args.cost_penalty,
+        }
+        setattr(model, META_KEY, meta)
+        return model
     meta = {
         "prior": args.prior,
         "residual_scale": args.residual_scale,
@@ -253,20 +288,30 @@ def train(args: Args) -> dict:
 
     from agents.learned import make_learned_policy
     from train.evaluate import evaluate
-    from train.vec_env import ResidualVecEnv
+    from train.vec_env import ResidualVecEnv, SwarmFeatureVecEnv
 
     torch.set_num_threads(args.torch_threads)
     run_dir = Path(args.runs_dir) / f"{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir.mkdir(parents=True, exist_ok=True)
-    vec_env = ResidualVecEnv(
-        args.n_envs,
-        prior=args.prior,
-        residual_scale=args.residual_scale,
-        gate=args.gate,
-        scenario=args.scenario,
-        shield=args.shield,
-        max_steps=args.max_steps,
-    )
+    if args.swarms:
+        vec_env = SwarmFeatureVecEnv(
+            args.swarms,
+            shield=args.shield,
+            max_steps=args.max_steps,
+            residual_scale=args.residual_scale,
+            time_penalty=args.time_penalty,
+            cost_penalty=args.cost_penalty,
+        )
+    else:
+        vec_env = ResidualVecEnv(
+            args.n_envs,
+            prior=args.prior,
+            residual_scale=args.residual_scale,
+            gate=args.gate,
+            scenario=args.scenario,
+            shield=args.shield,
+            max_steps=args.max_steps,
+        )
     model = build_model(args, vec_env, tensorboard_log=str(run_dir))
     start = time.time()
     model.learn(
@@ -288,13 +333,17 @@ def train(args: Args) -> dict:
     # final deterministic evaluation of the saved file, through the same door users take
     import safe_swarm_env
 
-    env = safe_swarm_env.parallel_env(scenario=args.scenario, shield=args.shield, max_steps=args.eval_max_steps)
+    scenario, n_agents = vec_env.specs[0] if args.swarms else (args.scenario, None)
+    env = safe_swarm_env.parallel_env(
+        scenario=scenario, n_agents=n_agents, shield=args.shield, max_steps=args.eval_max_steps
+    )
     policy = make_learned_policy(str(path), env)
     seeds = range(args.eval_seed, args.eval_seed + args.eval_episodes)
     summary = evaluate(env, policy, seeds, progress=False)
     summary.update(
         {
             "train_wall_s": round(wall, 1),
+            "train_timesteps": int(model.num_timesteps),
             "train_episodes": vec_env.episodes,
             "train_cost": vec_env.total_cost,
             "model": str(path),
