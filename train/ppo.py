@@ -154,7 +154,7 @@ def make_callbacks(run_dir: Path, args: Args, vec_env):
         def _on_training_start(self) -> None:
             self._file = open(run_dir / "episodes.csv", "w", newline="")
             self._csv = csv.writer(self._file)
-            self._csv.writerow(["timesteps", "wall_s", "return", "length", "cost", "success"])
+            self._csv.writerow(["timesteps", "wall_s", "return", "length", "cost", "success", "scenario"])
             self._t0 = time.time()
             self._recent: list[tuple[float, bool]] = []
 
@@ -171,6 +171,7 @@ def make_callbacks(run_dir: Path, args: Args, vec_env):
                         episode["l"],
                         episode["cost"],
                         int(episode["success"]),
+                        episode.get("scenario", args.scenario),
                     ]
                 )
                 self._file.flush()
