@@ -1,4 +1,4 @@
-"""Learned policies: the observation-only prior, the make_policy contract, the shipped checkpoint, bad models."""
+"""Learned policies: the observation-only prior, the make_policy contract, shipped and legacy models, bad models."""
 
 import numpy as np
 import pytest
@@ -9,6 +9,7 @@ from agents import make_policy
 pytest.importorskip("stable_baselines3")
 
 from agents.learned import (
+    LEGACY_CHECKPOINT,
     META_KEY,
     PriorPolicy,
     pass_right,
@@ -62,21 +63,23 @@ def _check_contract(policy, env, observations, bounded: bool):
     env.step(actions)
 
 
-@pytest.mark.parametrize("name", ["pd", "learned", "path"])
+@pytest.mark.parametrize("name", ["pd", "learned", "path", "legacy"])
 def test_make_policy_contract(name):
     env = safe_swarm_env.parallel_env()
     observations, _ = env.reset(seed=0)
-    policy = make_policy(str(shipped_checkpoint()) if name == "path" else name, env)
+    paths = {"path": shipped_checkpoint(), "legacy": shipped_checkpoint().with_name(LEGACY_CHECKPOINT)}
+    policy = make_policy(str(paths[name]) if name in paths else name, env)
     first = policy(observations)
     np.testing.assert_array_equal(_batch(first), _batch(policy(observations)))  # deterministic
     _check_contract(policy, env, observations, bounded=True)
 
 
-def test_shipped_checkpoint_is_small_and_a_residual_on_the_prior():
-    path = shipped_checkpoint()
+def test_legacy_checkpoint_is_small_and_a_residual_on_the_prior():
+    # the earlier billiard-only model (observation (67,)) still ships and loads by path
+    path = shipped_checkpoint().with_name(LEGACY_CHECKPOINT)
     assert path.is_file() and path.stat().st_size < 1_000_000
     env = safe_swarm_env.parallel_env()
-    policy = make_policy("learned", env)
+    policy = make_policy(path, env)
     assert getattr(policy.model, META_KEY)["prior"] == "pd_pass_right"
     observations, _ = env.reset(seed=3)
     prior = _batch(PriorPolicy(env)(observations))

@@ -3,6 +3,7 @@
 ``python -m train.evaluate`` runs PD and the learned policy with shield cascaded / fl_qp2 / none over
 100 seeded billiard episodes per row and writes docs/evaluation.md and docs/evaluation.png;
 ``--quick`` is a smoke run (3 short episodes per row, written under runs/).
+``python -m train.evaluate --swarms billiard antipodal:8 ...`` writes the per-swarm table (``run_swarms``).
 """
 
 from __future__ import annotations
@@ -121,7 +122,7 @@ def markdown(rows: dict, episodes: int, max_steps: int) -> str:
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
     for (policy, shield), s in rows.items():
         cells = ["-" if np.isnan(s[k]) else fmt.format(s[k]) for k, _, fmt in COLUMNS]
-        lines.append(f"| {policy} | {shield} | " + " | ".join(cells) + " |")
+        lines.append(f"| {label(policy)} | {shield} | " + " | ".join(cells) + " |")
     return (
         f"# Evaluation: PD vs learned nominal policy behind each shield (billiard)\n\n"
         f"{episodes} seeded episodes per row (seeds 0..{episodes - 1}), at most {max_steps} steps "
@@ -249,8 +250,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--policies",
         nargs="+",
-        default=["pd", "prior", "learned"],
-        help="make_policy names or model paths; 'prior' = the learned policy's prior with a zero residual",
+        default=["pd", "learned"],
+        help="make_policy names or model paths; 'prior' = the legacy billiard model's prior with a zero residual "
+        "(the shipped policy's prior is PD itself)",
     )
     parser.add_argument("--shields", nargs="+", default=["cascaded", "fl_qp2", "none"])
     parser.add_argument("--checkpoint", default="", help="model file used for 'learned' (default: the shipped one)")

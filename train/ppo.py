@@ -78,6 +78,8 @@ class Args:
     """Hidden layers of the policy and value networks."""
     time_budget_s: float = 0.0
     """Stop training after this wall time [s] even before total_timesteps (0 = no limit)."""
+    init_from: str = ""
+    """Continue training this saved swarm-feature model (its parameters; the new run's budget adds to its own)."""
     checkpoint_freq: int = 100_000
     """Save a checkpoint every this many robot transitions."""
     eval_episodes: int = 20
@@ -314,6 +316,10 @@ def train(args: Args) -> dict:
             max_steps=args.max_steps,
         )
     model = build_model(args, vec_env, tensorboard_log=str(run_dir))
+    if args.init_from:
+        from agents.learned import load_model
+
+        model.policy.load_state_dict(load_model(args.init_from).policy.state_dict())
     start = time.time()
     model.learn(
         args.total_timesteps,
