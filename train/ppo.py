@@ -1,10 +1,11 @@
 """PPO with parameter sharing behind the cascaded shield: one policy, every robot a VecEnv entry.
 
-CleanRL-style single entry; the shipped checkpoint is the default run (seed 1, 4 M robot transitions,
-about 12 min on 2 cores): ``python -m train.ppo --save-path agents/checkpoints/billiard_ppo.zip``.
-The policy is a residual on a hand-written decentralized prior by default: PD (15) plus a
-pass-on-the-right deadlock breaker (``--prior pd`` for PD alone, ``--prior none`` to learn the
-command from scratch); see ``agents.learned`` and ``train.vec_env``.
+CleanRL-style single entry. ``--swarms NAME[:N] ...`` trains the swarm-feature policy that ships as
+``agents/checkpoints/swarm_ppo.zip`` (a bounded residual on PD over ``agents.features``, any swarm
+size; the README's "A learned nominal policy" gives the exact command: 810 s, seed 1). Without
+``--swarms`` it trains the legacy policy on the env's observation of one scenario, a residual on a
+hand-written prior: PD (15) plus a pass-on-the-right deadlock breaker (``--prior pd`` for PD alone,
+``--prior none`` from scratch); see ``agents.learned`` and ``train.vec_env``.
 TensorBoard: ``tensorboard --logdir runs``.
 """
 
