@@ -1,5 +1,9 @@
 """Learned nominal policies: a saved stable-baselines3 model behind the same call as ``make_policy("pd", env)``.
 
+``SwarmPolicy`` (the shipped ``swarm_ppo.zip``) reads ``agents.features`` built from the env's state and
+scene, so one checkpoint serves any supported swarm; ``LearnedPolicy`` (the legacy ``billiard_ppo.zip``)
+reads the env's flat observation of one scenario.
+
 Security: an SB3 ``.zip`` holds pickled Python objects, and loading one runs code from it. Load only
 model files you trust (the shipped checkpoint, or ones you trained yourself).
 """

@@ -73,9 +73,10 @@ def make_policy(name: str | os.PathLike, env, **kwargs) -> Callable[[dict], dict
     ``"pd"``: the paper's PD formation controller (``PDPolicy``; kwargs gain, anchor_gain, damping);
     ``"zero"``: zero actions; ``"random"``: uniform in the action space from ``rng`` (kwarg, a
     np.random.Generator; default a generator seeded with 0, never the global one); ``"learned"``:
-    the shipped PPO checkpoint for billiard; any other string or a ``Path``: a saved stable-baselines3
-    model file (``agents.learned``; kwargs algo, device). Loading a model file runs code from it
-    (pickle): load only files you trust.
+    the shipped PPO checkpoint (``agents.learned.SwarmPolicy``: billiard, antipodal and random with
+    4-16 robots, line 5, circle 6; other scenes are a ``ValueError`` saying so); any other string
+    or a ``Path``: a saved stable-baselines3 model file (``agents.learned``; kwargs algo, device).
+    Loading a model file runs code from it (pickle): load only files you trust.
     """
     if name == "learned" or isinstance(name, os.PathLike) or (isinstance(name, str) and name not in POLICIES):
         if isinstance(name, str) and name != "learned" and not name.endswith(".zip") and os.sep not in name:
