@@ -3,6 +3,7 @@
 ``python -m train.evaluate`` runs PD and the learned policy with shield cascaded / fl_qp2 / none over
 100 seeded billiard episodes per row and writes docs/evaluation.md and docs/evaluation.png;
 ``--quick`` is a smoke run (3 short episodes per row, written under runs/).
+``python -m train.evaluate --swarms billiard antipodal:8 ...`` writes the per-swarm table (``run_swarms``).
 """
 
 from __future__ import annotations
@@ -95,15 +96,18 @@ def evaluate(env, policy, seeds, progress: bool = True) -> dict:
 
 
 def _chunk(task: tuple) -> tuple[str, str, list[dict]]:
-    """Worker: episodes of one (policy, shield) row over a chunk of seeds."""
+    """Worker: episodes of one (policy, shield) row over a chunk of seeds; task[5] (optional) is the
+    swarm, ``NAME`` or ``NAME:N`` (default billiard)."""
     import torch
 
     import safe_swarm_env
     from agents import make_policy
+    from train.vec_env import parse_swarm
 
     torch.set_num_threads(1)
-    policy_name, shield, seeds, max_steps, checkpoint = task
-    env = safe_swarm_env.parallel_env(scenario="billiard", shield=shield, max_steps=max_steps)
+    policy_name, shield, seeds, max_steps, checkpoint = task[:5]
+    scenario, n_agents = parse_swarm(task[5] if len(task) > 5 else "billiard")
+    env = safe_swarm_env.parallel_env(scenario=scenario, n_agents=n_agents, shield=shield, max_steps=max_steps)
     if policy_name == "prior":  # the learned policy's hand-written prior with a zero residual
         from agents.learned import PriorPolicy
 
@@ -118,7 +122,7 @@ def markdown(rows: dict, episodes: int, max_steps: int) -> str:
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
     for (policy, shield), s in rows.items():
         cells = ["-" if np.isnan(s[k]) else fmt.format(s[k]) for k, _, fmt in COLUMNS]
-        lines.append(f"| {policy} | {shield} | " + " | ".join(cells) + " |")
+        lines.append(f"| {label(policy)} | {shield} | " + " | ".join(cells) + " |")
     return (
         f"# Evaluation: PD vs learned nominal policy behind each shield (billiard)\n\n"
         f"{episodes} seeded episodes per row (seeds 0..{episodes - 1}), at most {max_steps} steps "
@@ -167,14 +171,88 @@ def save(results: dict, path: Path) -> None:
     path.write_text(json.dumps(rows, indent=1))
 
 
+SWARM_COLUMNS = (
+    ("success", "success", "{:.0%}"),
+    ("time", "time to formation [s]", "{:.1f}"),
+    ("collisions", "collisions / episode", "{:.2f}"),
+    ("intervention", "intervention [-]", "{:.3f}"),
+)
+
+
+def label(policy: str) -> str:
+    """Row label of a policy: its name, or a model file's stem."""
+    return Path(policy).stem if policy.endswith(".zip") else policy
+
+
+def swarm_markdown(rows: dict, seeds: list[int], max_steps: int, title: str) -> str:
+    """Table of (swarm, shield, policy) rows, and per swarm and shield the learned / PD time ratio."""
+    head = "| swarm | shield | policy | " + " | ".join(t for _, t, _ in SWARM_COLUMNS) + " | time / PD's |"
+    lines = [head, "|" + "---|" * (len(SWARM_COLUMNS) + 4)]
+    for (swarm, policy, shield), s in rows.items():
+        pd = rows.get((swarm, "pd", shield))
+        cells = ["-" if np.isnan(s[k]) else fmt.format(s[k]) for k, _, fmt in SWARM_COLUMNS]
+        ratio = "-" if pd is None or np.isnan(s["time"]) or np.isnan(pd["time"]) else f"{s['time'] / pd['time']:.2f}"
+        lines.append(f"| {swarm} | {shield} | {label(policy)} | " + " | ".join(cells) + f" | {ratio} |")
+    return (
+        f"# {title}\n\n"
+        f"{len(seeds)} seeded episodes per row (seeds {seeds[0]}..{seeds[-1]}, never used for training or tuning), "
+        f"at most {max_steps} steps ({max_steps * 0.02:.0f} s), deterministic policies, every row of one swarm "
+        "measured in the same run. Time to formation over the successful episodes; a collision is the onset "
+        "of one pair's violation; intervention is |u - unshielded u| per robot-step.\n\n" + "\n".join(lines) + "\n"
+    )
+
+
+def run_swarms(argv: list[str] | None = None) -> dict:
+    """``python -m train.evaluate --swarms billiard antipodal:8 ...``: one row per swarm, policy, shield."""
+    parser = argparse.ArgumentParser(description="PD vs learned per swarm (the generalisation table)")
+    parser.add_argument("--swarms", nargs="+", required=True, help="NAME or NAME:N each")
+    parser.add_argument("--policies", nargs="+", default=["pd", "learned"])
+    parser.add_argument("--shields", nargs="+", default=["cascaded"])
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--max-steps", type=int, default=4000)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default="docs/generalization", help="path stem of the .md and .json written")
+    parser.add_argument("--title", default="Generalisation: PD vs the learned policy per swarm")
+    args = parser.parse_args(argv)
+    from tqdm import tqdm
+
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+    chunk = max(1, min(10, args.episodes // max(args.workers, 1)))
+    keys = [(w, p, s) for w in args.swarms for s in args.shields for p in args.policies]
+    results: dict[tuple, list[dict]] = {key: [] for key in keys}
+    tasks = [
+        (p, s, seeds[i : i + chunk], args.max_steps, "", w) for w, p, s in keys for i in range(0, len(seeds), chunk)
+    ]
+    start = time.time()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tqdm(total=len(keys) * len(seeds), desc="episodes", unit="ep") as bar:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(max(args.workers, 1)) as pool:
+            for task, (_, _, episodes) in zip(tasks, pool.imap(_chunk, tasks), strict=True):
+                results[(task[5], task[0], task[1])].extend(episodes)
+                bar.update(len(episodes))
+    rows = {key: summarize(sorted(eps, key=lambda e: e["seed"])) for key, eps in results.items()}
+    text = swarm_markdown(rows, seeds, args.max_steps, args.title)
+    out.with_suffix(".md").write_text(text + f"\nwall {time.time() - start:.0f} s, {args.workers} workers\n")
+    payload = {"/".join(k): {"summary": rows[k], "episodes": results[k]} for k in keys}
+    out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
+    print(text)
+    print(f"wall {time.time() - start:.0f} s -> {out}.md")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--episodes", type=int, default=100, help="seeded episodes per row (seeds 0..episodes-1)")
     parser.add_argument(
         "--policies",
         nargs="+",
-        default=["pd", "prior", "learned"],
-        help="make_policy names or model paths; 'prior' = the learned policy's prior with a zero residual",
+        default=["pd", "learned"],
+        help="make_policy names or model paths; 'prior' = the legacy billiard model's prior with a zero residual "
+        "(the shipped policy's prior is PD itself)",
     )
     parser.add_argument("--shields", nargs="+", default=["cascaded", "fl_qp2", "none"])
     parser.add_argument("--checkpoint", default="", help="model file used for 'learned' (default: the shipped one)")
@@ -234,4 +312,7 @@ if __name__ == "__main__":
     from safe_swarm_env.extras import exit_on_missing_extra
 
     with exit_on_missing_extra("python -m train.evaluate"):  # a missing extra: one line naming it
-        main(sys.argv[1:])
+        if "--swarms" in sys.argv[1:]:
+            run_swarms(sys.argv[1:])
+        else:
+            main(sys.argv[1:])
