@@ -73,8 +73,13 @@ def _robot_bounds(v, a_max, v_max, omega_max, dt, wv, wphi):
 
 
 @kernels._jit
-def _phi(i, j, normal, h, distance, states, a_max, v_max, omega_max, dt, tau, alpha, p, w_pos, wv, wphi):
-    """The sampled-data term phi (M,) of every row; see the module docstring and docs/sampled_data.md."""
+def _phi(i, j, normal, h, distance, states, params):
+    """The sampled-data term phi (M,) of every row; see the module docstring and docs/sampled_data.md.
+
+    ``params`` = ``ShieldConfig.sampled_parameters`` (one array: a numba call pays per argument).
+    """
+    a_max, v_max, omega_max, dt, tau, alpha = params[0], params[1], params[2], params[3], params[4], params[5]
+    p, w_pos, wv, wphi = int(params[6]), params[7], params[8], params[9]
     n = states.shape[0]
     vx, vy = np.empty(n), np.empty(n)
     bounds = np.empty((n, 5))  # V, A0, A, J, F per robot
@@ -129,22 +134,4 @@ def class_k_term(rows: BarrierRows, states: np.ndarray, config: ShieldConfig) ->
     """
     if not config.sampled_data or config.barrier != "headway" or rows.distance is None:
         return config.alpha_fn(rows.h)
-    w = config.disturbance
-    return _phi(
-        rows.i,
-        rows.j,
-        rows.normal,
-        rows.h,
-        rows.distance,
-        states,
-        config.a_max,
-        config.v_max,
-        config.omega_max,
-        config.dt,
-        config.headway,
-        config.alpha,
-        config.alpha_exponent,
-        math.hypot(w[0], w[1]),
-        w[2],
-        w[3],
-    )
+    return _phi(rows.i, rows.j, rows.normal, rows.h, rows.distance, states, config.sampled_parameters)
