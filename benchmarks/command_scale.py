@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import gc
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -149,7 +149,7 @@ def run_crossing(quick: bool = False, config: ShieldConfig | None = None) -> lis
         if quick:
             steps, skip = max(4, steps // 4), skip // 4
         label = ("unbounded PD" if limit is None else "PD saturated at a_max") + f", QP1 {QP1_VARIANTS[bounds]}"
-        cfg = ShieldConfig(**{**config.__dict__, "qp1_bounds": bounds})
+        cfg = replace(config, qp1_bounds=bounds)
         progress(f"crossing N={n}, {label}: {skip} untimed steps, up to {steps} timed, {budget:.0f} s budget")
         out.append(closed_loop(n, cfg, limit, steps, budget, label=label, skip=skip))
     return out
@@ -178,7 +178,7 @@ def run_sweep(quick: bool = False, config: ShieldConfig | None = None, n: int = 
 
 
 def _sweep(quick: bool, config: ShieldConfig, n: int, bounds: str) -> list[dict]:
-    shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, "warm_start": False, "qp1_bounds": bounds}))
+    shield = CascadedCBFShield(replace(config, warm_start=False, qp1_bounds=bounds))
     states, goals = random_dense_scene(n)
     commands = {k: pd(states, goals, None if k is None else k * config.a_max) for k in SWEEP}
     repeats = 2 if quick else 5
@@ -246,7 +246,7 @@ def run_slow(quick: bool = False, config: ShieldConfig | None = None) -> list[di
         if mode == "decentralized" and bounds != "none":
             continue  # the decentralized QP1s are per robot and unbounded either way
         changes = {"warm_start": False, "mode": mode, "qp1_bounds": bounds}
-        shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, **changes}))
+        shield = CascadedCBFShield(replace(config, **changes))
         progress(f"slow scene: {name}, QP1 {bounds}")
         times, spent, info = [], 0.0, None
         for _ in range(repeats):
@@ -305,7 +305,7 @@ def run_orca(quick: bool = False, config: ShieldConfig | None = None) -> list[di
     config = config or ShieldConfig()
     sizes = (1000,) if quick else (1000, 10_000)
     repeats = 3 if quick else 7
-    shield = CascadedCBFShield(ShieldConfig(**{**config.__dict__, "mode": "decentralized", "warm_start": False}))
+    shield = CascadedCBFShield(replace(config, mode="decentralized", warm_start=False))
     rng = np.random.default_rng(1)
     out = []
     for n in sizes:

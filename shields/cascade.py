@@ -24,7 +24,7 @@ from .decentralized import capability_split, shares, solve_planar_qps
 from .linearization import feedback_linearize
 from .mass_point import mass_point_problem, mass_point_qp
 from .qp import ActiveSetMemory, daqp_remembered, dense_when_warm, row_keys, solve_cbf_qp
-from .sampled import class_k_term, far_margin
+from .sampled import class_k_term, far_margin, parameters
 from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
 
 
@@ -87,6 +87,7 @@ class CascadedCBFShield:
 
     def __init__(self, config: ShieldConfig | None = None) -> None:
         self.config = config if config is not None else ShieldConfig()
+        self._row_parameters = parameters(self.config)  # the sampled-data kernel's scalars (shields.sampled)
         # QP1's and QP2's active sets of the last call, the next call's first guess (ShieldConfig.warm_start)
         self._memory = (ActiveSetMemory(), ActiveSetMemory()) if self.config.warm_start else (None, None)
         kernels.warm_up()
@@ -315,7 +316,7 @@ class CascadedCBFShield:
         """The layers on validated arrays and their rows: QP1 -> FL -> QP2, timed."""
         cfg = self.config
         bounds = input_bounds(states, cfg)
-        alpha_h = class_k_term(rows, states, cfg)  # every layer's rows: c = drift + this
+        alpha_h = class_k_term(rows, states, cfg, self._row_parameters)  # every layer's rows: c = drift + this
         if cfg.mode == "decentralized":
             return self._decentralized(states, u_nominal, rows, alpha_h, bounds, t0)
         n = states.shape[0]
@@ -494,7 +495,7 @@ class CascadedCBFShield:
         t0 = time.perf_counter()
         rows = self._rows(states, obstacles)
         bounds = input_bounds(states, self.config)
-        alpha_h = class_k_term(rows, states, self.config)
+        alpha_h = class_k_term(rows, states, self.config, self._row_parameters)
         keys = self._keys(rows, states.shape[0])
         u, status, slack = self._qp2(rows, states, u_reference, alpha_h, bounds, keys=keys)
         unshielded = clip_to_limits(states, u_reference, self.config, bounds)

@@ -6,7 +6,6 @@ import math
 import numbers
 import warnings
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 
@@ -264,14 +263,6 @@ class ShieldConfig:
     def disturbance(self) -> tuple[float, float, float, float]:
         """``disturbance_bound`` as four numbers [w_x, w_y, w_v, w_phi]."""
         return self.disturbance_bound  # normalised to a 4-tuple in __post_init__
-
-    @cached_property
-    def sampled_parameters(self) -> np.ndarray:
-        """The scalars of ``shields.sampled``'s kernel, computed once per config: [a_max, v_max, omega_max, dt,
-        headway, alpha, alpha_exponent, |w_p| = hypot(w_x, w_y), w_v, w_phi]."""
-        wx, wy, wv, wphi = self.disturbance
-        values = (self.a_max, self.v_max, self.omega_max, self.dt, self.headway, self.alpha, self.alpha_exponent)
-        return np.array((*values, math.hypot(wx, wy), wv, wphi), dtype=float)
 
     @property
     def min_communication_radius(self) -> float:

@@ -76,7 +76,7 @@ def _robot_bounds(v, a_max, v_max, omega_max, dt, wv, wphi):
 def _phi(i, j, normal, h, distance, states, params):
     """The sampled-data term phi (M,) of every row; see the module docstring and docs/sampled_data.md.
 
-    ``params`` = ``ShieldConfig.sampled_parameters`` (one array: a numba call pays per argument).
+    ``params`` = ``parameters(config)`` (one array: a numba call pays per argument).
     """
     a_max, v_max, omega_max, dt, tau, alpha = params[0], params[1], params[2], params[3], params[4], params[5]
     p, w_pos, wv, wphi = int(params[6]), params[7], params[8], params[9]
@@ -126,12 +126,24 @@ def far_margin(distance: float, speed: float, config: ShieldConfig) -> float:
     return float(_margin(distance, W, W, W, 2 * A0, 2 * A, 2 * J, 2 * F, 2 * w_pos, config.dt, config.headway))
 
 
-def class_k_term(rows: BarrierRows, states: np.ndarray, config: ShieldConfig) -> np.ndarray:
+def parameters(config: ShieldConfig) -> np.ndarray:
+    """The scalars of the row kernel as one array: [a_max, v_max, omega_max, dt, headway, alpha, alpha_exponent,
+    |w_p| = hypot(w_x, w_y), w_v, w_phi] (``CascadedCBFShield`` keeps it, one per config)."""
+    wx, wy, wv, wphi = config.disturbance
+    values = (config.a_max, config.v_max, config.omega_max, config.dt, config.headway, config.alpha)
+    return np.array((*values, config.alpha_exponent, math.hypot(wx, wy), wv, wphi), dtype=float)
+
+
+def class_k_term(
+    rows: BarrierRows, states: np.ndarray, config: ShieldConfig, params: np.ndarray | None = None
+) -> np.ndarray:
     """The input-free term (M,) that each row adds to its drift: c = drift + this.
 
     ``phi`` of the module docstring for the headway barrier with ``config.sampled_data`` (default);
-    otherwise the continuous-time alpha(h) of the paper's (16)-(17).
+    otherwise the continuous-time alpha(h) of the paper's (16)-(17). ``params``: ``parameters(config)``
+    when the caller keeps it (computed here otherwise).
     """
     if not config.sampled_data or config.barrier != "headway" or rows.distance is None:
         return config.alpha_fn(rows.h)
-    return _phi(rows.i, rows.j, rows.normal, rows.h, rows.distance, states, config.sampled_parameters)
+    params = parameters(config) if params is None else params
+    return _phi(rows.i, rows.j, rows.normal, rows.h, rows.distance, states, params)
