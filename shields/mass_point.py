@@ -18,6 +18,7 @@ QP1 unbounded.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -80,6 +81,13 @@ class MassPointProblem:
         return self.reference if self.states is None else np.minimum(np.maximum(self.reference, self.lo), self.hi)
 
 
+@lru_cache(maxsize=64)
+def _unbounded(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """QP1's infinite bounds (N, 2) for the unbounded variants: shared between calls and never written (left
+    writeable so the kernels see one array type)."""
+    return np.full((n, 2), -np.inf), np.full((n, 2), np.inf)
+
+
 def mass_point_problem(
     rows: BarrierRows,
     u_nominal: np.ndarray,
@@ -94,8 +102,8 @@ def mass_point_problem(
     """
     alpha_h = config.alpha_fn(rows.h) if alpha_values is None else alpha_values
     if config.qp1_bounds == "none":
-        free = np.full(u_nominal.shape, np.inf)
-        return MassPointProblem(double_integrator_constraints(rows, alpha_h), u_nominal, -free, free, None)
+        lo, hi = _unbounded(u_nominal.shape[0])
+        return MassPointProblem(double_integrator_constraints(rows, alpha_h), u_nominal, lo, hi, None)
     if states is None:
         raise ValueError(f"qp1_bounds={config.qp1_bounds!r} needs the robots' states")
     if config.qp1_bounds == "reachable" and kernels.ENABLED:  # the same problem, one compiled pass
@@ -106,9 +114,9 @@ def mass_point_problem(
     half = reachable_half_widths(states, config)
     y = to_heading_frame(states, u_nominal)
     if config.qp1_bounds == "scaled":
-        free = np.full(u_nominal.shape, np.inf)
+        lo, hi = _unbounded(u_nominal.shape[0])
         reference = to_world_frame(states, scale_into(y, half))
-        return MassPointProblem(double_integrator_constraints(rows, alpha_h), reference, -free, free, None)
+        return MassPointProblem(double_integrator_constraints(rows, alpha_h), reference, lo, hi, None)
     unit = states.copy()
     unit[:, 2] = 1.0  # unicycle_constraints' coefficients with v = 1 are gain [n . e_k, n . e_k_perp]
     return MassPointProblem(unicycle_constraints(rows, unit, alpha_h), y, -half, half, states)
