@@ -29,7 +29,7 @@ class BarrierRows:
     drift: np.ndarray  # (M,) input-free part of h_dot
     normal: np.ndarray  # (M, 2) unit vector from j (or the obstacle) to i
     gain: float  # h_dot contains gain * normal . (p_ddot_i - p_ddot_j)
-    distance: np.ndarray | None = None  # (M,) |dp| (the sampled-data margin of ``shields.sampled`` needs it)
+    distance: np.ndarray  # (M,) |dp| (the sampled-data margin of ``shields.sampled`` needs it)
 
     def __len__(self) -> int:
         return self.h.shape[0]

@@ -56,9 +56,9 @@ SMALL_ROWS = 64  # fewer rows than this: each QP is one dense daqp problem (as i
 
 
 @lru_cache(maxsize=64)
-def _unbounded(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """QP1's unit weights and infinite bounds over 2n variables (shared between calls, never written)."""
-    return np.ones(2 * n), np.full(2 * n, -np.inf), np.full(2 * n, np.inf)
+def _unit_weights(n: int) -> np.ndarray:
+    """QP1's unit weights over 2n variables (shared between calls, never written)."""
+    return np.ones(2 * n)
 
 
 @lru_cache(maxsize=64)
@@ -371,7 +371,7 @@ class CascadedCBFShield:
             u_qp1 = problem.world(start)
             a, b = problem.cons.a, problem.cons.b
             if kernels.any_violated(rows.i, rows.j, a, b, c, start):
-                ones = _unbounded(n)[0]
+                ones = _unit_weights(n)
                 low, high = problem.lo.ravel(), problem.hi.ravel()
                 r = problem.reference.ravel()
                 x = daqp_remembered(rows.i, rows.j, a, b, c, ones, r, low, high, n, memory1, keys)

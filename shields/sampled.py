@@ -143,7 +143,7 @@ def class_k_term(
     otherwise the continuous-time alpha(h) of the paper's (16)-(17). ``params``: ``parameters(config)``
     when the caller keeps it (computed here otherwise).
     """
-    if not config.sampled_data or config.barrier != "headway" or rows.distance is None:
+    if not config.sampled_data or config.barrier != "headway":
         return config.alpha_fn(rows.h)
     params = parameters(config) if params is None else params
     return _phi(rows.i, rows.j, rows.normal, rows.h, rows.distance, states, params)
