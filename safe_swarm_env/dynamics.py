@@ -9,28 +9,50 @@ evaluated by their power series for small |omega T| (no 0/0 as omega -> 0) and i
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from shields import kernels
+from shields._compile import jit, registers_warm_up
 
 _SERIES_BELOW = 0.5  # |omega T| under which the series is used; 14 terms keep the error < 1e-16
 _SERIES_TERMS = 14
-_FACT = np.cumprod(np.concatenate([[1.0], np.arange(1, _SERIES_TERMS + 1)]))  # k!
+_NO_DISTURBANCE: dict[int, np.ndarray] = {}  # zeros (N, 4) per swarm size, never written
 
 
-def _kernels(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """E1, E2 (complex, shape of theta) of the closed-form position update."""
-    small = np.abs(theta) < _SERIES_BELOW
-    k = np.arange(_SERIES_TERMS)
-    powers = (1j * theta[..., None]) ** k  # (..., K)
-    e1_series = (powers / _FACT[k + 1]).sum(-1)  # sum (i th)^k / (k+1)!
-    e2_series = (powers / (_FACT[k] * (k + 2))).sum(-1)  # sum (i th)^k / (k! (k+2))
-    safe = np.where(small, 1.0, theta)
-    ith = 1j * safe
-    eith = np.exp(ith)
-    e1_closed = (eith - 1) / ith
-    e2_closed = eith / ith - (eith - 1) / ith**2
-    return np.where(small, e1_series, e1_closed), np.where(small, e2_series, e2_closed)
+@jit
+def _step(states, inputs, dt, drift, series_below, series_terms):
+    """``step`` robot by robot: the exact zero-order-hold step of (11), drift (N, 4) the additive w.
+
+    With th = omega dt, the position moves by e^{i phi} (v dt E1(th) + a dt^2 E2(th)); E1, E2 by
+    their power series for |th| < series_below and in closed form above.
+    """
+    n = states.shape[0]
+    out = np.empty((n, 4))
+    for k in range(n):
+        a = inputs[k, 0] + drift[k, 2]
+        omega = inputs[k, 1] + drift[k, 3]
+        x, y, v, phi = states[k, 0], states[k, 1], states[k, 2], states[k, 3]
+        theta = omega * dt
+        if abs(theta) < series_below:
+            e1, e2 = 0j, 0j
+            power, factorial = 1.0 + 0j, 1.0  # (i th)^m and m!
+            for m in range(series_terms):
+                e1 += power / (factorial * (m + 1))
+                e2 += power / (factorial * (m + 2))
+                power *= 1j * theta
+                factorial *= m + 1
+        else:
+            ith = 1j * theta
+            eith = np.exp(ith)
+            e1 = (eith - 1) / ith
+            e2 = eith / ith - (eith - 1) / (ith * ith)
+        move = np.exp(1j * phi) * (v * dt * e1 + a * dt * dt * e2)
+        out[k, 0] = x + move.real + drift[k, 0] * dt
+        out[k, 1] = y + move.imag + drift[k, 1] * dt
+        out[k, 2] = v + a * dt
+        out[k, 3] = (phi + omega * dt + math.pi) % (2 * math.pi) - math.pi
+    return out
 
 
 def step(states: np.ndarray, inputs: np.ndarray, dt: float, disturbance: np.ndarray | None = None) -> np.ndarray:
@@ -40,20 +62,19 @@ def step(states: np.ndarray, inputs: np.ndarray, dt: float, disturbance: np.ndar
     its v and phi parts act like extra a and omega, its x and y parts drift the position linearly.
     The heading is returned wrapped to [-pi, pi).
     """
-    if kernels.ENABLED:  # the same step, compiled (tests/test_kernels.py compares the two)
-        w = np.zeros(states.shape) if disturbance is None else np.asarray(disturbance, dtype=float)
-        return kernels.unicycle_step(states, inputs, dt, w, _SERIES_BELOW, _SERIES_TERMS)
-    a, omega = inputs[:, 0], inputs[:, 1]
-    drift_xy = np.zeros((states.shape[0], 2))
-    if disturbance is not None:
-        a = a + disturbance[:, 2]
-        omega = omega + disturbance[:, 3]
-        drift_xy = disturbance[:, :2] * dt
-    x, y, v, phi = states.T
-    e1, e2 = _kernels(omega * dt)
-    move = np.exp(1j * phi) * (v * dt * e1 + a * dt**2 * e2)  # (N,) complex displacement
-    new_phi = (phi + omega * dt + np.pi) % (2 * np.pi) - np.pi
-    return np.stack([x + move.real + drift_xy[:, 0], y + move.imag + drift_xy[:, 1], v + a * dt, new_phi], axis=1)
+    if disturbance is None:
+        n = states.shape[0]
+        disturbance = _NO_DISTURBANCE.get(n)
+        if disturbance is None:
+            disturbance = _NO_DISTURBANCE[n] = np.zeros((n, 4))
+    else:
+        disturbance = np.ascontiguousarray(disturbance, dtype=float)
+    return _step(states, inputs, dt, disturbance, _SERIES_BELOW, _SERIES_TERMS)
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    _step(np.zeros((1, 4)), np.zeros((1, 2)), 0.02, np.zeros((1, 4)), _SERIES_BELOW, _SERIES_TERMS)
 
 
 def derivative(states: np.ndarray, inputs: np.ndarray) -> np.ndarray:

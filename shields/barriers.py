@@ -10,13 +10,64 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import math
+
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import kernels
+from ._compile import jit, registers_warm_up
 
 _EPS_DISTANCE = 1e-9  # [m] below this two centres count as coincident
 _FALLBACK_NORMAL = np.array([1.0, 0.0])  # separation direction used for coincident centres
+
+
+@jit
+def _headway_kernel(positions, velocities, obstacles, i, j, oi, oc, safe_distance, headway, eps_distance):
+    """The rows of (14) (``headway_rows``): robot pairs (i, j), then robot-obstacle pairs (oi, oc).
+
+    Returns (h, drift, normal, distance); an obstacle is a static point with keep distance D_s/2 + r.
+    """
+    m_pairs, m_obst = i.shape[0], oi.shape[0]
+    m = m_pairs + m_obst
+    h = np.empty(m)
+    distance = np.empty(m)
+    drift = np.empty(m)
+    normal = np.empty((m, 2))
+    for r in range(m):
+        a = i[r] if r < m_pairs else oi[r - m_pairs]
+        vxa, vya = velocities[a, 0], velocities[a, 1]
+        if r < m_pairs:
+            b = j[r]
+            dx, dy = positions[a, 0] - positions[b, 0], positions[a, 1] - positions[b, 1]
+            dvx, dvy = vxa - velocities[b, 0], vya - velocities[b, 1]
+            keep = safe_distance
+        else:
+            o = oc[r - m_pairs]
+            dx, dy = positions[a, 0] - obstacles[o, 0], positions[a, 1] - obstacles[o, 1]
+            dvx, dvy = vxa, vya
+            keep = safe_distance / 2 + obstacles[o, 2]
+        dist = math.sqrt(dx * dx + dy * dy)  # hypot's overflow guard costs ~2x here; |dp| is far from overflow
+        if dist < eps_distance:
+            dist, nx, ny = eps_distance, 1.0, 0.0
+        else:
+            nx, ny = dx / dist, dy / dist
+        ndv = nx * dvx + ny * dvy
+        h[r] = dist - keep + headway * ndv
+        drift[r] = ndv + headway * (dvx * dvx + dvy * dvy - ndv * ndv) / dist
+        normal[r, 0], normal[r, 1] = nx, ny
+        distance[r] = dist
+    return h, drift, normal, distance
+
+
+@jit
+def _headway_of_states(states, obstacles, i, j, oi, oc, safe_distance, headway, eps_distance):
+    """``_headway_kernel`` on unicycle states (N, 4): one cos and sin per robot for the velocities."""
+    n = states.shape[0]
+    velocities = np.empty((n, 2))
+    for k in range(n):
+        velocities[k, 0] = states[k, 2] * math.cos(states[k, 3])
+        velocities[k, 1] = states[k, 2] * math.sin(states[k, 3])
+    return _headway_kernel(states[:, :2], velocities, obstacles, i, j, oi, oc, safe_distance, headway, eps_distance)
 
 
 @dataclass(frozen=True)
@@ -141,34 +192,35 @@ def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway,
     With n = dp/|dp| the approach speed is -n.dv, so h = |dp| - D_s + tau n.dv and
     h_dot = n.dv + tau (|dv|^2 - (n.dv)^2) / |dp| + tau n.(p_ddot_i - p_ddot_j).
     """
-    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs)
-    dist, normal = _relative(dp)
-    ndv = normal[:, 0] * dv[:, 0] + normal[:, 1] * dv[:, 1]
-    h = dist - keep + headway * ndv
-    drift = ndv + headway * (dv[:, 0] ** 2 + dv[:, 1] ** 2 - ndv**2) / dist
-    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=headway, distance=dist)
+    positions = np.ascontiguousarray(positions, dtype=float)
+    velocities = np.ascontiguousarray(velocities, dtype=float)
+    rows_i, rows_j, oi, oc, obstacles = _row_layout(positions.shape[0], i, j, obstacles, obstacle_pairs)
+    out = _headway_kernel(positions, velocities, obstacles, i, j, oi, oc, safe_distance, headway, _EPS_DISTANCE)
+    h, drift, normal, dist = out
+    return BarrierRows(i=rows_i, j=rows_j, h=h, drift=drift, normal=normal, gain=headway, distance=dist)
 
 
 _NO_OBSTACLES = np.zeros((0, 3))
 _NO_INDEX = np.zeros(0, dtype=np.intp)
 
 
-def headway_rows_of_states(states, i, j, obstacles, safe_distance, headway, obstacle_pairs=None) -> BarrierRows:
-    """``headway_rows`` on unicycle states (N, 4): the same rows in the same order, by the kernel when enabled."""
-    if not kernels.ENABLED:
-        positions, velocities = cartesian(states)
-        return headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway, obstacle_pairs)
+def _row_layout(n: int, i, j, obstacles, obstacle_pairs):
+    """Rows' (i, j) for the robot pairs followed by the obstacle rows, the obstacle rows' (robot, obstacle)
+    indices and the obstacles ((0, 3) when there are none), as the kernels take them."""
     if obstacles is None or not obstacles.shape[0]:
-        obstacles, oi, oc, rows_i, rows_j = _NO_OBSTACLES, _NO_INDEX, _NO_INDEX, i, j
-    else:
-        n, m = states.shape[0], obstacles.shape[0]
-        if obstacle_pairs is None:
-            rows_i, other, rows_j = _obstacle_layout(n, m, i, j)
-            oi, oc = rows_i[i.shape[0] :], other[i.shape[0] :] - n
-        else:
-            oi, oc = obstacle_pairs
-            rows_i, rows_j = np.concatenate((i, oi)), np.concatenate((j, np.full(oi.shape[0], -1)))
-    out = kernels.headway_rows(states, obstacles, i, j, oi, oc, safe_distance, headway, _EPS_DISTANCE)
+        return i, j, _NO_INDEX, _NO_INDEX, _NO_OBSTACLES
+    obstacles = np.ascontiguousarray(obstacles, dtype=float)
+    if obstacle_pairs is None:
+        rows_i, other, rows_j = _obstacle_layout(n, obstacles.shape[0], i, j)
+        return rows_i, rows_j, rows_i[i.shape[0] :], other[i.shape[0] :] - n, obstacles
+    oi, oc = obstacle_pairs
+    return np.concatenate((i, oi)), np.concatenate((j, np.full(oi.shape[0], -1))), oi, oc, obstacles
+
+
+def headway_rows_of_states(states, i, j, obstacles, safe_distance, headway, obstacle_pairs=None) -> BarrierRows:
+    """``headway_rows`` on unicycle states (N, 4): the same rows in the same order."""
+    rows_i, rows_j, oi, oc, obstacles = _row_layout(states.shape[0], i, j, obstacles, obstacle_pairs)
+    out = _headway_of_states(states, obstacles, i, j, oi, oc, safe_distance, headway, _EPS_DISTANCE)
     h, drift, normal, dist = out
     return BarrierRows(i=rows_i, j=rows_j, h=h, drift=drift, normal=normal, gain=headway, distance=dist)
 
@@ -199,6 +251,77 @@ def barrier_rows(
     return braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, obstacle_pairs)
 
 
+@jit
+def pair_dense(i, j, a, b, n_robots):
+    """The rows as a dense matrix over every robot (M, 2N): a at u_i and b at u_j (``PairConstraints.dense``)."""
+    m = i.shape[0]
+    out = np.zeros((m, 2 * n_robots))
+    for r in range(m):
+        out[r, 2 * i[r]] = a[r, 0]
+        out[r, 2 * i[r] + 1] = a[r, 1]
+        if j[r] >= 0:
+            out[r, 2 * j[r]] = b[r, 0]
+            out[r, 2 * j[r] + 1] = b[r, 1]
+    return out
+
+
+@jit
+def _row_value(c, a0, a1, b0, b1, ui0, ui1, uj0, uj1, pair):
+    """One row of ``PairConstraints.residual``: c + a . u_i (+ b . u_j for a robot pair).
+
+    Scalars in, not the arrays and a row index: a helper taking arrays is not hoisted by LLVM and
+    made every row kernel about 5x slower (measured, 190 rows: 7.4 us against 1.3 us).
+    """
+    value = c + a0 * ui0 + a1 * ui1
+    if pair:
+        value += b0 * uj0 + b1 * uj1
+    return value
+
+
+@jit
+def pair_residual(i, j, a, b, c, u):
+    """c + a . u_i + b . u_j per row (M,) at inputs u (N, 2) (``PairConstraints.residual``)."""
+    out = np.empty(i.shape[0])
+    for r in range(i.shape[0]):
+        p, q = i[r], max(j[r], 0)
+        out[r] = _row_value(c[r], a[r, 0], a[r, 1], b[r, 0], b[r, 1], u[p, 0], u[p, 1], u[q, 0], u[q, 1], j[r] >= 0)
+    return out
+
+
+@jit
+def any_violated(i, j, a, b, c, u):
+    """Whether some row is negative at u (N, 2), stopping at the first violated one."""
+    for r in range(i.shape[0]):
+        p, q = i[r], max(j[r], 0)
+        if _row_value(c[r], a[r, 0], a[r, 1], b[r, 0], b[r, 1], u[p, 0], u[p, 1], u[q, 0], u[q, 1], j[r] >= 0) < 0.0:
+            return True
+    return False
+
+
+@jit
+def unicycle_row(nx, ny, x, y, v, gain):
+    """gain [n . e, v n . e_perp] for one robot of heading (x, y) = (cos phi, sin phi) and speed v."""
+    return gain * (nx * x + ny * y), gain * v * (ny * x - nx * y)
+
+
+@jit
+def unicycle_coefficients(i, j, normal, states, gain):
+    """The (a, b) of ``unicycle_constraints``: gain [n . e_k, v_k n . e_k_perp], b negated."""
+    m, n = i.shape[0], states.shape[0]
+    a = np.empty((m, 2))
+    b = np.empty((m, 2))
+    cos, sin = np.empty(n), np.empty(n)  # one cos and sin per robot, not per row
+    for k in range(n):
+        cos[k], sin[k] = math.cos(states[k, 3]), math.sin(states[k, 3])
+    for r in range(m):
+        nx, ny = normal[r, 0], normal[r, 1]
+        p, q = i[r], max(j[r], 0)
+        a0, a1 = unicycle_row(nx, ny, cos[p], sin[p], states[p, 2], gain)
+        b0, b1 = unicycle_row(nx, ny, cos[q], sin[q], states[q, 2], gain)
+        a[r, 0], a[r, 1], b[r, 0], b[r, 1] = a0, a1, -b0, -b1
+    return a, b
+
+
 @dataclass(frozen=True)
 class PairConstraints:
     """M rows  c + a . u_i + b . u_j >= 0  on inputs u (N, 2); j = -1 means the row has no second robot."""
@@ -211,13 +334,7 @@ class PairConstraints:
 
     def residual(self, u: np.ndarray) -> np.ndarray:
         """Row values (M,) at inputs u (N, 2); a row holds where it is >= 0."""
-        if kernels.ENABLED:
-            return kernels.pair_residual(self.i, self.j, self.a, self.b, self.c, u)
-        out = self.c + self.a[:, 0] * u[self.i, 0] + self.a[:, 1] * u[self.i, 1]
-        robot = self.j >= 0
-        jr = self.j[robot]
-        out[robot] += self.b[robot, 0] * u[jr, 0] + self.b[robot, 1] * u[jr, 1]
-        return out
+        return pair_residual(self.i, self.j, self.a, self.b, self.c, u)
 
     def take(self, rows: np.ndarray) -> PairConstraints:
         """The rows selected by a mask or index array, as their own constraints."""
@@ -228,8 +345,8 @@ class PairConstraints:
 
         Shape (len(rows), 2 len(robots)); ``robots`` None means robots 0 .. n_robots - 1.
         """
-        if rows is None and robots is None and kernels.ENABLED:
-            return kernels.pair_dense(self.i, self.j, self.a, self.b, n_robots)
+        if rows is None and robots is None:
+            return pair_dense(self.i, self.j, self.a, self.b, n_robots)
         i, j, a, b = (
             (self.i, self.j, self.a, self.b)
             if rows is None
@@ -277,21 +394,8 @@ def unicycle_constraints(rows: BarrierRows, states: np.ndarray, alpha_values: np
 
     Robot k's coefficients in a row with normal n are gain * [n . e_k, v_k n . e_k_perp].
     """
-    if kernels.ENABLED:
-        a, b = kernels.unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain)
-        return PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_values)
-    c, s, v = np.cos(states[:, 3]), np.sin(states[:, 3]), states[:, 2]
-    nx, ny = rows.normal[:, 0], rows.normal[:, 1]
-
-    def coefficients(k: np.ndarray) -> np.ndarray:
-        out = np.empty((k.shape[0], 2))
-        out[:, 0] = rows.gain * (nx * c[k] + ny * s[k])
-        out[:, 1] = rows.gain * v[k] * (ny * c[k] - nx * s[k])
-        return out
-
-    return PairConstraints(
-        rows.i, rows.j, coefficients(rows.i), -coefficients(np.maximum(rows.j, 0)), rows.drift + alpha_values
-    )
+    a, b = unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain)
+    return PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_values)
 
 
 def double_integrator_matrix(rows: BarrierRows, n_robots: int) -> np.ndarray:
@@ -311,3 +415,16 @@ def unicycle_matrix(rows: BarrierRows, states: np.ndarray) -> np.ndarray:
     """Input coefficients (M, 2N) of the rows for unicycle inputs u = [a_0, omega_0, a_1, ...]."""
     n = states.shape[0]
     return unicycle_constraints(rows, states, np.zeros(len(rows))).dense(n_robots=n)
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    states = np.array([[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, 0.02, 3.0]])
+    i, j = _all_pairs(2)
+    rows = headway_rows_of_states(states, i, j, np.array([[0.0, 1.0, 0.2]]), 0.3, 0.8)
+    headway_rows(*cartesian(states), i, j, None, 0.3, 0.8)
+    cons = unicycle_constraints(rows, states, rows.h)
+    u = np.ones((2, 2))
+    cons.residual(u)
+    any_violated(cons.i, cons.j, cons.a, cons.b, cons.c, u)
+    cons.dense(n_robots=2)

@@ -4,28 +4,24 @@ from __future__ import annotations
 
 import math
 import time
-from functools import lru_cache
 
 import numpy as np
 
-from . import kernels
+from ._compile import jit, registers_warm_up, warm_up
 from .barriers import (
-    PairConstraints,
     barrier_rows,
     batch_obstacle_pairs,
     candidate_pairs,
     cartesian,
-    double_integrator_constraints,
     headway_rows_of_states,
-    unicycle_constraints,
 )
 from .config import MAX_MAGNITUDE, ShieldConfig, real_array
-from .decentralized import capability_split, shares, solve_planar_qps
+from .decentralized import Decentralized
 from .linearization import feedback_linearize
-from .mass_point import mass_point_problem, mass_point_qp
-from .qp import ActiveSetMemory, daqp_remembered, dense_when_warm, row_keys, solve_cbf_qp
+from .mass_point import MassPointQP, reachable_half_widths
+from .passes import Pass
 from .sampled import class_k_term, far_margin, parameters
-from .unicycle import braking_input, clip_to_limits, input_bounds, unicycle_qp
+from .unicycle import UnicycleQP, clip_to_limits, input_bounds
 
 
 def _checked(name: str, value, columns: int, n_rows: int | None = None, bound: float = np.inf) -> np.ndarray:
@@ -52,27 +48,62 @@ _PER_ROBOT = ("u_nominal", "u_qp1", "u_fl", "u_qp2", "intervention", "interventi
 # robot x obstacle rows from which only the obstacles within each robot's reach get rows (a k-d tree); below,
 # every robot is paired with every obstacle (a cached layout, cheaper than the tree for a few obstacles)
 OBSTACLE_TREE_FROM = 2_000
-SMALL_ROWS = 64  # fewer rows than this: each QP is one dense daqp problem (as in ``qp.solve_cbf_qp``)
 
 
-@lru_cache(maxsize=64)
-def _unit_weights(n: int) -> np.ndarray:
-    """QP1's unit weights over 2n variables (shared between calls, never written)."""
-    return np.ones(2 * n)
+@jit
+def _row_distance(u, v):
+    """Per-robot Euclidean distance (N,) between two input arrays (N, 2): the info's intervention."""
+    out = np.empty(u.shape[0])
+    for k in range(u.shape[0]):
+        out[k] = math.sqrt((u[k, 0] - v[k, 0]) ** 2 + (u[k, 1] - v[k, 1]) ** 2)
+    return out
 
 
-@lru_cache(maxsize=64)
-def _weights(H: tuple[float, float], n: int) -> np.ndarray:
-    """QP2's weights [H_a, H_omega] per robot over 2n variables (shared between calls, never written)."""
-    return np.tile(np.asarray(H, dtype=float), n)
+@jit
+def _pair_columns(i, j):
+    """``np.column_stack((i, j))`` (M, 2) of two index arrays: the info's barrier_pairs."""
+    out = np.empty((i.shape[0], 2), dtype=np.int64)
+    for r in range(i.shape[0]):
+        out[r, 0], out[r, 1] = i[r], j[r]
+    return out
 
 
-def _distance(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Per-robot Euclidean distance (N,) between two input arrays (N, 2)."""
-    if kernels.ENABLED:
-        return kernels.row_distance(u, v)
-    d = u - v
-    return np.hypot(d[:, 0], d[:, 1])
+@registers_warm_up
+def _warm_up() -> None:
+    _row_distance(np.ones((2, 2)), np.zeros((2, 2)))
+    _pair_columns(np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp))
+
+
+class Centralized:
+    """Modes "cascaded" and "fl_qp2": QP1 (mass point, skipped for fl_qp2) -> FL (10), (18)-(19) -> QP2 (unicycle),
+    each QP a layer object that keeps its own active set (``ShieldConfig.warm_start``)."""
+
+    def __init__(self, config: ShieldConfig, warm_start: bool | None = None) -> None:
+        self.config = config
+        self.qp1 = MassPointQP(config, warm_start) if config.mode == "cascaded" else None
+        self.qp2 = UnicycleQP(config, warm_start)
+
+    def reset(self) -> None:
+        if self.qp1 is not None:
+            self.qp1.reset()
+        self.qp2.reset()
+
+    def solve(self, states, u_nominal, rows, alpha_h, bounds) -> Pass:
+        cfg = self.config
+        u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
+        if self.qp1 is not None:
+            qp1 = self.qp1.solve(rows, states, u_nominal, alpha_h)
+            u_qp1, qp1_status, qp1_slack = qp1.x, qp1.status, qp1.max_slack
+        t_qp1 = time.perf_counter()
+        u_fl = feedback_linearize(states, u_qp1, cfg)
+        t_fl = time.perf_counter()
+        qp2 = self.qp2.solve(rows, states, u_fl, alpha_h, bounds)
+        # intervention is measured against what the unshielded robot would do: FL of the nominal,
+        # saturated by its own actuators, so plain limit clipping does not count as the shield acting
+        same = u_qp1 is u_nominal or (u_qp1 == u_nominal).all()
+        u_fl_nominal = u_fl if same else feedback_linearize(states, u_nominal, cfg)
+        unshielded = clip_to_limits(states, u_fl_nominal, cfg, bounds)
+        return Pass(u_qp1, qp1_status, qp1_slack, u_fl, qp2.x, qp2.status, qp2.max_slack, unshielded, t_qp1, t_fl, {})
 
 
 class CascadedCBFShield:
@@ -88,23 +119,17 @@ class CascadedCBFShield:
     def __init__(self, config: ShieldConfig | None = None) -> None:
         self.config = config if config is not None else ShieldConfig()
         self._row_parameters = parameters(self.config)  # the sampled-data kernel's scalars (shields.sampled)
-        # QP1's and QP2's active sets of the last call, the next call's first guess (ShieldConfig.warm_start)
-        self._memory = (ActiveSetMemory(), ActiveSetMemory()) if self.config.warm_start else (None, None)
-        kernels.warm_up()
+        strategy = Decentralized if self.config.mode == "decentralized" else Centralized
+        self._strategy = strategy(self.config)
+        self._cold: Centralized | None = None  # filter_batch's per-swarm re-solves, without the batch's memory
+        self._qp2_alone: UnicycleQP | None = None  # filter_unicycle's layer
+        warm_up()
 
     def reset(self) -> None:
         """Forget the active sets kept for warm starts: the next call solves as the first one did."""
-        for memory in self._memory:
-            if memory is not None:
-                memory.clear()
-
-    def _keys(self, rows, n: int):
-        """``qp.row_keys`` of the rows when the shield warm-starts this call, else None.
-
-        Not below ``SMALL_ROWS`` rows: there daqp needs a few iterations from a cold start, and
-        keeping the memory cost more than it saved (measured at N = 6: 56 -> 73 us per call).
-        """
-        return row_keys(rows.i, rows.j, n) if self.config.warm_start and len(rows) >= SMALL_ROWS else None
+        self._strategy.reset()
+        if self._qp2_alone is not None:
+            self._qp2_alone.reset()
 
     def interaction_reach(self, states: np.ndarray) -> np.ndarray | None:
         """Per-robot reach rho (N,) [m]: a robot pair farther apart than rho_i + rho_j has a row that holds for
@@ -136,8 +161,8 @@ class CascadedCBFShield:
         if cfg.barrier != "headway":
             return None
         speed = np.abs(states[:, 2])
-        lateral = np.maximum(cfg.omega_max * speed, cfg.a_max)
-        reach = np.sqrt(cfg.a_max**2 + lateral**2)
+        half = reachable_half_widths(states, cfg)  # |n . p_ddot_k| <= A_k = |half_k| (the docstring's bound)
+        reach = np.hypot(half[:, 0], half[:, 1])
         need = ((speed + cfg.headway * reach) / cfg.alpha) ** (1 / cfg.alpha_exponent)
         if not cfg.sampled_data:
             return cfg.safe_distance / 2 + cfg.headway * speed + need
@@ -286,19 +311,17 @@ class CascadedCBFShield:
             # swarm's answer is its own ``filter`` call's and its flags say what its own QPs needed
             info = {key: (value.copy() if key in _PER_ROBOT else value) for key, value in info.items()}
             u = u.copy()
-            memory, self._memory = self._memory, (None, None)  # the batch's warm starts stay the batch's
-            try:
-                for b in range(n_swarms):
-                    own = swarm_obstacles(b)
-                    robots = slice(b * n, (b + 1) * n)
-                    rows_b = self._rows(states_flat[robots], own)
-                    u_b, info_b = self._cascade(states_flat[robots], u_flat[robots], rows_b, t0)
-                    u[robots] = u_b
-                    for key in _PER_ROBOT:
-                        info[key][robots] = info_b[key]
-                    fallback[b], braking[b] = info_b["fallback"], info_b["braking_fallback"]
-            finally:
-                self._memory = memory
+            if self._cold is None:  # the batch's warm starts stay the batch's
+                self._cold = Centralized(self.config, warm_start=False)
+            for b in range(n_swarms):
+                own = swarm_obstacles(b)
+                robots = slice(b * n, (b + 1) * n)
+                rows_b = self._rows(states_flat[robots], own)
+                u_b, info_b = self._cascade(states_flat[robots], u_flat[robots], rows_b, t0, self._cold)
+                u[robots] = u_b
+                for key in _PER_ROBOT:
+                    info[key][robots] = info_b[key]
+                fallback[b], braking[b] = info_b["fallback"], info_b["braking_fallback"]
         batch_info = dict(info)
         batch_info.update(
             min_barrier=min_barrier,
@@ -312,182 +335,18 @@ class CascadedCBFShield:
         batch_info["intervention_qp1"] = info["intervention_qp1"].reshape(n_swarms, n)
         return u.reshape(n_swarms, n, 2), batch_info
 
-    def _cascade(self, states, u_nominal, rows, t0) -> tuple[np.ndarray, dict]:
-        """The layers on validated arrays and their rows: QP1 -> FL -> QP2, timed."""
+    def _cascade(self, states, u_nominal, rows, t0, strategy=None) -> tuple[np.ndarray, dict]:
+        """The layers on validated arrays and their rows (``strategy``: the shield's own unless given), timed."""
         cfg = self.config
         bounds = input_bounds(states, cfg)
         alpha_h = class_k_term(rows, states, cfg, self._row_parameters)  # every layer's rows: c = drift + this
-        if cfg.mode == "decentralized":
-            return self._decentralized(states, u_nominal, rows, alpha_h, bounds, t0)
-        n = states.shape[0]
-        if kernels.ENABLED and n < cfg.dense_below and cfg.solver in ("auto", "daqp") and self._small(len(rows), n):
-            return self._cascade_small(states, u_nominal, rows, alpha_h, bounds, t0)
         t_rows = time.perf_counter()
-        keys = self._keys(rows, n)
-        if cfg.mode == "cascaded":
-            memory = self._memory[0] if keys is not None else None
-            qp1 = mass_point_qp(rows, u_nominal, cfg, memory=memory, keys=keys, states=states, alpha_values=alpha_h)
-            u_qp1 = u_nominal if qp1.x is None else qp1.x
-            qp1_status, qp1_slack = qp1.status, qp1.max_slack
-        else:
-            u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
-        t_qp1 = time.perf_counter()
-        u_fl = feedback_linearize(states, u_qp1, cfg)
-        t_fl = time.perf_counter()
-        u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, alpha_h, bounds, keys=keys)
+        p = (self._strategy if strategy is None else strategy).solve(states, u_nominal, rows, alpha_h, bounds)
         t_qp2 = time.perf_counter()
-        return self._finish(
-            states,
-            rows,
-            bounds,
-            (u_nominal, u_qp1, u_fl, u),
-            (qp1_status, qp1_slack, qp2_status, qp2_slack),
-            (t0, t_rows, t_qp1, t_fl, t_qp2),
-        )
-
-    def _small(self, m: int, n: int) -> bool:
-        """Whether every QP of this call is one dense daqp problem: few rows, or (as in ``qp.solve_cbf_qp``)
-        few enough rows x robots while the shield remembers an active set to start from."""
-        memory = self._memory[0] if self.config.mode == "cascaded" else self._memory[1]
-        return m < SMALL_ROWS or dense_when_warm(memory, m, n)
-
-    def _cascade_small(self, states, u_nominal, rows, alpha_h, bounds, t0):
-        """``_cascade`` for a small swarm: each QP is one dense daqp problem, built and checked by
-        kernels, with none of the generic path's layers in between. It returns what the generic path
-        returns (the same QPs, the same acceptance test); a layer whose exact solve fails continues
-        on the generic ladder from its relaxed rung.
-        """
-        cfg = self.config
-        n = states.shape[0]
-        c = rows.drift + alpha_h
-        t_rows = time.perf_counter()
-        keys = self._keys(rows, n)
-        memory1, memory2 = self._memory if keys is not None else (None, None)
-        u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
-        if cfg.mode == "cascaded":
-            qp1_status = "optimal"
-            problem = mass_point_problem(rows, u_nominal, cfg, states, alpha_h)
-            start = problem.start
-            u_qp1 = problem.world(start)
-            a, b = problem.cons.a, problem.cons.b
-            if kernels.any_violated(rows.i, rows.j, a, b, c, start):
-                ones = _unit_weights(n)
-                low, high = problem.lo.ravel(), problem.hi.ravel()
-                r = problem.reference.ravel()
-                x = daqp_remembered(rows.i, rows.j, a, b, c, ones, r, low, high, n, memory1, keys)
-                if x is not None:
-                    u_qp1 = problem.world(x.reshape(n, 2))
-                else:  # the rest of the ladder, as the generic path walks it
-                    qp1 = mass_point_qp(rows, u_nominal, cfg, exact_failed=True, states=states, alpha_values=alpha_h)
-                    u_qp1 = u_nominal if qp1.x is None else qp1.x
-                    qp1_status, qp1_slack = qp1.status, qp1.max_slack
-        t_qp1 = time.perf_counter()
-        u_fl = feedback_linearize(states, u_qp1, cfg)
-        t_fl = time.perf_counter()
-        lo, hi = bounds
-        a, b = kernels.unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain)
-        u, qp2_status, qp2_slack = np.minimum(np.maximum(u_fl, lo), hi), "optimal", 0.0
-        if kernels.any_violated(rows.i, rows.j, a, b, c, u):
-            weights = _weights(tuple(cfg.H), n)
-            x = daqp_remembered(
-                rows.i, rows.j, a, b, c, weights, u_fl.ravel(), lo.ravel(), hi.ravel(), n, memory2, keys
-            )
-            if x is not None:
-                u = x.reshape(n, 2)
-            else:
-                u, qp2_status, qp2_slack = self._qp2(rows, states, u_fl, alpha_h, bounds, exact_failed=True)
-        t_qp2 = time.perf_counter()
-        outputs, statuses = (u_nominal, u_qp1, u_fl, u), (qp1_status, qp1_slack, qp2_status, qp2_slack)
-        return self._finish(states, rows, bounds, outputs, statuses, (t0, t_rows, t_qp1, t_fl, t_qp2))
-
-    def _finish(self, states, rows, bounds, outputs, statuses, times) -> tuple[np.ndarray, dict]:
-        """The shielded input and ``info`` of a centralized call from each layer's output and status."""
-        cfg = self.config
-        u_nominal, u_qp1, u_fl, u = outputs
-        # intervention is measured against what the unshielded robot would do: FL of the nominal,
-        # saturated by its own actuators, so plain limit clipping does not count as the shield acting
-        same = u_qp1 is u_nominal or (u_qp1 == u_nominal).all()
-        u_fl_nominal = u_fl if same else feedback_linearize(states, u_nominal, cfg)
-        u_unshielded = clip_to_limits(states, u_fl_nominal, cfg, bounds)
-        info = self._info(rows, u, u_unshielded, *statuses)
-        info.update(self._layer_outputs(u_nominal, u_qp1, u_fl, u, times))
-        return u, info
-
-    def _decentralized(self, states, u_nominal, rows, alpha_h, bounds, t0) -> tuple[np.ndarray, dict]:
-        """Mode "decentralized": per-robot QP1 and QP2 on each robot's share (``shields.decentralized``)."""
-        cfg = self.config
-        n = states.shape[0]
-        robot = rows.j >= 0
-        gap = np.hypot(*(states[rows.i, :2] - states[np.maximum(rows.j, 0), :2]).T)
-        seen = robot & (gap <= cfg.communication_radius)
-        t_rows = time.perf_counter()
-        G, c, mask = shares(double_integrator_constraints(rows, alpha_h), n, seen)
-        u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask)
-        t_qp1 = time.perf_counter()
-        u_fl = feedback_linearize(states, u_qp1, cfg)
-        t_fl = time.perf_counter()
-        lo, hi = bounds
-        cons2 = unicycle_constraints(rows, states, alpha_h)
-        G, c, mask = shares(cons2, n, seen, capability_split(cons2, lo, hi))
-        scale = np.sqrt(np.asarray(cfg.H, dtype=float))  # y = sqrt(H) u turns H into the identity
-        box = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # y_a >= .., -y_a >= .., ...
-        box_c = np.column_stack((-scale[0] * lo[:, 0], scale[0] * hi[:, 0], -scale[1] * lo[:, 1], scale[1] * hi[:, 1]))
-        G = np.concatenate((G / scale, np.broadcast_to(box, (n, 4, 2))), axis=1)
-        c = np.concatenate((c, box_c), axis=1)
-        mask = np.concatenate((mask, np.ones((n, 4), dtype=bool)), axis=1)
-        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, least_violating=False)  # rounds 2-3 re-solve ~ok2
-        u = np.clip(y / scale, lo, hi)
-        qp2_status = "optimal"
-        if not ok2.all():
-            u, qp2_status = self._second_round(cons2, seen, ~ok2, u, u_fl, states, bounds)
-            if qp2_status != "optimal":  # third round: the stuck robots and their neighbours together
-                robot = cons2.j >= 0
-                linked = robot & seen
-                jr = np.maximum(cons2.j, 0)
-                near = ~ok2
-                near[jr[linked & ~ok2[cons2.i]]] = True
-                near[cons2.i[linked & ~ok2[jr]]] = True
-                u, qp2_status = self._second_round(cons2, seen, near, u, u_fl, states, bounds)
-        t_qp2 = time.perf_counter()
-        u_unshielded = clip_to_limits(states, feedback_linearize(states, u_nominal, cfg), cfg, bounds)
-        qp1_status = "optimal" if ok1.all() else "relaxed"
-        info = self._info(rows, u, u_unshielded, qp1_status, 0.0, qp2_status, 0.0)
-        info.update(self._layer_outputs(u_nominal, u_qp1, u_fl, u, (t0, t_rows, t_qp1, t_fl, t_qp2)))
-        info["infeasible_robots"] = ~ok2
-        return u, info
-
-    def _second_round(self, cons, seen, stuck, u, u_fl, states, bounds):
-        """The robots ``stuck`` re-solve QP2 jointly against the planned inputs of everyone else.
-
-        A row between a re-solving robot i and a settled robot j becomes i's alone with c + b . u_j
-        (j's planned input met j's share, so this asks no more of i than its own share did); rows
-        between two re-solving robots stay joint. It is one call of the centralized ladder over the
-        re-solving robots (relaxed with the box hard, then braking), so a pair is safe whenever that
-        QP is feasible. Round 2 re-solves the robots whose share was infeasible; round 3, if still
-        needed, those robots together with their neighbours.
-        """
-        cfg = self.config
-        robot = cons.j >= 0
-        jr = np.maximum(cons.j, 0)
-        touches = (stuck[cons.i] | (robot & stuck[jr])) & (seen | ~robot)
-        flip = robot & ~stuck[cons.i] & stuck[jr]  # put the stuck robot first
-        i = np.where(flip, jr, cons.i)
-        j = np.where(flip, cons.i, cons.j)
-        a = np.where(flip[:, None], cons.b, cons.a)
-        b = np.where(flip[:, None], cons.a, cons.b)
-        settled_partner = robot & ~stuck[np.maximum(j, 0)]
-        c = cons.c + np.where(settled_partner, np.einsum("mk,mk->m", b, u[np.maximum(j, 0)]), 0.0)
-        j = np.where(settled_partner, -1, j)
-        local = PairConstraints(i[touches], j[touches], a[touches], b[touches], c[touches])
-        lo, hi = bounds
-        weights = np.broadcast_to(np.asarray(cfg.H, dtype=float), u.shape)
-        result = solve_cbf_qp(weights, u_fl, local, lo, hi, cfg.solver, cfg.relax_penalty)
-        u = u.copy()
-        if result.x is None:
-            u[stuck] = braking_input(states[stuck], cfg, (lo[stuck], hi[stuck]))
-            return u, "failed"
-        u[stuck] = result.x[stuck]
-        return u, "optimal" if result.status == "optimal" else "relaxed"
+        info = self._info(rows, p.u, p.u_unshielded, p.qp1_status, p.qp1_slack, p.qp2_status, p.qp2_slack)
+        info.update(self._layer_outputs(u_nominal, p.u_qp1, p.u_fl, p.u, (t0, t_rows, p.t_qp1, p.t_fl, t_qp2)))
+        info.update(p.extra)
+        return p.u, info
 
     def filter_unicycle(self, states, u_reference, obstacles=None) -> tuple[np.ndarray, dict]:
         """QP2 alone on unicycle commands u_reference (N, 2) [a, omega]: for policies that act in [a, omega]."""
@@ -496,19 +355,13 @@ class CascadedCBFShield:
         rows = self._rows(states, obstacles)
         bounds = input_bounds(states, self.config)
         alpha_h = class_k_term(rows, states, self.config, self._row_parameters)
-        keys = self._keys(rows, states.shape[0])
-        u, status, slack = self._qp2(rows, states, u_reference, alpha_h, bounds, keys=keys)
+        if self._qp2_alone is None:  # the centralized QP2 layer, whatever the mode, with its own memory
+            self._qp2_alone = UnicycleQP(self.config)
+        qp2 = self._qp2_alone.solve(rows, states, u_reference, alpha_h, bounds)
         unshielded = clip_to_limits(states, u_reference, self.config, bounds)
-        info = self._info(rows, u, unshielded, "skipped", 0.0, status, slack)
-        info.update(u_reference=u_reference, u_qp2=u, solve_time={"total": time.perf_counter() - t0})
-        return u, info
-
-    def _qp2(self, rows, states, u_reference, alpha_h, bounds, exact_failed=False, keys=None):
-        memory = self._memory[1] if keys is not None else None
-        qp2 = unicycle_qp(rows, states, u_reference, self.config, bounds, exact_failed, memory, keys, alpha_h)
-        if qp2.x is None:
-            return braking_input(states, self.config, bounds), "failed", qp2.max_slack
-        return qp2.x, qp2.status, qp2.max_slack
+        info = self._info(rows, qp2.x, unshielded, "skipped", 0.0, qp2.status, qp2.max_slack)
+        info.update(u_reference=u_reference, u_qp2=qp2.x, solve_time={"total": time.perf_counter() - t0})
+        return qp2.x, info
 
     @staticmethod
     def _layer_outputs(u_nominal, u_qp1, u_fl, u, times) -> dict:
@@ -519,7 +372,7 @@ class CascadedCBFShield:
             "u_qp1": u_qp1,
             "u_fl": u_fl,
             "u_qp2": u,
-            "intervention_qp1": _distance(u_qp1, u_nominal),
+            "intervention_qp1": _row_distance(u_qp1, u_nominal),
             "solve_time": {
                 "rows": t_rows - t0,
                 "qp1": t_qp1 - t_rows,
@@ -534,9 +387,7 @@ class CascadedCBFShield:
         return {
             "min_barrier": float(rows.h.min(initial=np.inf)),
             "barrier_values": rows.h,
-            "barrier_pairs": kernels.pair_columns(rows.i, rows.j)
-            if kernels.ENABLED
-            else np.column_stack((rows.i, rows.j)),
+            "barrier_pairs": _pair_columns(rows.i, rows.j),
             "qp1_status": qp1_status,
             "qp2_status": qp2_status,
             "qp1_slack": qp1_slack,
@@ -544,5 +395,5 @@ class CascadedCBFShield:
             "feasible": qp1_status in ("optimal", "skipped") and qp2_status == "optimal",
             "fallback": qp1_status in ("relaxed", "failed") or qp2_status in ("relaxed", "failed"),
             "braking_fallback": qp2_status == "failed",
-            "intervention": _distance(u, reference),
+            "intervention": _row_distance(u, reference),
         }

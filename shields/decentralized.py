@@ -20,106 +20,194 @@ its box becomes four more half-planes. Rows are added by constraint generation (
 rows the reference violates, add those the solution violates) so the candidate sets stay small.
 A robot whose QP1 is infeasible takes its least-violating candidate. The robots whose QP2 share is
 infeasible re-solve in a second round against their neighbours' first-round inputs
-(``CascadedCBFShield._second_round``), all together through the ladder of ``shields.qp``.
+(``Decentralized._second_round``), all together through the ladder of ``shields.qp``.
 """
 
 from __future__ import annotations
 
-import itertools
+import math
+import time
 
 import numpy as np
 
-from . import kernels
+from ._compile import jit, registers_warm_up
+from .barriers import PairConstraints, double_integrator_constraints, unicycle_constraints
+from .config import ShieldConfig
+from .linearization import feedback_linearize
+from .passes import Pass
+from .qp import CBFQP
+from .unicycle import braking_input, clip_to_limits
 
-_TOL = 1e-9  # row violation accepted in the enumeration
+_TOL = 1e-9  # row violation accepted in the planar QPs
 
 
-def solve_planar_qps(reference, G, c, mask, rounds: int = 8, least_violating: bool = True):
+def solve_planar_qps(reference, G, c, mask, least_violating: bool = True):
     """Solve N independent QPs  min |y - r|^2  s.t.  G_k . y + c_k >= 0 (k where mask), y in R^2.
 
     reference (N, 2), G (N, K, 2), c (N, K), mask (N, K) bool (padding rows False).
     Returns y (N, 2) and feasible (N,) bool; an infeasible robot gets its least-violating candidate,
     or, with ``least_violating=False`` (a caller that re-solves those robots), its reference.
+    The exact incremental kernel solves every robot; the enumeration only the infeasible ones.
     """
-    if kernels.ENABLED:  # exact incremental kernel; the enumeration only for infeasible robots
-        y, feasible = kernels.planar_qps(reference, G, c, mask, _TOL)
-        stuck = np.flatnonzero(~feasible)
-        if stuck.size and not least_violating:
-            y[stuck] = reference[stuck]
-        elif stuck.size:
-            args = (reference[stuck], G[stuck], c[stuck], mask[stuck])
-            y[stuck], feasible[stuck] = kernels.planar_enumerate(*args, _TOL)
-        return y, feasible
-    return _solve_by_enumeration(reference, G, c, mask, rounds)
+    y, feasible = planar_qps(reference, G, c, mask, _TOL)
+    stuck = np.flatnonzero(~feasible)
+    if stuck.size and not least_violating:
+        y[stuck] = reference[stuck]
+    elif stuck.size:
+        y[stuck], feasible[stuck] = planar_enumerate(reference[stuck], G[stuck], c[stuck], mask[stuck], _TOL)
+    return y, feasible
 
 
-def _solve_by_enumeration(reference, G, c, mask, rounds):
-    """The numpy reference of ``solve_planar_qps``: constraint generation over ``_enumerate``."""
-    n = reference.shape[0]
-    value = np.einsum("nkd,nd->nk", G, reference) + c  # (N, K)
-    active = mask & (value < 0)
+@jit
+def _robot_tolerance(c, mask, r, tol):
+    """Robot r's feasibility tolerance in the planar kernels: tol (1 + largest |c| of its own rows)."""
+    scale = 0.0
+    for k in range(c.shape[1]):
+        if mask[r, k]:
+            scale = max(scale, abs(c[r, k]))
+    return tol * (1 + scale)
+
+
+@jit
+def planar_qps(reference, G, c, mask, tol):
+    """``solve_planar_qps`` for the feasible robots: min |y - r|^2 s.t. G_k . y + c_k >= 0.
+
+    Incremental: take the rows in order; when the optimum so far violates row k, the new optimum
+    lies on row k's line (the objective is strictly convex), so it is the clipped projection of r
+    onto that line, within the earlier rows: one 1-D interval per row, O(K^2) per robot instead of
+    the enumeration's O(K^3). Returns y (N, 2) and feasible (N,); an infeasible robot's y is
+    meaningless (the caller replaces it with the enumeration's least-violating candidate).
+    """
+    n, k_max = c.shape
     y = reference.copy()
-    feasible = np.ones(n, dtype=bool)
-    todo = np.flatnonzero(active.any(axis=1))
-    for _ in range(rounds):
-        if todo.size == 0:
-            break
-        y[todo], feasible[todo] = _enumerate_bucketed(reference[todo], G[todo], c[todo], active[todo])
-        value = np.einsum("nkd,nd->nk", G[todo], y[todo]) + c[todo]
-        missed = mask[todo] & (value < -_TOL) & ~active[todo]
-        active[todo] |= missed
-        todo = todo[missed.any(axis=1)]  # only robots whose row set grew are solved again
+    feasible = np.ones(n, dtype=np.bool_)
+    for r in range(n):
+        eps = _robot_tolerance(c, mask, r, tol)
+        yx, yy = reference[r, 0], reference[r, 1]
+        for k in range(k_max):
+            if not mask[r, k]:
+                continue
+            gx, gy = G[r, k, 0], G[r, k, 1]
+            if gx * yx + gy * yy + c[r, k] >= -eps:
+                continue
+            norm2 = gx * gx + gy * gy
+            if norm2 < 1e-300:  # 0 . y + c < 0: no input satisfies the row
+                feasible[r] = False
+                break
+            shift = (gx * reference[r, 0] + gy * reference[r, 1] + c[r, k]) / norm2
+            px, py = reference[r, 0] - shift * gx, reference[r, 1] - shift * gy  # r projected on the line
+            norm = math.sqrt(norm2)
+            dx, dy = -gy / norm, gx / norm  # along the line
+            lo, hi = -np.inf, np.inf
+            for m in range(k):
+                if not mask[r, m]:
+                    continue
+                s = G[r, m, 0] * dx + G[r, m, 1] * dy
+                v = G[r, m, 0] * px + G[r, m, 1] * py + c[r, m]
+                if abs(s) < 1e-12:
+                    if v < -eps:
+                        lo, hi = np.inf, -np.inf
+                        break
+                elif s > 0:
+                    lo = max(lo, -v / s)
+                else:
+                    hi = min(hi, -v / s)
+            if lo > hi + eps:
+                feasible[r] = False
+                break
+            t = min(max(0.0, lo), hi) if lo <= hi else 0.5 * (lo + hi)
+            yx, yy = px + t * dx, py + t * dy
+        y[r, 0], y[r, 1] = yx, yy
+    return y, feasible
+
+
+@jit
+def _planar_candidate(G, c, mask, r, yx, yy, rx, ry, eps, best):
+    """Score candidate (yx, yy) of robot r against best = [violation, distance, x, y, feasible]."""
+    violation = 0.0
+    for k in range(c.shape[1]):
+        if mask[r, k]:
+            violation = max(violation, -(G[r, k, 0] * yx + G[r, k, 1] * yy + c[r, k]))
+    distance = (yx - rx) ** 2 + (yy - ry) ** 2
+    ok = violation <= eps
+    if ok:
+        better = best[4] == 0.0 or distance < best[1]
     else:
-        if todo.size:  # did not settle: every row at once for those robots
-            y[todo], feasible[todo] = _enumerate_bucketed(reference[todo], G[todo], c[todo], mask[todo])
+        better = best[4] == 0.0 and violation + 1e-12 * distance < best[0] + 1e-12 * best[1]
+    if better:
+        best[0], best[1], best[2], best[3], best[4] = violation, distance, yx, yy, 1.0 if ok else 0.0
+
+
+@jit
+def planar_enumerate(reference, G, c, mask, tol):
+    """The planar QP of every robot by enumeration over every masked row: the closest feasible candidate (the reference,
+    its projection on each line, each crossing of two lines), else the least-violating one."""
+    n, k_max = c.shape
+    y = np.empty((n, 2))
+    feasible = np.empty(n, dtype=np.bool_)
+    best = np.empty(5)
+    for r in range(n):
+        eps = _robot_tolerance(c, mask, r, tol)
+        rx, ry = reference[r, 0], reference[r, 1]
+        best[0], best[1], best[4] = np.inf, np.inf, 0.0
+        _planar_candidate(G, c, mask, r, rx, ry, rx, ry, eps, best)
+        for p in range(k_max):
+            if not mask[r, p]:
+                continue
+            gx, gy = G[r, p, 0], G[r, p, 1]
+            norm2 = max(gx * gx + gy * gy, 1e-300)
+            shift = (gx * rx + gy * ry + c[r, p]) / norm2
+            _planar_candidate(G, c, mask, r, rx - shift * gx, ry - shift * gy, rx, ry, eps, best)
+            for q in range(p + 1, k_max):
+                if not mask[r, q]:
+                    continue
+                det = gx * G[r, q, 1] - gy * G[r, q, 0]
+                if abs(det) <= 1e-12:
+                    continue
+                vx = (-c[r, p] * G[r, q, 1] + c[r, q] * gy) / det  # g_p . v = -c_p, g_q . v = -c_q
+                vy = (-gx * c[r, q] + G[r, q, 0] * c[r, p]) / det
+                _planar_candidate(G, c, mask, r, vx, vy, rx, ry, eps, best)
+        y[r, 0], y[r, 1], feasible[r] = best[2], best[3], best[4] == 1.0
     return y, feasible
 
 
-def _enumerate_bucketed(reference, G, c, active):
-    """``_enumerate`` on groups of robots with similar active-row counts (padding costs k^3)."""
-    counts = active.sum(axis=1)
-    y = np.empty_like(reference)
-    feasible = np.empty(reference.shape[0], dtype=bool)
-    edges = [0, 2, 4, 8, 16, 32, np.inf]
-    for low, high in itertools.pairwise(edges):
-        group = np.flatnonzero((counts > low) & (counts <= high)) if low else np.flatnonzero(counts <= high)
-        if group.size:
-            y[group], feasible[group] = _enumerate(reference[group], G[group], c[group], active[group])
-    return y, feasible
+@jit
+def _shares(i, j, a, b, c, keep, w, n_robots):
+    """``shares``' split, one pass: pair rows split into per-robot rows (G (N, K, 2), c (N, K), mask (N, K)).
 
-
-def _enumerate(reference, G, c, active):
-    """Exact planar QP over the ``active`` rows (the others are ignored)."""
-    order = np.argsort(~active, axis=1, kind="stable")  # active rows first
-    k = max(int(active.sum(axis=1).max()), 1)
-    take = order[:, :k]
-    g = np.take_along_axis(G, take[:, :, None], axis=1)  # (n, k, 2)
-    b = np.take_along_axis(c, take, axis=1)  # (n, k)
-    on = np.take_along_axis(active, take, axis=1)  # (n, k)
-    norm2 = np.maximum(np.einsum("nkd,nkd->nk", g, g), 1e-300)
-    ref_value = np.einsum("nkd,nd->nk", g, reference) + b
-    projections = reference[:, None, :] - (ref_value / norm2)[:, :, None] * g  # (n, k, 2) onto each line
-    p, q = np.triu_indices(k, 1)
-    det = g[:, p, 0] * g[:, q, 1] - g[:, p, 1] * g[:, q, 0]  # (n, P)
-    ok_det = np.abs(det) > 1e-12
-    safe = np.where(ok_det, det, 1.0)
-    vx = (-b[:, p] * g[:, q, 1] + b[:, q] * g[:, p, 1]) / safe  # Cramer: g_p . v = -b_p, g_q . v = -b_q
-    vy = (-g[:, p, 0] * b[:, q] + g[:, q, 0] * b[:, p]) / safe
-    vertices = np.stack((vx, vy), axis=2)
-    candidates = np.concatenate((reference[:, None, :], projections, vertices), axis=1)  # (n, C, 2)
-    valid = np.concatenate((np.ones((len(reference), 1), bool), on, on[:, p] & on[:, q] & ok_det), axis=1)
-    values = np.einsum("nkd,ncd->nck", g, candidates) + b[:, None, :]  # (n, C, k)
-    violation = np.where(on[:, None, :], np.maximum(-values, 0.0), 0.0).max(axis=2)  # (n, C)
-    violation = np.where(valid, violation, np.inf)
-    distance = np.einsum("ncd,ncd->nc", candidates - reference[:, None, :], candidates - reference[:, None, :])
-    scale = np.where(on, np.abs(b), 0.0).max(axis=1, keepdims=True)  # per robot: no other robot loosens it
-    feasible_candidate = violation <= _TOL * (1 + scale)
-    score = np.where(feasible_candidate, distance, np.inf)
-    best = np.argmin(score, axis=1)
-    feasible = feasible_candidate[np.arange(len(best)), best]
-    fallback = np.argmin(violation + 1e-12 * distance, axis=1)  # least violation, then closest
-    best = np.where(feasible, best, fallback)
-    return candidates[np.arange(len(best)), best], feasible
+    Robot i gets w c + a . u_i >= 0 (all of c for an obstacle row, j < 0), robot j gets
+    (1 - w) c + b . u_j >= 0; each robot's rows in the numpy order: first those where it is i, then
+    those where it is j, each in row order.
+    """
+    m = i.shape[0]
+    count = np.zeros(n_robots, dtype=np.int64)
+    for r in range(m):
+        if keep[r]:
+            count[i[r]] += 1
+            if j[r] >= 0:
+                count[j[r]] += 1
+    k = 1
+    for q in range(n_robots):
+        k = max(k, count[q])
+    G = np.zeros((n_robots, k, 2))
+    out = np.zeros((n_robots, k))
+    mask = np.zeros((n_robots, k), dtype=np.bool_)
+    fill = np.zeros(n_robots, dtype=np.int64)
+    for r in range(m):
+        if keep[r]:
+            q, s = i[r], fill[i[r]]
+            G[q, s, 0], G[q, s, 1] = a[r, 0], a[r, 1]
+            out[q, s] = (w[r] if j[r] >= 0 else 1.0) * c[r]
+            mask[q, s] = True
+            fill[q] += 1
+    for r in range(m):
+        if keep[r] and j[r] >= 0:
+            q, s = j[r], fill[j[r]]
+            G[q, s, 0], G[q, s, 1] = b[r, 0], b[r, 1]
+            out[q, s] = (1.0 - w[r]) * c[r]
+            mask[q, s] = True
+            fill[q] += 1
+    return G, out, mask
 
 
 def capability_split(cons, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -144,23 +232,97 @@ def shares(cons, n_robots: int, communication: np.ndarray | None = None, split: 
     """
     robot = cons.j >= 0
     keep = np.ones(cons.c.shape[0], dtype=bool) if communication is None else (communication | ~robot)
-    if kernels.ENABLED:
-        w = np.full(cons.c.shape[0], 0.5) if split is None else np.ascontiguousarray(split, dtype=float)
-        return kernels.shares(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots)
-    owner = np.concatenate((cons.i[keep], cons.j[keep & robot]))
-    coeff = np.concatenate((cons.a[keep], cons.b[keep & robot]))
-    w = np.full(cons.c.shape[0], 0.5) if split is None else split
-    mine = np.where(robot, w, 1.0)  # obstacles: the whole row
-    offset = np.concatenate(((mine * cons.c)[keep], ((1.0 - w) * cons.c)[keep & robot]))
-    order = np.argsort(owner, kind="stable")
-    owner, coeff, offset = owner[order], coeff[order], offset[order]
-    counts = np.bincount(owner, minlength=n_robots)
-    k = max(int(counts.max(initial=0)), 1)
-    slot = np.arange(owner.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
-    G = np.zeros((n_robots, k, 2))
-    c = np.zeros((n_robots, k))
-    mask = np.zeros((n_robots, k), dtype=bool)
-    G[owner, slot] = coeff
-    c[owner, slot] = offset
-    mask[owner, slot] = True
-    return G, c, mask
+    w = np.full(cons.c.shape[0], 0.5) if split is None else np.ascontiguousarray(split, dtype=float)
+    return _shares(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots)
+
+
+class Decentralized:
+    """Mode "decentralized" as a strategy of ``CascadedCBFShield``: per-robot QP1 and QP2 on each robot's share.
+
+    It has the centralized strategy's contract (``solve`` returns a ``passes.Pass``); a robot's rows are the
+    ones it sees within ``communication_radius`` (obstacle rows always).
+    """
+
+    def __init__(self, config: ShieldConfig) -> None:
+        self.config = config
+        self._joint = CBFQP(config.H, config.solver, config.relax_penalty)  # rounds 2-3, cold every time
+
+    def reset(self) -> None:  # nothing is kept between calls
+        return None
+
+    def solve(self, states, u_nominal, rows, alpha_h, bounds) -> Pass:
+        cfg = self.config
+        n = states.shape[0]
+        robot = rows.j >= 0
+        gap = np.hypot(*(states[rows.i, :2] - states[np.maximum(rows.j, 0), :2]).T)
+        seen = robot & (gap <= cfg.communication_radius)
+        G, c, mask = shares(double_integrator_constraints(rows, alpha_h), n, seen)
+        u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask)
+        t_qp1 = time.perf_counter()
+        u_fl = feedback_linearize(states, u_qp1, cfg)
+        t_fl = time.perf_counter()
+        lo, hi = bounds
+        cons2 = unicycle_constraints(rows, states, alpha_h)
+        G, c, mask = shares(cons2, n, seen, capability_split(cons2, lo, hi))
+        scale = np.sqrt(np.asarray(cfg.H, dtype=float))  # y = sqrt(H) u turns H into the identity
+        box = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # y_a >= .., -y_a >= .., ...
+        box_c = np.column_stack((-scale[0] * lo[:, 0], scale[0] * hi[:, 0], -scale[1] * lo[:, 1], scale[1] * hi[:, 1]))
+        G = np.concatenate((G / scale, np.broadcast_to(box, (n, 4, 2))), axis=1)
+        c = np.concatenate((c, box_c), axis=1)
+        mask = np.concatenate((mask, np.ones((n, 4), dtype=bool)), axis=1)
+        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, least_violating=False)  # rounds 2-3 re-solve ~ok2
+        u = np.clip(y / scale, lo, hi)
+        qp2_status = "optimal"
+        if not ok2.all():
+            u, qp2_status = self._second_round(cons2, seen, ~ok2, u, u_fl, states, bounds)
+            if qp2_status != "optimal":  # third round: the stuck robots and their neighbours together
+                linked = robot & seen
+                jr = np.maximum(cons2.j, 0)
+                near = ~ok2
+                near[jr[linked & ~ok2[cons2.i]]] = True
+                near[cons2.i[linked & ~ok2[jr]]] = True
+                u, qp2_status = self._second_round(cons2, seen, near, u, u_fl, states, bounds)
+        unshielded = clip_to_limits(states, feedback_linearize(states, u_nominal, cfg), cfg, bounds)
+        qp1_status = "optimal" if ok1.all() else "relaxed"
+        extra = {"infeasible_robots": ~ok2}
+        return Pass(u_qp1, qp1_status, 0.0, u_fl, u, qp2_status, 0.0, unshielded, t_qp1, t_fl, extra)
+
+    def _second_round(self, cons, seen, stuck, u, u_fl, states, bounds):
+        """The robots ``stuck`` re-solve QP2 jointly against the planned inputs of everyone else.
+
+        A row between a re-solving robot i and a settled robot j becomes i's alone with c + b . u_j
+        (j's planned input met j's share, so this asks no more of i than its own share did); rows
+        between two re-solving robots stay joint. It is one call of the centralized ladder over the
+        re-solving robots (relaxed with the box hard, then braking), so a pair is safe whenever that
+        QP is feasible. Round 2 re-solves the robots whose share was infeasible; round 3, if still
+        needed, those robots together with their neighbours.
+        """
+        robot = cons.j >= 0
+        jr = np.maximum(cons.j, 0)
+        touches = (stuck[cons.i] | (robot & stuck[jr])) & (seen | ~robot)
+        flip = robot & ~stuck[cons.i] & stuck[jr]  # put the stuck robot first
+        i = np.where(flip, jr, cons.i)
+        j = np.where(flip, cons.i, cons.j)
+        a = np.where(flip[:, None], cons.b, cons.a)
+        b = np.where(flip[:, None], cons.a, cons.b)
+        settled_partner = robot & ~stuck[np.maximum(j, 0)]
+        c = cons.c + np.where(settled_partner, np.einsum("mk,mk->m", b, u[np.maximum(j, 0)]), 0.0)
+        j = np.where(settled_partner, -1, j)
+        local = PairConstraints(i[touches], j[touches], a[touches], b[touches], c[touches])
+        lo, hi = bounds
+        result = self._joint.solve(local, u_fl, lo, hi)
+        u = u.copy()
+        if result.x is None:
+            u[stuck] = braking_input(states[stuck], self.config, (lo[stuck], hi[stuck]))
+            return u, "failed"
+        u[stuck] = result.x[stuck]
+        return u, "optimal" if result.status == "optimal" else "relaxed"
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
+    u, keep = np.ones((2, 2)), np.ones(2, dtype=np.bool_)
+    G, c, mask = _shares(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), keep, np.full(2, 0.5), 2)
+    planar_qps(u, G, c, mask, _TOL)
+    planar_enumerate(u, G, c, mask, _TOL)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from . import kernels
+from ._compile import jit, registers_warm_up
 from .config import ShieldConfig
 
 
@@ -30,22 +32,32 @@ def feedback_linearize(states: np.ndarray, accel: np.ndarray, config: ShieldConf
     row of (10), positive once aligned), so a robot at rest always starts forwards. A zero command
     leaves omega = 0 and a = the same first row (zero for a zero command).
     """
-    if kernels.ENABLED:
-        c = config
-        return kernels.feedback_linearize(states, accel, c.singular_speed, c.dt, c.align_gain, c.align_tolerance)
-    phi, v = states[:, 3], states[:, 2]
-    c, s = np.cos(phi), np.sin(phi)
-    ax, ay = accel[:, 0], accel[:, 1]
-    out = np.empty((states.shape[0], 2))  # [a, omega]
-    out[:, 0] = c * ax + s * ay  # the first row of (10), defined for every v
-    singular = np.abs(v) < config.singular_speed
-    regular = ~singular
-    out[regular, 1] = (c[regular] * ay[regular] - s[regular] * ax[regular]) / v[regular]
-    if singular.any():
-        sax, say, sv = ax[singular], ay[singular], v[singular]
-        error = wrap_angle(np.arctan2(say, sax) - phi[singular])
-        commanded = np.hypot(sax, say) > 1e-9
-        aligned = np.abs(error) <= config.align_tolerance
-        out[singular, 0] = np.where(aligned | ~commanded, out[singular, 0], -sv / config.dt)
-        out[singular, 1] = np.where(commanded, config.align_gain * error, 0.0)
+    c = config
+    return _feedback_linearize(states, accel, c.singular_speed, c.dt, c.align_gain, c.align_tolerance)
+
+
+@jit
+def _feedback_linearize(states, accel, singular_speed, dt, align_gain, align_tolerance):
+    """``feedback_linearize`` robot by robot: (10) for |v| >= singular_speed, else (18)-(19)."""
+    n = states.shape[0]
+    out = np.empty((n, 2))
+    for k in range(n):
+        phi, v = states[k, 3], states[k, 2]
+        c, s = math.cos(phi), math.sin(phi)
+        ax, ay = accel[k, 0], accel[k, 1]
+        a = c * ax + s * ay
+        if abs(v) >= singular_speed:
+            out[k, 0], out[k, 1] = a, (c * ay - s * ax) / v
+            continue
+        error = (math.atan2(ay, ax) - phi + math.pi) % (2 * math.pi) - math.pi
+        commanded = math.hypot(ax, ay) > 1e-9
+        aligned = abs(error) <= align_tolerance
+        out[k, 0] = a if (aligned or not commanded) else -v / dt
+        out[k, 1] = align_gain * error if commanded else 0.0
     return out
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    states = np.array([[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, 0.02, 3.0]])
+    _feedback_linearize(states, np.ones((2, 2)), 0.05, 0.02, 5.0, 0.1)

@@ -20,33 +20,70 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import math
+
 import numpy as np
 
-from . import kernels
-from .barriers import BarrierRows, PairConstraints, double_integrator_constraints, unicycle_constraints
+from ._compile import jit, registers_warm_up
+from .barriers import BarrierRows, PairConstraints, double_integrator_constraints, unicycle_row
 from .config import ShieldConfig
-from .qp import QPResult, solve_cbf_qp
+from .qp import CBFQP, QPResult
 
 
 def reachable_half_widths(states: np.ndarray, config: ShieldConfig) -> np.ndarray:
     """Half-widths (N, 2) of each robot's reachable rectangle in its heading frame [m/s^2]:
     [a_max, max(omega_max |v|, a_max)]."""
+    return _half_widths(states, config.a_max, config.omega_max)
+
+
+@jit
+def _half_widths(states, a_max, omega_max):
     out = np.empty((states.shape[0], 2))
-    out[:, 0] = config.a_max
-    out[:, 1] = np.maximum(config.omega_max * np.abs(states[:, 2]), config.a_max)
+    for k in range(states.shape[0]):
+        out[k, 0] = a_max
+        out[k, 1] = max(omega_max * abs(states[k, 2]), a_max)
     return out
 
 
-def to_heading_frame(states: np.ndarray, u: np.ndarray) -> np.ndarray:
+@jit
+def to_heading_frame(states, u):
     """Cartesian vectors u (N, 2) as [e_k . u_k, e_k_perp . u_k] (N, 2), e_k = (cos phi_k, sin phi_k)."""
-    c, s = np.cos(states[:, 3]), np.sin(states[:, 3])
-    return np.column_stack((c * u[:, 0] + s * u[:, 1], c * u[:, 1] - s * u[:, 0]))
+    out = np.empty((states.shape[0], 2))
+    for k in range(states.shape[0]):
+        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
+        out[k, 0] = c * u[k, 0] + s * u[k, 1]
+        out[k, 1] = c * u[k, 1] - s * u[k, 0]
+    return out
 
 
-def to_world_frame(states: np.ndarray, y: np.ndarray) -> np.ndarray:
+@jit
+def to_world_frame(states, y):
     """The inverse of ``to_heading_frame``: y (N, 2) [along e_k, along e_k_perp] -> Cartesian (N, 2)."""
-    c, s = np.cos(states[:, 3]), np.sin(states[:, 3])
-    return np.column_stack((c * y[:, 0] - s * y[:, 1], s * y[:, 0] + c * y[:, 1]))
+    out = np.empty((states.shape[0], 2))
+    for k in range(states.shape[0]):
+        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
+        out[k, 0] = c * y[k, 0] - s * y[k, 1]
+        out[k, 1] = s * y[k, 0] + c * y[k, 1]
+    return out
+
+
+@jit
+def _heading_frame_rows(i, j, normal, states, gain):
+    """QP1's row coefficients in the heading frame: (a, b) = gain [n . e_k, n . e_k_perp] (b negated), i.e.
+    ``barriers.unicycle_coefficients`` at unit speed."""
+    m, n = i.shape[0], states.shape[0]
+    cos, sin = np.empty(n), np.empty(n)
+    for k in range(n):
+        cos[k], sin[k] = math.cos(states[k, 3]), math.sin(states[k, 3])
+    a = np.empty((m, 2))
+    b = np.empty((m, 2))
+    for r in range(m):
+        nx, ny = normal[r, 0], normal[r, 1]
+        p, q = i[r], max(j[r], 0)
+        a0, a1 = unicycle_row(nx, ny, cos[p], sin[p], 1.0, gain)
+        b0, b1 = unicycle_row(nx, ny, cos[q], sin[q], 1.0, gain)
+        a[r, 0], a[r, 1], b[r, 0], b[r, 1] = a0, a1, -b0, -b1
+    return a, b
 
 
 def scale_into(y: np.ndarray, half: np.ndarray) -> np.ndarray:
@@ -57,7 +94,7 @@ def scale_into(y: np.ndarray, half: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MassPointProblem:
-    """QP1 as posed to ``qp.solve_cbf_qp``: min |x - reference|^2 s.t. the rows and lo <= x <= hi.
+    """QP1 as posed to its ``qp.CBFQP``: min |x - reference|^2 s.t. the rows and lo <= x <= hi.
 
     x is the Cartesian acceleration (N, 2) for qp1_bounds "none" and "scaled", the heading-frame
     acceleration y for "reachable"; ``world`` maps a solution x to Cartesian accelerations.
@@ -70,9 +107,7 @@ class MassPointProblem:
     states: np.ndarray | None  # (N, 4), set when x is in the heading frame
 
     def world(self, x: np.ndarray) -> np.ndarray:
-        if self.states is None:
-            return x
-        return kernels.heading_to_world(self.states, x) if kernels.ENABLED else to_world_frame(self.states, x)
+        return x if self.states is None else to_world_frame(self.states, x)
 
     @property
     def start(self) -> np.ndarray:
@@ -106,53 +141,53 @@ def mass_point_problem(
         return MassPointProblem(double_integrator_constraints(rows, alpha_h), u_nominal, lo, hi, None)
     if states is None:
         raise ValueError(f"qp1_bounds={config.qp1_bounds!r} needs the robots' states")
-    if config.qp1_bounds == "reachable" and kernels.ENABLED:  # the same problem, one compiled pass
-        a, b, y, half = kernels.reachable_qp1(
-            rows.i, rows.j, rows.normal, states, rows.gain, u_nominal, config.a_max, config.omega_max
-        )
-        return MassPointProblem(PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_h), y, -half, half, states)
     half = reachable_half_widths(states, config)
     y = to_heading_frame(states, u_nominal)
     if config.qp1_bounds == "scaled":
         lo, hi = _unbounded(u_nominal.shape[0])
         reference = to_world_frame(states, scale_into(y, half))
         return MassPointProblem(double_integrator_constraints(rows, alpha_h), reference, lo, hi, None)
-    unit = states.copy()
-    unit[:, 2] = 1.0  # unicycle_constraints' coefficients with v = 1 are gain [n . e_k, n . e_k_perp]
-    return MassPointProblem(unicycle_constraints(rows, unit, alpha_h), y, -half, half, states)
+    a, b = _heading_frame_rows(rows.i, rows.j, rows.normal, states, rows.gain)
+    return MassPointProblem(PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_h), y, -half, half, states)
 
 
-def mass_point_qp(
-    rows: BarrierRows,
-    u_nominal: np.ndarray,
-    config: ShieldConfig,
-    exact_failed=False,
-    memory=None,
-    keys=None,
-    states: np.ndarray | None = None,
-    alpha_values: np.ndarray | None = None,
-) -> QPResult:
-    """min sum_i |u_i - u_NC_i|^2  s.t.  h_dot_ij + alpha(h_ij) >= 0 for every row (16), with the bound of
-    ``config.qp1_bounds`` (``states`` (N, 4) needed unless it is "none").
+class MassPointQP:
+    """QP1 (16) as a layer: poses the problem of ``mass_point_problem``, solves it with its own ``qp.CBFQP``
+    (which keeps QP1's active set) and maps the answer to Cartesian accelerations.
 
-    ``u_nominal`` is (N, 2); the result's ``x`` is the (N, 2) Cartesian acceleration, or None when
-    the ladder failed (the caller then passes ``u_nominal`` on: QP2 still enforces safety).
-    ``memory``, ``keys``: warm start across calls (``qp.ActiveSetMemory``, ``qp.row_keys`` of ``rows``);
-    ``alpha_values``: as in ``mass_point_problem``.
+    Its last rung passes the nominal on: when the ladder fails, the result's x is ``u_nominal`` and its
+    status "failed" (QP2 still enforces safety).
     """
-    problem = mass_point_problem(rows, u_nominal, config, states, alpha_values)
-    result = solve_cbf_qp(
-        np.ones(u_nominal.shape),
-        problem.reference,
-        problem.cons,
-        problem.lo,
-        problem.hi,
-        config.solver,
-        config.relax_penalty,
-        exact_failed=exact_failed,
-        memory=memory,
-        keys=keys,
-    )
-    if result.x is None:
-        return result
-    return QPResult(problem.world(result.x), result.status, result.max_slack)
+
+    def __init__(self, config: ShieldConfig, warm_start: bool | None = None) -> None:
+        self.config = config
+        remember = config.warm_start if warm_start is None else warm_start
+        bounded = config.qp1_bounds == "reachable"  # the only variant with a finite box to cull rows against
+        self.qp = CBFQP((1.0, 1.0), config.solver, config.relax_penalty, remember, cull=bounded)
+
+    def reset(self) -> None:
+        self.qp.reset()
+
+    def solve(self, rows: BarrierRows, states, u_nominal, alpha_values) -> QPResult:
+        """QP1 on ``rows`` for the nominal (N, 2); ``alpha_values`` as in ``mass_point_problem``."""
+        problem = mass_point_problem(rows, u_nominal, self.config, states, alpha_values)
+        result = self.qp.solve(problem.cons, problem.reference, problem.lo, problem.hi)
+        if result.x is None:
+            return QPResult(u_nominal, "failed", result.max_slack)
+        return QPResult(problem.world(result.x), result.status, result.max_slack)
+
+
+def mass_point_qp(rows: BarrierRows, u_nominal, config: ShieldConfig, states=None, alpha_values=None) -> QPResult:
+    """One cold QP1 call (``MassPointQP``): min sum_i |u_i - u_NC_i|^2 s.t. h_dot_ij + alpha(h_ij) >= 0 for every
+    row (16), with the bound of ``config.qp1_bounds`` (``states`` (N, 4) needed unless it is "none")."""
+    alpha_values = config.alpha_fn(rows.h) if alpha_values is None else alpha_values
+    return MassPointQP(config, warm_start=False).solve(rows, states, u_nominal, alpha_values)
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    states = np.array([[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, 0.02, 3.0]])
+    i, j, normal = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp), np.ones((2, 2))
+    _heading_frame_rows(i, j, normal, states, 0.8)
+    to_world_frame(states, to_heading_frame(states, np.ones((2, 2))))
+    _half_widths(states, 1.0, 6.0)

@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from . import kernels
+from ._compile import jit
 from .barriers import BarrierRows
 from .config import ShieldConfig
 
@@ -40,7 +40,7 @@ _MIN_GAP = 1e-6  # [m] lower bound of |dp| used in the 1/|dp| terms when the rob
 _MAX_MARGIN = 1e6  # [m/s] cap of mu: larger asks the impossible anyway, and keeps the row's constant finite
 
 
-@kernels._jit
+@jit
 def _margin(distance, y, x, W, Q, Qd, JJ, F, wp, dt, tau):
     """mu = G + L T_s / 2 of one row [m/s] from its gap |dp|, n.dv = y, |dv_perp| = x and the pair's bounds.
 
@@ -57,7 +57,7 @@ def _margin(distance, y, x, W, Q, Qd, JJ, F, wp, dt, tau):
     return min(G + 0.5 * L * dt, _MAX_MARGIN)
 
 
-@kernels._jit
+@jit
 def _robot_bounds(v, a_max, v_max, omega_max, dt, wv, wphi):
     """One robot's bounds over the period: speed V, acceleration (nominal, disturbed), jerk, first-order w term."""
     s = max(abs(v), min(v_max, abs(v) + a_max * dt)) + wv * dt
@@ -72,7 +72,7 @@ def _robot_bounds(v, a_max, v_max, omega_max, dt, wv, wphi):
     )
 
 
-@kernels._jit
+@jit
 def _phi(i, j, normal, h, distance, states, params):
     """The sampled-data term phi (M,) of every row; see the module docstring and docs/sampled_data.md.
 

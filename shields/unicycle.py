@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import kernels
-from .barriers import BarrierRows, PairConstraints, unicycle_constraints
+from ._compile import jit, registers_warm_up
+from .barriers import BarrierRows, unicycle_constraints
 from .config import ShieldConfig
-from .qp import QPResult, solve_cbf_qp
+from .qp import CBFQP, QPResult
 
 
 def input_bounds(states: np.ndarray, config: ShieldConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -16,16 +16,23 @@ def input_bounds(states: np.ndarray, config: ShieldConfig) -> tuple[np.ndarray, 
     A robot already faster than v_max (a disturbance pushed it) gets the acceleration limit's
     hardest braking instead of an empty box: a_max has priority over the speed row.
     """
-    if kernels.ENABLED:
-        return kernels.input_bounds(states, config.a_max, config.v_max, config.omega_max, config.dt)
-    v = states[:, 2]
-    a_lo = np.maximum(-config.a_max, (-config.v_max - v) / config.dt)
-    a_hi = np.minimum(config.a_max, (config.v_max - v) / config.dt)
-    a_hi = np.maximum(a_hi, -config.a_max)
-    a_lo = np.minimum(a_lo, config.a_max)
-    a_lo, a_hi = np.minimum(a_lo, a_hi), np.maximum(a_lo, a_hi)
-    lo, hi = np.empty((v.shape[0], 2)), np.empty((v.shape[0], 2))
-    lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1] = a_lo, -config.omega_max, a_hi, config.omega_max
+    return _input_bounds(states, config.a_max, config.v_max, config.omega_max, config.dt)
+
+
+@jit
+def _input_bounds(states, a_max, v_max, omega_max, dt):
+    """``input_bounds`` robot by robot: the box (lo, hi), each (N, 2), of [a, omega]."""
+    n = states.shape[0]
+    lo = np.empty((n, 2))
+    hi = np.empty((n, 2))
+    for k in range(n):
+        v = states[k, 2]
+        a_lo = max(-a_max, (-v_max - v) / dt)
+        a_hi = min(a_max, (v_max - v) / dt)
+        a_hi = max(a_hi, -a_max)
+        a_lo = min(a_lo, a_max)
+        lo[k, 0], hi[k, 0] = min(a_lo, a_hi), max(a_lo, a_hi)
+        lo[k, 1], hi[k, 1] = -omega_max, omega_max
     return lo, hi
 
 
@@ -36,74 +43,45 @@ def braking_input(states: np.ndarray, config: ShieldConfig, bounds=None) -> np.n
     return np.column_stack([a, np.zeros_like(a)])
 
 
-def redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Mask (M,) of the rows that hold for every input in the box: they cannot bind, so QP2 does not need them.
+class UnicycleQP:
+    """QP2 (17) as a layer: min sum_i (u_i - u_FL_i)^T H (u_i - u_FL_i) s.t. the CBF rows with dynamics (11)
+    and the box of ``input_bounds``, solved by its own ``qp.CBFQP`` (which keeps QP2's active set).
 
-    A row c + a . u_i + b . u_j >= 0 holds for all lo <= u <= hi iff c + min_box(a . u_i) + min_box(b . u_j) >= 0,
-    with min_box(a . u) = sum_k min(a_k lo_k, a_k hi_k): the box bounds each robot's relative acceleration.
+    Its last rung is braking: when the ladder fails, the result's x is ``braking_input`` and its status
+    "failed", so a call always returns an input.
     """
 
-    if kernels.ENABLED:
-        return kernels.redundant_rows(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
+    def __init__(self, config: ShieldConfig, warm_start: bool | None = None) -> None:
+        self.config = config
+        remember = config.warm_start if warm_start is None else warm_start
+        self.qp = CBFQP(config.H, config.solver, config.relax_penalty, remember, cull=True)
 
-    def least(coeff, k):
-        return np.minimum(coeff * lo[k], coeff * hi[k]).sum(axis=1)
+    def reset(self) -> None:
+        self.qp.reset()
 
-    robot = cons.j >= 0
-    worst = cons.c + least(cons.a, cons.i) + np.where(robot, least(cons.b, np.maximum(cons.j, 0)), 0.0)
-    return worst >= 0.0
+    def solve(self, rows: BarrierRows, states, u_reference, alpha_values, bounds) -> QPResult:
+        """QP2 on ``rows`` for the reference [a, omega] (N, 2); ``alpha_values`` (M,): each row's input-free term
+        besides the drift (the sampled-data term of ``shields.sampled``); ``bounds``: ``input_bounds``."""
+        lo, hi = bounds
+        result = self.qp.solve(unicycle_constraints(rows, states, alpha_values), u_reference, lo, hi)
+        if result.x is None:
+            return QPResult(braking_input(states, self.config, bounds), "failed", result.max_slack)
+        return result
 
 
-def drop_redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> PairConstraints:
-    """``cons`` without its ``redundant`` rows: QP2's answer is unchanged."""
-    keep = ~redundant(cons, lo, hi)
-    return cons if keep.all() else cons.take(keep)
-
-
-def unicycle_qp(
-    rows: BarrierRows,
-    states: np.ndarray,
-    u_reference: np.ndarray,
-    config: ShieldConfig,
-    bounds=None,
-    exact_failed=False,
-    memory=None,
-    keys=None,
-    alpha_values: np.ndarray | None = None,
-) -> QPResult:
-    """min sum_i (u_i - u_FL_i)^T H (u_i - u_FL_i)  s.t. the CBF rows with dynamics (11) and the box.
-
-    ``bounds`` is the (lo, hi) pair of ``input_bounds`` when the caller has it already;
-    ``exact_failed`` starts the ladder at its relaxed rung (``qp.solve_cbf_qp``); ``memory``,
-    ``keys``: warm start across calls (``qp.ActiveSetMemory``, ``qp.row_keys`` of ``rows``);
-    ``alpha_values`` (M,): the rows' input-free term besides the drift (the shield passes the sampled-data
-    term of ``shields.sampled``); None = the continuous-time alpha(h).
-    """
-    lo, hi = bounds if bounds is not None else input_bounds(states, config)
+def unicycle_qp(rows: BarrierRows, states, u_reference, config: ShieldConfig, bounds=None, alpha_values=None):
+    """One cold QP2 call (``UnicycleQP``); ``alpha_values`` None = the continuous-time alpha(h)."""
+    bounds = input_bounds(states, config) if bounds is None else bounds
     alpha_values = config.alpha_fn(rows.h) if alpha_values is None else alpha_values
-    cons = unicycle_constraints(rows, states, alpha_values)
-    if cons.c.shape[0] >= 64:  # worth it where rows are many; a handful cost less to keep
-        keep = ~redundant(cons, lo, hi)
-        if not keep.all():
-            cons = cons.take(keep)
-            keys = None if keys is None else keys[keep]
-    weights = np.empty(u_reference.shape)
-    weights[:, 0], weights[:, 1] = config.H
-    return solve_cbf_qp(
-        weights,
-        u_reference,
-        cons,
-        lo,
-        hi,
-        config.solver,
-        config.relax_penalty,
-        exact_failed=exact_failed,
-        memory=memory,
-        keys=keys,
-    )
+    return UnicycleQP(config, warm_start=False).solve(rows, states, u_reference, alpha_values, bounds)
 
 
 def clip_to_limits(states: np.ndarray, u: np.ndarray, config: ShieldConfig, bounds=None) -> np.ndarray:
     """Unicycle inputs (N, 2) clipped to the box of ``input_bounds``: the actuators' limits, no safety."""
     lo, hi = bounds if bounds is not None else input_bounds(states, config)
     return np.minimum(np.maximum(u, lo), hi)  # = np.clip, without its dispatch overhead
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    _input_bounds(np.array([[0.0, 0.0, 0.5, 0.0]]), 1.0, 1.0, 6.0, 0.02)

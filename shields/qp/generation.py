@@ -1,0 +1,233 @@
+"""Constraint generation for a large CBF-QP: solve with the violated rows, add the rows the answer violates.
+
+Starting from the rows the clipped reference violates, the QP restricted to them is solved cluster by
+cluster (robots linked by rows; the QP separates across clusters), every row is checked and the
+violated ones are added, until nothing is violated. The last solution is then optimal for the full
+problem: it is optimal for a relaxation of it and feasible. Robots in no added row keep their clipped
+reference, which is their optimum.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import qpsolvers
+
+from .._compile import jit, registers_warm_up
+from ..barriers import PairConstraints
+from .backends import AUTO_SPARSE_ABOVE, DAQP_ACTIVE_LOWER, choose_solver, solve_matrix
+from .backends import FEASIBILITY_TOL
+from .dense import CERTIFY_REPAIRS, certify, daqp_dense_solve
+from .memory import sense_flags
+
+GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0: cold start)
+GROUP_ROBOTS = 64  # robots per daqp call when independent clusters are packed together
+MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row at once
+
+
+@jit
+def tightest_rows(i, j, order, per_robot):
+    """Rows taken in ``order`` (tightest first) while one of their robots has fewer than per_robot of them.
+
+    The guess of QP1/QP2's active set that seeds daqp (``_WarmStart``): mask (M,).
+    """
+    n = 0
+    for r in range(i.shape[0]):
+        n = max(n, i[r] + 1, j[r] + 1)
+    count = np.zeros(n, dtype=np.int64)
+    chosen = np.zeros(i.shape[0], dtype=np.bool_)
+    for r in order:
+        a, b = i[r], j[r]
+        if count[a] < per_robot or (b >= 0 and count[b] < per_robot):
+            chosen[r] = True
+            count[a] += 1
+            if b >= 0:
+                count[b] += 1
+    return chosen
+
+
+@jit
+def components(i, j, n):
+    """Connected-component label (N,) of each robot in the graph whose edges are the robot pairs (i, j), j >= 0
+    (union-find, path halving).
+
+    Labels are numbered in order of each component's smallest robot, as scipy's
+    ``connected_components`` numbers them.
+    """
+    parent = np.arange(n)
+    for r in range(i.shape[0]):
+        if j[r] < 0:
+            continue
+        p, q = i[r], j[r]
+        while parent[p] != p:
+            parent[p] = parent[parent[p]]
+            p = parent[p]
+        while parent[q] != q:
+            parent[q] = parent[parent[q]]
+            q = parent[q]
+        if p != q:
+            parent[max(p, q)] = min(p, q)
+    label = np.empty(n, dtype=np.int64)
+    count = 0
+    for k in range(n):  # a root is the smallest robot of its component, so it is met first
+        root = k
+        while parent[root] != root:
+            root = parent[root]
+        if root == k:
+            label[k] = count
+            count += 1
+        else:
+            label[k] = label[root]
+    return label
+
+
+class _WarmStart:
+    """daqp's active set carried across constraint-generation rounds: which rows and bounds held with equality.
+
+    Each round adds rows, so the previous optimum's active set is a near-exact guess for the next
+    solve (measured: 1 daqp iteration instead of ~100 at N = 100). It only seeds daqp's working
+    set; daqp drops any guess that is wrong, so the answer is the same as a cold start's.
+    """
+
+    def __init__(self, m: int, n: int, recalled: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.rows = np.zeros(m, dtype=np.intc) if recalled is None else recalled[0].copy()
+        self.bounds = np.zeros(2 * n, dtype=np.intc) if recalled is None else recalled[1].copy()
+        # a set remembered from the last call is tested (``certify``) before daqp, in every round;
+        # the first-round guess of a cold start (``guess``) is not: it is rarely the optimum's
+        self.remembered = recalled is not None
+
+    def guess(self, cons: PairConstraints, rows: np.ndarray, per_robot: int = GUESS_PER_ROBOT) -> None:
+        """Seed the first round: each robot's ``per_robot`` tightest rows (smallest c) taken as active.
+
+        Near robots bind first; measured on the benchmark states (N = 20 antipodal, N = 100
+        crossings) this cuts daqp's first solve by about 40% over a cold start.
+        """
+        c = cons.c[rows]
+        chosen = tightest_rows(cons.i[rows], cons.j[rows], np.argsort(c, kind="stable"), per_robot)
+        self.rows[rows[chosen]] = DAQP_ACTIVE_LOWER
+
+    def solve(self, cons: PairConstraints, rows, robots, weights, reference, lb, ub, out) -> bool:
+        """The exact QP restricted to ``rows`` and their ``robots``, warm-started; writes out[robots]."""
+        position = np.full(out.shape[0], -1)
+        position[robots] = np.arange(robots.shape[0])
+        j = cons.j[rows]
+        i, j = position[cons.i[rows]], np.where(j >= 0, position[np.maximum(j, 0)], -1)
+        cols = (2 * robots[:, None] + np.arange(2)).ravel()
+        w, r, lo, hi = (v.ravel()[cols] for v in (weights, reference, lb, ub))
+        a, b, c = cons.a[rows], cons.b[rows], cons.c[rows]
+        if self.remembered and self.rows[rows].any():  # test the guess before daqp, as ``daqp_remembered``
+            ok, x, flags, bounds = certify(
+                i, j, a, b, c, w, r, lo, hi, self.rows[rows], self.bounds[cols], FEASIBILITY_TOL, CERTIFY_REPAIRS
+            )
+            if ok:
+                self.bounds[cols], self.rows[rows] = bounds, flags
+                out[robots] = x.reshape(-1, 2)
+                return True
+        sense = np.concatenate((self.bounds[cols], self.rows[rows]))
+        x, lam = daqp_dense_solve(i, j, a, b, c, w, r, lo, hi, robots.shape[0], sense)
+        if x is None:
+            return False
+        if lam is not None and lam.shape[0] == sense.shape[0]:
+            self.bounds[cols], self.rows[rows] = sense_flags(lam[: cols.shape[0]]), sense_flags(lam[cols.shape[0] :])
+        out[robots] = x.reshape(-1, 2)
+        return True
+
+
+def _robots_of(cons: PairConstraints, rows: np.ndarray) -> np.ndarray:
+    j = cons.j[rows]
+    return np.unique(np.concatenate((cons.i[rows], j[j >= 0])))
+
+
+def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_penalty, robots=None):
+    """Solve the QP restricted to ``rows`` and the robots in them (``robots``, when the caller has them);
+    the others keep ``start``."""
+    robots = _robots_of(cons, rows) if robots is None else robots
+    w, r = weights[robots].ravel(), reference[robots].ravel()
+    slacks = 0 if relax_penalty is None else rows.shape[0]  # the relaxed rung adds one variable per row
+    solver = choose_solver(solver, rows.shape[0], w.shape[0] + slacks)
+    large = rows.shape[0] * w.shape[0] > AUTO_SPARSE_ABOVE and solver in qpsolvers.sparse_solvers
+    build = cons.dense if solver in qpsolvers.dense_solvers and not large else cons.sparse
+    A = build(rows, robots, reference.shape[0])
+    x = solve_matrix(A, cons.c[rows], w, r, lb[robots].ravel(), ub[robots].ravel(), solver, relax_penalty)
+    if x is None:
+        return None
+    u = start.copy()
+    u[robots] = x.reshape(-1, 2)
+    return u
+
+
+def _clusters(cons: PairConstraints, rows: np.ndarray, fresh: np.ndarray, n: int):
+    """The independent sub-QPs among ``rows`` that hold a ``fresh`` row, packed into groups: [(rows, robots)].
+
+    Robots linked by rows form clusters (connected components); the QP separates across them. A
+    cluster without a fresh row has the rows it had when it was last solved (clusters only grow,
+    by fresh rows), so its answer stands. Clusters are packed into groups of up to
+    ``GROUP_ROBOTS`` robots (one daqp call each), a larger cluster is a group of its own.
+    """
+    i, j = cons.i[rows], cons.j[rows]
+    pair = j >= 0
+    robots = np.unique(np.concatenate((i, j[pair])))
+    if robots.shape[0] <= GROUP_ROBOTS:
+        return [(rows, robots)] if fresh.any() else []
+    label = components(i, j, n)
+    dirty = np.zeros(label.max() + 1, dtype=bool)
+    dirty[label[i[fresh]]] = True
+    size = np.bincount(label[robots], minlength=dirty.shape[0])
+    clusters = np.flatnonzero(dirty)
+    group = np.zeros(dirty.shape[0], dtype=np.intp)
+    group[clusters] = (np.cumsum(size[clusters]) - 1) // GROUP_ROBOTS  # whole clusters, in order
+    row_group = np.where(dirty[label[i]], group[label[i]], -1)
+    robot_group = np.where(dirty[label[robots]], group[label[robots]], -1)
+    order_rows, order_robots = np.argsort(row_group, kind="stable"), np.argsort(robot_group, kind="stable")
+    n_groups = int(group[clusters].max()) + 1 if clusters.shape[0] else 0
+    row_cut = np.searchsorted(row_group[order_rows], np.arange(n_groups + 1))
+    robot_cut = np.searchsorted(robot_group[order_robots], np.arange(n_groups + 1))
+    return [
+        (rows[order_rows[row_cut[g] : row_cut[g + 1]]], robots[order_robots[robot_cut[g] : robot_cut[g + 1]]])
+        for g in range(n_groups)
+        if row_cut[g + 1] > row_cut[g]
+    ]
+
+
+def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recalled=None):
+    """Constraint generation from the rows ``active`` for the exact QP: its solution (N, 2) or None, and the
+    final ``_WarmStart`` (daqp's flags; None when the last solve was not daqp's).
+
+    Each round solves the independent clusters that got new rows (warm-started daqp or the
+    configured backend), checks every row and adds the violated ones. ``recalled``: sense flags
+    (rows, bounds) of the last call's active set (``ActiveSetMemory``); when it holds rows, they
+    are the first round and daqp's first guess.
+    """
+    m, n = cons.c.shape[0], start.shape[0]
+    if recalled is not None and recalled[0].any():
+        warm = _WarmStart(m, n, recalled)
+        active = warm.rows != 0
+    else:
+        warm = _WarmStart(m, n)
+        if GUESS_PER_ROBOT:
+            warm.guess(cons, np.flatnonzero(active))
+    u, fresh = start.copy(), active.copy()
+    for _ in range(MAX_ROUNDS):
+        rows = np.flatnonzero(active)
+        for group_rows, robots in _clusters(cons, rows, fresh[rows], n):
+            size = (group_rows.shape[0], 2 * robots.shape[0])
+            if choose_solver(solver, *size, warm=True) == "daqp":
+                if not warm.solve(cons, group_rows, robots, weights, reference, lb, ub, u):
+                    return None, None  # the restricted QP already fails: so does the full one
+                continue
+            x = _solve_rows(cons, group_rows, weights, reference, lb, ub, start, solver, None, robots)
+            if x is None:
+                return None, None
+            u[robots] = x[robots]
+        fresh = (cons.residual(u) < -tol) & ~active
+        if not fresh.any():
+            return u, warm
+        active |= fresh
+    # constraint generation did not settle: solve with every row
+    return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, None), None
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
+    tightest_rows(i, j, np.array([1, 0], dtype=np.intp), GUESS_PER_ROBOT)
+    components(i, j, 2)

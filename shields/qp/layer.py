@@ -1,0 +1,183 @@
+"""``CBFQP``: one CBF-QP layer (QP1 or QP2) as an object that owns its memory and runs one ladder.
+
+Every layer solves, over the swarm's inputs u (N, 2),
+    min_u 1/2 sum_k (u_k - r_k)^T W (u_k - r_k)
+    s.t.  c_m + a_m . u_{i_m} + b_m . u_{j_m} >= 0   for every pair row m,   lo <= u <= hi
+with W = diag(weight), the same for every robot. Rows stay in this pair form (``PairConstraints``),
+never an M x 2N matrix, until a backend needs one. One call walks:
+
+1. **shortcut**: the reference clipped into the box satisfies every row: it is the exact optimum.
+2. **certificate**: the layer's active set from its last call (``ActiveSetMemory``) is tested as the
+   optimum's by its KKT conditions (``qp.dense.certify``), without a solver.
+3. **exact solve**: small QPs (fewer than ``DENSE_ROWS_BELOW`` rows, or a remembered active set and
+   rows x robots below ``memory.WARM_ALL_ROWS_BELOW``) as one dense problem, daqp warm-started from the
+   memory; larger ones by constraint generation (``qp.generation``) over clusters of robots, each
+   restricted QP to warm daqp or, when large, to a sparse backend (``backends.choose_solver``).
+4. ``"relaxed"``: the QP with one non-negative slack per row and the cost ``rho |s|^2`` (dense for a
+   small QP, finite Newton over the robots' inputs (``qp.relaxed``) for a large one); always feasible
+   when lo <= hi, and the bounds stay hard.
+5. ``"failed"``: both solves failed (a backend raised, returned nothing or non-finite values). The
+   result has no x; the stage applies its own last rung (QP1 passes its reference on, QP2 brakes).
+
+A call never raises and never returns NaN. An exact daqp solve leaves its active set in the memory for
+the next call; any other outcome but the shortcut empties it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._compile import jit, registers_warm_up
+from ..barriers import PairConstraints, any_violated
+from .backends import FEASIBILITY_TOL, choose_solver, solve_matrix
+from .dense import daqp_remembered
+from .generation import generate
+from .memory import ActiveSetMemory, dense_when_warm, row_keys
+from .relaxed import relaxed_newton
+
+DENSE_ROWS_BELOW = 64  # fewer rows than this: the QP is one dense problem with every row (no generation)
+# rows from which a layer keeps its active set for the next call: below, daqp needs a few iterations from
+# a cold start and keeping the memory cost more than it saved (measured at N = 6: 56 -> 73 us per call)
+REMEMBER_FROM_ROWS = 64
+# rows from which the rows that hold on the whole box are dropped before solving (a handful cost less to keep)
+CULL_FROM_ROWS = 64
+
+
+@jit
+def redundant_rows(i, j, a, b, c, lo, hi):
+    """``redundant``'s test, one pass over the rows."""
+    out = np.empty(i.shape[0], dtype=np.bool_)
+    for r in range(i.shape[0]):
+        p = i[r]
+        worst = c[r]
+        for k in range(2):
+            worst += min(a[r, k] * lo[p, k], a[r, k] * hi[p, k])
+        q = j[r]
+        if q >= 0:
+            for k in range(2):
+                worst += min(b[r, k] * lo[q, k], b[r, k] * hi[q, k])
+        out[r] = worst >= 0.0
+    return out
+
+
+def redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Mask (M,) of the rows that hold for every input in the box lo <= u <= hi (N, 2): they cannot bind.
+
+    A row c + a . u_i + b . u_j >= 0 holds for all lo <= u <= hi iff c + min_box(a . u_i) + min_box(b . u_j) >= 0,
+    with min_box(a . u) = sum_k min(a_k lo_k, a_k hi_k): the box bounds each robot's relative acceleration.
+    Dropping them leaves the feasible set and the optimum unchanged.
+    """
+    return redundant_rows(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
+
+
+@dataclass(frozen=True)
+class QPResult:
+    """Outcome of one layer call."""
+
+    x: np.ndarray | None  # (N, 2) solution, None when status == "failed"
+    status: str  # "optimal", "relaxed" or "failed"
+    max_slack: float  # largest row relaxation used [row units], 0 when optimal
+
+
+class CBFQP:
+    """One CBF-QP layer: the problem of the module docstring with weight W and the ladder's settings.
+
+    ``weight`` (2,): the diagonal of W per robot; ``solver``: "auto" or a qpsolvers backend; ``relax_penalty``:
+    rho of the relaxed rung; ``warm_start``: keep the active set across calls (an ``ActiveSetMemory``; the
+    answer is the same QP optimum a cold start returns); ``cull``: drop the rows that hold for every input in
+    the box before solving (valid for any box; pointless for QP1's unbounded variants).
+    """
+
+    def __init__(
+        self, weight, solver: str, relax_penalty: float, warm_start: bool = False, cull: bool = False
+    ) -> None:
+        self.weight = np.asarray(weight, dtype=float)
+        self.solver, self.relax_penalty, self.cull = solver, relax_penalty, cull
+        self.memory = ActiveSetMemory() if warm_start else None
+        self._weights: dict[int, np.ndarray] = {}
+
+    def reset(self) -> None:
+        """Forget the remembered active set: the next call solves as the first one did."""
+        if self.memory is not None:
+            self.memory.clear()
+
+    def weights(self, n: int) -> np.ndarray:
+        """W's diagonal over n robots (N, 2), kept per swarm size (never written)."""
+        w = self._weights.get(n)
+        if w is None:
+            w = self._weights[n] = np.tile(self.weight, (n, 1))
+        return w
+
+    def solve(self, cons: PairConstraints, reference: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPResult:
+        """The ladder on rows ``cons`` with reference, lo, hi (N, 2) (infinite bounds allowed); see the module."""
+        n, m = reference.shape[0], cons.c.shape[0]
+        start = np.minimum(np.maximum(reference, lo), hi)  # the box-only optimum, W being diagonal
+        if m == 0 or not any_violated(cons.i, cons.j, cons.a, cons.b, cons.c, start):
+            return QPResult(start, "optimal", 0.0)
+        memory = self.memory if m >= REMEMBER_FROM_ROWS else None
+        keys = None if memory is None else row_keys(cons.i, cons.j, n)
+        if self.cull and m >= CULL_FROM_ROWS:
+            keep = ~redundant(cons, lo, hi)
+            if not keep.all():
+                cons = cons.take(keep)
+                keys = None if keys is None else keys[keep]
+                m = cons.c.shape[0]
+        weights = self.weights(n)
+        if m < DENSE_ROWS_BELOW or dense_when_warm(memory, m, n):
+            return self._dense(cons, weights, reference, lo, hi, memory, keys)
+        return self._generated(cons, weights, reference, lo, hi, start, memory, keys)
+
+    def _dense(self, cons, weights, reference, lo, hi, memory, keys) -> QPResult:
+        """Every row at once: the certificate and warm daqp (or the configured dense backend), then relaxed."""
+        n, m = reference.shape[0], cons.c.shape[0]
+        solver = choose_solver(self.solver, m, 2 * n)
+        w, r, lb, ub = weights.ravel(), reference.ravel(), lo.ravel(), hi.ravel()
+        rungs = ((None, "optimal"), (self.relax_penalty, "relaxed"))
+        if solver == "daqp":
+            x = daqp_remembered(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lb, ub, n, memory, keys)
+            if x is not None:
+                return QPResult(x.reshape(n, 2), "optimal", 0.0)
+            rungs = rungs[1:]
+        elif memory is not None:
+            memory.clear()
+        A = cons.dense(n_robots=n)  # (M, 2N)
+        for penalty, status in rungs:
+            x = solve_matrix(A, cons.c, w, r, lb, ub, solver, penalty)
+            if x is not None:
+                return QPResult(x.reshape(n, 2), status, float(max(0.0, -(A @ x + cons.c).min())))
+        return QPResult(None, "failed", float("inf"))
+
+    def _generated(self, cons, weights, reference, lo, hi, start, memory, keys) -> QPResult:
+        """Constraint generation from the violated rows (warm from the memory), then relaxed by Newton."""
+        n = reference.shape[0]
+        recalled = None
+        if memory is not None:
+            recalled = memory.recall(keys, n)
+            memory.clear()  # refilled below by an exact daqp solve
+        tol = FEASIBILITY_TOL * (1 + np.abs(cons.c))  # per row, as the acceptance test scales it
+        violated = cons.residual(start) < 0.0
+        u, warm = generate(cons, weights, reference, lo, hi, start, violated, self.solver, tol, recalled)
+        if u is not None:
+            if memory is not None and warm is not None:
+                memory.store(keys, n, warm.rows, warm.bounds)
+            return QPResult(u, "optimal", 0.0)
+        u = relaxed_newton(cons, weights, reference, lo, hi, self.relax_penalty)
+        if u is not None:
+            return QPResult(u, "relaxed", float(max(0.0, -cons.residual(u).min())))
+        return QPResult(None, "failed", float("inf"))
+
+
+def solve_cbf_qp(weights, reference, cons: PairConstraints, lb, ub, solver: str, relax_penalty: float) -> QPResult:
+    """One cold ``CBFQP`` call with per-robot weights (N, 2) (the same W for every robot is assumed only by the
+    layer's cache; here each robot's own row of ``weights`` is used): for tests and one-off calls."""
+    layer = CBFQP(weights[0] if weights.shape[0] else (1.0, 1.0), solver, relax_penalty)
+    layer._weights[reference.shape[0]] = np.ascontiguousarray(weights, dtype=float)
+    return layer.solve(cons, reference, lb, ub)
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
+    redundant_rows(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), -np.ones((2, 2)), np.ones((2, 2)))
