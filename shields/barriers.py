@@ -7,10 +7,9 @@ Pair arrays are ``(M,)``; an obstacle row has ``j == -1``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
-
-import math
 
 import numpy as np
 from scipy.spatial import cKDTree

@@ -121,7 +121,7 @@ class CascadedCBFShield:
         self._row_parameters = parameters(self.config)  # the sampled-data kernel's scalars (shields.sampled)
         strategy = Decentralized if self.config.mode == "decentralized" else Centralized
         self._strategy = strategy(self.config)
-        self._cold: Centralized | None = None  # filter_batch's per-swarm re-solves, without the batch's memory
+        self._cold: Centralized | Decentralized | None = None  # filter_batch's per-swarm re-solves, without the batch's memory
         self._qp2_alone: UnicycleQP | None = None  # filter_unicycle's layer
         warm_up()
 
@@ -311,8 +311,9 @@ class CascadedCBFShield:
             # swarm's answer is its own ``filter`` call's and its flags say what its own QPs needed
             info = {key: (value.copy() if key in _PER_ROBOT else value) for key, value in info.items()}
             u = u.copy()
-            if self._cold is None:  # the batch's warm starts stay the batch's
-                self._cold = Centralized(self.config, warm_start=False)
+            if self._cold is None:  # the batch's warm starts stay the batch's (the decentralized one keeps none)
+                stateless = isinstance(self._strategy, Decentralized)
+                self._cold = self._strategy if stateless else Centralized(self.config, warm_start=False)
             for b in range(n_swarms):
                 own = swarm_obstacles(b)
                 robots = slice(b * n, (b + 1) * n)

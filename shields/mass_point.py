@@ -17,10 +17,9 @@ QP1 unbounded.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
-
-import math
 
 import numpy as np
 

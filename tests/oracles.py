@@ -265,3 +265,18 @@ def unicycle_step(states, inputs, dt, disturbance=None):
 
 
 __all__ = ["PairConstraints"]
+
+
+def full_qp(weights, reference, cons, lb, ub, solver, relax_penalty=1e6):
+    """The layer's QP with every row at once through one backend (no shortcut, certificate or generation): the
+    reference optimum, exact, else relaxed with ``relax_penalty``; a ``shields.qp.QPResult``."""
+    from shields.qp import QPResult
+    from shields.qp.backends import solve_matrix
+
+    n = reference.shape[0]
+    A = dense(cons, n)
+    for penalty, status in ((None, "optimal"), (relax_penalty, "relaxed")):
+        x = solve_matrix(A, cons.c, weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel(), solver, penalty)
+        if x is not None:
+            return QPResult(x.reshape(n, 2), status, float(max(0.0, -(A @ x + cons.c).min())))
+    return QPResult(None, "failed", float("inf"))

@@ -198,30 +198,12 @@ def test_qp1_failing_alone_leaves_qp2_to_keep_safety(monkeypatch, qp1_bounds):
     """QP1 passes its reference on when its ladder fails; QP2 still enforces every row."""
     from dataclasses import replace
 
-    from shields import cascade, mass_point, qp
-
-    real, real_small, real_problem = mass_point.solve_cbf_qp, qp._daqp_dense, mass_point.mass_point_problem
-    qp1_boxes = []  # the lower bounds of every QP1 posed: how the small path's QP1 is told from QP2
-
-    def broken_backend(weights, reference, cons, lb, ub, solver, relax_penalty, **kwargs):
-        return real(weights, reference, cons, lb, ub, "no-such-backend", relax_penalty, **kwargs)
-
-    def recorded(*args, **kwargs):
-        problem = real_problem(*args, **kwargs)
-        qp1_boxes.append(problem.lo.ravel())
-        return problem
-
-    def small_qp1_fails(i, j, a, b, c, w, r, lo, hi, n, sense=None):
-        qp1 = any(box.shape == lo.shape and np.array_equal(box, lo) for box in qp1_boxes)
-        return (None, None) if qp1 else real_small(i, j, a, b, c, w, r, lo, hi, n, sense)
-
-    monkeypatch.setattr(mass_point, "solve_cbf_qp", broken_backend)  # the ladder (generic path)
-    monkeypatch.setattr(cascade, "mass_point_problem", recorded)
-    monkeypatch.setattr(qp, "_daqp_dense", small_qp1_fails)  # the small path's exact solve
     config, scenario, policy = _crowd()
     config = replace(config, qp1_bounds=qp1_bounds)
     states = scenario.states
-    u, info = CascadedCBFShield(config).filter(states, policy(states), scenario.obstacles)
+    shield = CascadedCBFShield(config)
+    shield._strategy.qp1.qp.solver = "no-such-backend"  # every solve of QP1's layer fails; QP2's layer is intact
+    u, info = shield.filter(states, policy(states), scenario.obstacles)
     assert info["qp1_status"] == "failed" and info["qp2_status"] == "optimal" and info["fallback"]
     np.testing.assert_array_equal(info["u_qp1"], policy(states))
     assert _rows_hold(states, u, scenario.obstacles, config)

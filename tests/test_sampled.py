@@ -199,7 +199,7 @@ def test_rows_beyond_the_interaction_reach_hold_for_every_input_with_the_sampled
     """With a large alpha and a long dt the sampled term (h/T_s - mu), not alpha(h), decides how far a row can
     bind: every pair beyond rho_i + rho_j (and every obstacle beyond rho_i + r) must still be redundant."""
     from shields.barriers import cartesian
-    from shields.unicycle import redundant
+    from shields.qp import redundant
 
     config = ShieldConfig(alpha=10.0, dt=0.1, alpha_exponent=1)
     shield = CascadedCBFShield(config)

@@ -9,6 +9,7 @@ from shields import CascadedCBFShield, ShieldConfig, feedback_linearize
 from shields.barriers import cartesian, headway_rows, unicycle_input_map, unicycle_matrix
 from shields.sampled import class_k_term
 from shields.unicycle import input_bounds
+from tests import oracles
 
 from .conftest import random_states
 
@@ -373,7 +374,7 @@ def test_dropping_rows_that_hold_for_every_admissible_input_leaves_qp2_unchanged
     import qpsolvers
 
     from shields.barriers import unicycle_constraints
-    from shields.unicycle import drop_redundant
+    from shields.qp import redundant
 
     config = ShieldConfig()
     shield = CascadedCBFShield(config)
@@ -384,7 +385,7 @@ def test_dropping_rows_that_hold_for_every_admissible_input_leaves_qp2_unchanged
         rows = shield._rows(states, None)
         lo, hi = input_bounds(states, config)
         full = unicycle_constraints(rows, states, class_k_term(rows, states, config))
-        culled = drop_redundant(full, lo, hi)
+        culled = full.take(~redundant(full, lo, hi))
         dropped += len(full.c) - len(culled.c)
         _, info = shield.filter(states, u_nominal)
         if info["qp2_status"] != "optimal":
@@ -410,7 +411,8 @@ def _layer_problems(shield, states, u_nominal, cull=False):
     """QP1 and QP2 of one filter call as (constraints, reference, lb, ub); QP2 culled as the shield does."""
     from shields.barriers import unicycle_constraints
     from shields.mass_point import mass_point_problem
-    from shields.unicycle import drop_redundant, input_bounds
+    from shields.qp import redundant
+    from shields.unicycle import input_bounds
 
     config = shield.config
     rows = shield._rows(states, None)
@@ -421,7 +423,7 @@ def _layer_problems(shield, states, u_nominal, cull=False):
     u_fl = shield.filter(states, u_nominal)[1]["u_fl"]
     return {
         "qp1": (qp1.cons, qp1.reference, qp1.lo, qp1.hi),
-        "qp2": (drop_redundant(qp2, lo, hi) if cull else qp2, u_fl, lo, hi),
+        "qp2": (qp2.take(~redundant(qp2, lo, hi)) if cull else qp2, u_fl, lo, hi),
     }
 
 
@@ -449,7 +451,7 @@ def test_constraint_generation_with_warm_starts_equals_the_full_qp(rng, n, qp1_b
                 continue
             if compared[layer] == 4 or (cons.residual(np.clip(ref, lb, ub)) < 0).sum() <= 10:
                 continue  # constraint generation needs >= 64 rows (all pairs: 300+) and some violated
-            full = solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "quadprog", 1e6, all_rows_below=10**9)
+            full = oracles.full_qp(np.ones((n, 2)), ref, cons, lb, ub, "quadprog")
             if full.status != "optimal":
                 continue  # an infeasible QP2: the relaxed rung, not the warm-started one, answers it
             ours = solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "auto", config.relax_penalty)
@@ -467,6 +469,7 @@ def test_independent_clusters_solved_apart_give_the_full_qp(rng):
     import qpsolvers
 
     from shields import qp
+    from shields.qp.generation import _clusters
 
     if "quadprog" not in qpsolvers.available_solvers:
         pytest.skip("quadprog (an exact active-set reference) not installed")
@@ -480,9 +483,9 @@ def test_independent_clusters_solved_apart_give_the_full_qp(rng):
     groups = {}
     for layer, (cons, ref, lb, ub) in problems.items():
         violated = np.flatnonzero(cons.residual(np.clip(ref, lb, ub)) < 0)
-        groups[layer] = len(qp._clusters(cons, violated, np.ones(violated.shape[0], dtype=bool), n))
+        groups[layer] = len(_clusters(cons, violated, np.ones(violated.shape[0], dtype=bool), n))
         ours = qp.solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "auto", config.relax_penalty)
-        full = qp.solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "quadprog", 1e6, all_rows_below=10**9)
+        full = oracles.full_qp(np.ones((n, 2)), ref, cons, lb, ub, "quadprog")
         assert ours.status == full.status == "optimal", layer
         assert cons.residual(ours.x).min() >= -1e-6, layer
         np.testing.assert_allclose(ours.x, full.x, atol=1e-6, err_msg=layer)
@@ -496,6 +499,7 @@ def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkey
 
     from shields import qp
     from shields.barriers import double_integrator_constraints
+    from shields.qp.backends import AUTO_SPARSE_ABOVE_WARM
 
     n, config = 100, ShieldConfig()
     states = random_states(rng, n, side=9.0, min_gap=0.5)
@@ -503,7 +507,7 @@ def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkey
     rows = CascadedCBFShield(config)._rows(states, None)
     cons = double_integrator_constraints(rows, config.alpha_fn(rows.h))
     violated = int((cons.residual(u_nominal) < 0).sum())
-    assert violated * 2 * n > qp.AUTO_SPARSE_ABOVE_WARM
+    assert violated * 2 * n > AUTO_SPARSE_ABOVE_WARM
     used = []
     real = qpsolvers.solve_problem
 
@@ -515,7 +519,7 @@ def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkey
     free = np.full((n, 2), np.inf)
     ours = qp.solve_cbf_qp(np.ones((n, 2)), u_nominal, cons, -free, free, "auto", config.relax_penalty)
     assert qp.LARGE_SOLVER in used
-    full = qp.solve_cbf_qp(np.ones((n, 2)), u_nominal, cons, -free, free, "clarabel", 1e6, all_rows_below=10**9)
+    full = oracles.full_qp(np.ones((n, 2)), u_nominal, cons, -free, free, "clarabel")
     assert ours.status == full.status == "optimal"
     assert cons.residual(ours.x).min() >= -1e-6 * (1 + np.abs(cons.c).max())
     f_ours, f_full = (0.5 * np.sum((x - u_nominal) ** 2) for x in (ours.x, full.x))
@@ -599,7 +603,7 @@ def test_pairs_beyond_their_reach_hold_for_every_admissible_input(rng):
     pairs are that far, so the test sees dropped rows."""
     from shields.barriers import unicycle_constraints
     from shields.mass_point import mass_point_problem
-    from shields.unicycle import redundant
+    from shields.qp import redundant
 
     dropped = 0
     for alpha, p in ((1.0, 1), (0.5, 3)):
@@ -632,7 +636,7 @@ def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monke
     full set of rows."""
     from shields.barriers import unicycle_constraints
     from shields.mass_point import mass_point_problem
-    from shields.unicycle import redundant
+    from shields.qp import redundant
 
     config = ShieldConfig(warm_start=False, qp1_bounds="reachable")
     shield = CascadedCBFShield(config)
@@ -692,6 +696,7 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
     from shields import qp
     from shields.barriers import unicycle_constraints
     from shields.mass_point import mass_point_problem
+    from shields.qp.backends import solve_matrix
 
     solver = "quadprog" if "quadprog" in qpsolvers.available_solvers else "clarabel"
     config = ShieldConfig(qp1_bounds="reachable")  # its QP1s in the heading frame, with the box
@@ -710,9 +715,7 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
         ours = qp.relaxed_newton(cons, w, ref, lo, hi, config.relax_penalty)
         assert ours is not None
         A = cons.dense(n_robots=n)
-        theirs = qp._solve_matrix(
-            A, cons.c, w.ravel(), ref.ravel(), lo.ravel(), hi.ravel(), solver, config.relax_penalty
-        )
+        theirs = solve_matrix(A, cons.c, w.ravel(), ref.ravel(), lo.ravel(), hi.ravel(), solver, config.relax_penalty)
         assert theirs is not None
 
         def cost(x, w=w, ref=ref, A=A, c=cons.c):

@@ -10,6 +10,15 @@ from safe_swarm_env.rollout import rollout, scenario_policy
 from safe_swarm_env.scenarios import make_scenario
 from shields import CascadedCBFShield, ShieldConfig, qp
 from shields.barriers import PairConstraints
+from shields.qp.backends import DAQP_ACTIVE_LOWER, DAQP_ACTIVE_UPPER, FEASIBILITY_TOL
+from shields.qp.dense import certify, daqp_dense_solve
+from shields.qp.memory import sense_flags
+
+
+def memories(shield):
+    """The active-set memories of a centralized shield's QP1 and QP2 layers (None where not kept)."""
+    strategy = shield._strategy
+    return (strategy.qp1.qp.memory if strategy.qp1 is not None else None, strategy.qp2.qp.memory)
 
 
 def _trajectory(name, n, steps, seed=0, qp1_bounds="none"):
@@ -81,8 +90,8 @@ def test_a_wrong_remembered_set_changes_nothing(monkeypatch):
     shield = CascadedCBFShield(ShieldConfig())
     rows = shield._rows(states, None)
     keys = qp.row_keys(rows.i, rows.j, 20)
-    for flag in (qp._DAQP_ACTIVE_UPPER, qp._DAQP_ACTIVE_LOWER):
-        for memory in shield._memory:
+    for flag in (DAQP_ACTIVE_UPPER, DAQP_ACTIVE_LOWER):
+        for memory in memories(shield):
             memory.store(keys, 20, np.full(keys.shape[0], flag, dtype=np.intc), np.full(40, flag, dtype=np.intc))
         u, info = shield.filter(states, u_nominal)
         assert info["qp1_status"] == info_ref["qp1_status"] and info["qp2_status"] == info_ref["qp2_status"]
@@ -107,14 +116,14 @@ def test_tiny_qps_are_not_warm_started():
     shield = CascadedCBFShield(ShieldConfig())
     for t in range(150):
         _, info = shield.filter(traj.states[t], traj.nominal[t])
-    assert info["qp1_status"] == "optimal" and all(memory.n == -1 for memory in shield._memory)
+    assert info["qp1_status"] == "optimal" and all(memory.n == -1 for memory in memories(shield))
 
 
 def test_memory_belongs_to_one_swarm_size_and_reset_forgets_it():
     traj, _ = _trajectory("antipodal", 20, 110)
     shield = CascadedCBFShield(ShieldConfig())
     shield.filter(traj.states[100], traj.nominal[100])
-    memory1, memory2 = shield._memory
+    memory1, memory2 = memories(shield)
     assert memory1.n == 20 and memory1.keys.shape[0] > 0
     assert memory1.recall(np.arange(5), 19) is None  # another swarm size: no guess
     part = slice(0, 14)  # a 14-robot call in between (91 rows: warm-started when remembered)
@@ -125,7 +134,7 @@ def test_memory_belongs_to_one_swarm_size_and_reset_forgets_it():
     np.testing.assert_allclose(u20, cold.filter(traj.states[101], traj.nominal[101])[0], atol=1e-6)
     shield.reset()
     assert memory1.n == memory2.n == -1 and memory1.keys.shape[0] == 0
-    assert CascadedCBFShield(ShieldConfig(warm_start=False))._memory == (None, None)
+    assert memories(CascadedCBFShield(ShieldConfig(warm_start=False))) == (None, None)
 
 
 def test_env_episodes_with_the_same_seed_are_identical_after_a_warm_episode():
@@ -150,7 +159,7 @@ def test_env_episodes_with_the_same_seed_are_identical_after_a_warm_episode():
     np.testing.assert_array_equal(episode(), first)
 
 
-def test_one_huge_row_does_not_loosen_the_test_of_the_others():
+def test_one_huge_row_does_not_loosen_the_test_of_the_others(monkeypatch):
     """A row with c = 1e7 (two robots almost on top of each other) once scaled the feasibility
     tolerance of every row by 1 + max |c|, so constraint generation accepted a row violated by 0.5.
     Each row is now checked against 1 + |c_r|, on the generation and the one-QP paths."""
@@ -161,8 +170,9 @@ def test_one_huge_row_does_not_loosen_the_test_of_the_others():
     )  # fmt: skip
     reference, free, weights = np.zeros((n, 2)), np.full((n, 2), np.inf), np.ones((n, 2))
     for all_rows_below in (0, 64):  # generation; one dense QP
+        monkeypatch.setattr(qp.layer, "DENSE_ROWS_BELOW", all_rows_below)
         for solver in ("auto", "clarabel"):
-            result = qp.solve_cbf_qp(weights, reference, cons, -free, free, solver, 1e6, all_rows_below=all_rows_below)
+            result = qp.solve_cbf_qp(weights, reference, cons, -free, free, solver, 1e6)
             assert result.status == "optimal"
             assert cons.residual(result.x)[1] >= -1e-6, (all_rows_below, solver)
             np.testing.assert_allclose(result.x[2], [0.5, 0.0], atol=1e-6)
@@ -175,17 +185,14 @@ def test_warm_start_is_a_bool():
 
 @pytest.mark.parametrize("layer", ["qp1", "qp2"])
 def test_certificate_accepts_the_true_active_set_and_rejects_wrong_ones(layer):
-    """kernels.certify against daqp on QP1 and QP2 (bounds included) of rollout states: given daqp's own
-    active set it returns daqp's optimum; missing a binding row, guessing a row that should be
+    """The certificate (``qp.dense.certify``) against daqp on QP1 and QP2 (bounds included) of rollout states:
+    given daqp's own active set it returns daqp's optimum; missing a binding row, guessing a row that should be
     free or freeing a bound that binds, it refuses without corrections; with two it returns daqp's
     optimum or refuses (the caller then asks daqp), and repairs some previous-step sets that fail."""
-    from shields import kernels
     from shields.barriers import double_integrator_constraints, unicycle_constraints
     from shields.linearization import feedback_linearize
     from shields.unicycle import input_bounds
 
-    if not kernels.ENABLED:
-        pytest.skip("the certificate is a compiled kernel")
     traj, _ = _trajectory("antipodal", 20, 160, qp1_bounds="none")  # the paper's QP1: QP2's bounds bind more
     config = ShieldConfig()
     shield = CascadedCBFShield(ShieldConfig(warm_start=False))
@@ -203,36 +210,36 @@ def test_certificate_accepts_the_true_active_set_and_rejects_wrong_ones(layer):
             ref = feedback_linearize(states, u_nominal, config)
             (lo, hi), w = input_bounds(states, config), np.tile(config.H, 20)
         args = (cons.i, cons.j, cons.a, cons.b, cons.c, w, ref.ravel(), lo.ravel(), hi.ravel())
-        x, lam = qp._daqp_dense(*args, 20)
+        x, lam = daqp_dense_solve(*args, 20)
         if x is None or not np.any(lam[40:]):
             previous = None
             continue
-        rows_flags, bound_flags = qp._WarmStart.flags(lam[40:]), qp._WarmStart.flags(lam[:40])
-        ok, x_cert, flags, _ = kernels.certify(*args, rows_flags, bound_flags, qp.FEASIBILITY_TOL, 0)
+        rows_flags, bound_flags = sense_flags(lam[40:]), sense_flags(lam[:40])
+        ok, x_cert, flags, _ = certify(*args, rows_flags, bound_flags, FEASIBILITY_TOL, 0)
         assert ok, t
         np.testing.assert_allclose(x_cert, x, atol=1e-9)
         np.testing.assert_array_equal(flags != 0, rows_flags != 0)
         missing = rows_flags.copy()
         missing[np.argmax(np.abs(lam[40:]))] = 0  # the row with the largest multiplier left out
-        assert not kernels.certify(*args, missing, bound_flags, qp.FEASIBILITY_TOL, 0)[0], t
+        assert not certify(*args, missing, bound_flags, FEASIBILITY_TOL, 0)[0], t
         extra = rows_flags.copy()
         extra[np.argmax(cons.residual(x.reshape(20, 2)))] = 3  # the slackest row forced to equality
-        assert not kernels.certify(*args, extra, bound_flags, qp.FEASIBILITY_TOL, 0)[0], t
+        assert not certify(*args, extra, bound_flags, FEASIBILITY_TOL, 0)[0], t
         guesses = [missing, extra]
         if bound_flags.any():  # a bound held at the optimum: freeing it must be refused too
             freed = bound_flags.copy()
             freed[np.flatnonzero(bound_flags)[0]] = 0
-            assert not kernels.certify(*args, rows_flags, freed, qp.FEASIBILITY_TOL, 0)[0], t
+            assert not certify(*args, rows_flags, freed, FEASIBILITY_TOL, 0)[0], t
             bounded += 1
         # with corrections allowed, a wrong guess is repaired to daqp's optimum, or refused
         for guess, bounds in [(g, bound_flags) for g in guesses] + ([(rows_flags, freed)] if bound_flags.any() else []):
-            ok, x_fixed, _, _ = kernels.certify(*args, guess, bounds, qp.FEASIBILITY_TOL, 2)
+            ok, x_fixed, _, _ = certify(*args, guess, bounds, FEASIBILITY_TOL, 2)
             if ok:
                 np.testing.assert_allclose(x_fixed, x, atol=1e-8)
         # the guess a control loop has: the previous step's active set
         if previous is not None:
-            first_try = kernels.certify(*args, *previous, qp.FEASIBILITY_TOL, 0)
-            ok, x_fixed, _, _ = kernels.certify(*args, *previous, qp.FEASIBILITY_TOL, 2)
+            first_try = certify(*args, *previous, FEASIBILITY_TOL, 0)
+            ok, x_fixed, _, _ = certify(*args, *previous, FEASIBILITY_TOL, 2)
             tried += 1
             repaired += ok and not first_try[0]
             assert ok or not first_try[0], t  # corrections never lose a set that passed
@@ -252,10 +259,10 @@ def test_wrappers_reset_the_shield_they_hold():
     policy = ShieldedPolicy(lambda states: traj.nominal[100])
     resolver.filter(traj.states[100], traj.nominal[100])
     policy(traj.states[100])
-    assert resolver.shield._memory[0].n == 20 and policy.shield._memory[0].n == 20
+    assert memories(resolver.shield)[0].n == 20 and memories(policy.shield)[0].n == 20
     resolver.reset()
     policy.reset()
-    assert resolver.shield._memory[0].n == -1 and policy.shield._memory[0].n == -1
+    assert memories(resolver.shield)[0].n == -1 and memories(policy.shield)[0].n == -1
 
 
 def test_filter_unicycle_warm_starts_too():
@@ -272,4 +279,4 @@ def test_filter_unicycle_warm_starts_too():
         u_warm, info_warm = warm.filter_unicycle(traj.states[t], reference)
         assert info_warm["qp2_status"] == info_cold["qp2_status"]
         np.testing.assert_allclose(u_warm, u_cold, atol=1e-6, err_msg=f"step {t}")
-    assert warm._memory[1].n == 20
+    assert warm._qp2_alone.qp.memory.n == 20

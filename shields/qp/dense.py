@@ -232,8 +232,9 @@ def certify(i, j, a, b, c, w, r, lb, ub, row_flags, bound_flags, tol_rel, repair
 def daqp_dense_solve(i, j, a, b, c, w, r, lo, hi, n: int, sense=None):
     """The exact rung through daqp for rows (i, j, a, b, c) over n robots: flat x and multipliers, or None.
 
-    The problem is built and the answer checked by kernels; it solves what ``backends.solve_matrix(A, c,
-    w, r, lo, hi, "daqp", None)`` solves, with the same acceptance test, and returns x clipped to the box. ``sense`` (bounds, then rows) warm-starts daqp from a guess of the active set.
+    The problem is built and the answer checked by kernels; it solves what ``backends.solve_matrix(A, c, w, r,
+    lo, hi, "daqp", None)`` solves, with the same acceptance test, and returns x clipped to the box. ``sense``
+    (bounds, then rows) warm-starts daqp from a guess of the active set.
     """
     import daqp
 

@@ -14,8 +14,7 @@ import qpsolvers
 
 from .._compile import jit, registers_warm_up
 from ..barriers import PairConstraints
-from .backends import AUTO_SPARSE_ABOVE, DAQP_ACTIVE_LOWER, choose_solver, solve_matrix
-from .backends import FEASIBILITY_TOL
+from .backends import AUTO_SPARSE_ABOVE, DAQP_ACTIVE_LOWER, FEASIBILITY_TOL, choose_solver, solve_matrix
 from .dense import CERTIFY_REPAIRS, certify, daqp_dense_solve
 from .memory import sense_flags
 

@@ -90,9 +90,7 @@ class CBFQP:
     the box before solving (valid for any box; pointless for QP1's unbounded variants).
     """
 
-    def __init__(
-        self, weight, solver: str, relax_penalty: float, warm_start: bool = False, cull: bool = False
-    ) -> None:
+    def __init__(self, weight, solver: str, relax_penalty: float, warm_start: bool = False, cull: bool = False) -> None:
         self.weight = np.asarray(weight, dtype=float)
         self.solver, self.relax_penalty, self.cull = solver, relax_penalty, cull
         self.memory = ActiveSetMemory() if warm_start else None
