@@ -121,7 +121,9 @@ class CascadedCBFShield:
         self._row_parameters = parameters(self.config)  # the sampled-data kernel's scalars (shields.sampled)
         strategy = Decentralized if self.config.mode == "decentralized" else Centralized
         self._strategy = strategy(self.config)
-        self._cold: Centralized | Decentralized | None = None  # filter_batch's per-swarm re-solves, without the batch's memory
+        self._cold: Centralized | Decentralized | None = (
+            None  # filter_batch's per-swarm re-solves, without the batch's memory
+        )
         self._qp2_alone: UnicycleQP | None = None  # filter_unicycle's layer
         warm_up()
 
