@@ -45,25 +45,24 @@ def _half_widths(states, a_max, omega_max):
 
 
 @jit
-def to_heading_frame(states, u):
+def _rotate(states, u, sign):
+    """Each u_k (N, 2) rotated by sign * phi_k: +1 maps heading-frame vectors to the world, -1 back."""
+    out = np.empty((states.shape[0], 2))
+    for k in range(states.shape[0]):
+        c, s = math.cos(states[k, 3]), sign * math.sin(states[k, 3])
+        out[k, 0] = c * u[k, 0] - s * u[k, 1]
+        out[k, 1] = s * u[k, 0] + c * u[k, 1]
+    return out
+
+
+def to_heading_frame(states: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Cartesian vectors u (N, 2) as [e_k . u_k, e_k_perp . u_k] (N, 2), e_k = (cos phi_k, sin phi_k)."""
-    out = np.empty((states.shape[0], 2))
-    for k in range(states.shape[0]):
-        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
-        out[k, 0] = c * u[k, 0] + s * u[k, 1]
-        out[k, 1] = c * u[k, 1] - s * u[k, 0]
-    return out
+    return _rotate(states, u, -1.0)
 
 
-@jit
-def to_world_frame(states, y):
+def to_world_frame(states: np.ndarray, y: np.ndarray) -> np.ndarray:
     """The inverse of ``to_heading_frame``: y (N, 2) [along e_k, along e_k_perp] -> Cartesian (N, 2)."""
-    out = np.empty((states.shape[0], 2))
-    for k in range(states.shape[0]):
-        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
-        out[k, 0] = c * y[k, 0] - s * y[k, 1]
-        out[k, 1] = s * y[k, 0] + c * y[k, 1]
-    return out
+    return _rotate(states, y, 1.0)
 
 
 @jit
