@@ -8,7 +8,9 @@ from ..barriers import PairConstraints
 from .backends import DAQP_ACTIVE_LOWER, DAQP_ACTIVE_UPPER, DAQP_INFINITY
 from .generation import components
 
-NEWTON_ITERATIONS = 60  # finite Newton steps of the relaxed rung before it gives up (measured: 5-15 suffice)
+# finite Newton steps of the relaxed rung before it gives up: 5-15 suffice on most relaxed QPs, but the 200 robots
+# of an unsafe 0.4 m grid (about 10,000 violated rows) took 73-129, and a cap of 60 sent them to braking
+NEWTON_ITERATIONS = 400
 NEWTON_STEP_TOL = 1e-9  # a Newton step shorter than this (relative to 1 + |u|) ends the relaxed rung: converged
 NEWTON_DENSE_ROBOTS = 256  # robots in violated rows up to which a Newton step is one dense box QP, else per cluster
 
