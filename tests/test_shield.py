@@ -688,6 +688,26 @@ def test_coincident_crowd_relaxes_instead_of_braking():
         assert np.isfinite(u).all() and (u >= lo - 1e-9).all() and (u <= hi + 1e-9).all()
 
 
+def test_unsafe_tight_grid_relaxes_instead_of_braking():
+    """200 robots on a 0.4 m grid at speeds of up to 0.5 m/s, each sent by the unbounded PD to a random goal:
+    QP2 is infeasible, and its relaxed QP (always feasible) needs 73-129 Newton steps; the answer is that QP's,
+    never the braking rung (issue 14's slow scene)."""
+    rng = np.random.default_rng(0)
+    n = 200
+    heading = rng.uniform(-np.pi, np.pi, n)
+    goals = rng.uniform(-5.0, 5.0, (n, 2))
+    cells = np.stack(np.meshgrid(np.arange(15), np.arange(15)), axis=-1).reshape(-1, 2)[:n] * 0.4
+    states = np.column_stack([cells - cells.mean(axis=0), rng.uniform(-0.5, 0.5, n), heading])
+    velocity = states[:, 2:3] * np.column_stack([np.cos(heading), np.sin(heading)])
+    u_nominal = goals - states[:, :2] - 1.5 * velocity
+    config = ShieldConfig(warm_start=False)
+    u, info = CascadedCBFShield(config).filter(states, u_nominal)
+    assert info["qp2_status"] == "relaxed" and not info["braking_fallback"]
+    assert np.isfinite(info["qp2_slack"])
+    lo, hi = input_bounds(states, config)
+    assert np.isfinite(u).all() and (u >= lo - 1e-9).all() and (u <= hi + 1e-9).all()
+
+
 def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
     """``qp.relaxed_newton`` (the generic path's relaxed rung, over the inputs only) gives the optimum of the
     relaxed QP with one slack per row, solved by quadprog (else clarabel), on infeasible QP1s and QP2s."""
