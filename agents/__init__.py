@@ -1,15 +1,20 @@
-"""Nominal policies: map what a robot observes to a Cartesian acceleration command."""
+"""Nominal policies: map what a robot observes to a Cartesian acceleration command.
 
-from .formation import FormationGraph, PDFormationController, incidence_matrix
+The task (scenes, formation graphs) is imported from ``safe_swarm_env``, never the reverse.
+"""
+
+from .formation import PD_ANCHOR_GAIN, PD_DAMPING, PD_GAIN, PDFormationController, scenario_policy
 from .orca import ORCAPlanner
 from .policies import POLICIES, PDPolicy, make_policy
 
 __all__ = [
+    "PD_ANCHOR_GAIN",
+    "PD_DAMPING",
+    "PD_GAIN",
     "POLICIES",
-    "FormationGraph",
     "ORCAPlanner",
     "PDFormationController",
     "PDPolicy",
-    "incidence_matrix",
     "make_policy",
+    "scenario_policy",
 ]

@@ -57,8 +57,8 @@ class SwarmTask:
 
     @classmethod
     def from_scenario(cls, scenario, safe_distance: float, max_accel: float, **gains) -> SwarmTask:
-        """The task of a ``safe_swarm_env`` scenario; PD's gains are ``rollout.scenario_policy``'s unless given."""
-        from safe_swarm_env.rollout import scenario_policy  # the reference gains live with the rollout
+        """The task of a ``safe_swarm_env`` scenario; PD's gains are ``scenario_policy``'s unless given."""
+        from .formation import scenario_policy  # the reference gains live with the PD (15)
 
         controller = scenario_policy(scenario, max_accel=max_accel, **gains)
         return cls(controller, np.asarray(scenario.obstacles, dtype=float).reshape(-1, 3), float(safe_distance))

@@ -1,4 +1,7 @@
-"""The relative-state PD formation controller (15) on a formation graph (incidence matrix D, z_ref)."""
+"""The relative-state PD formation controller (15) on the task's formation graph, and its reference gains.
+
+The graph (incidence matrix D, z_ref) is the task's: ``safe_swarm_env.formation.FormationGraph``.
+"""
 
 from __future__ import annotations
 
@@ -6,50 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-def incidence_matrix(edges: np.ndarray, n_agents: int) -> np.ndarray:
-    """D (N, E) of a digraph: column k has -1 at the tail and +1 at the head of edge k = (tail, head).
-
-    Then z = D^T x stacks the relative positions x_head - x_tail of every edge.
-    """
-    edges = np.asarray(edges, dtype=int).reshape(-1, 2)
-    if edges.size and (edges.min() < 0 or edges.max() >= n_agents):
-        raise ValueError(f"edges must index agents 0..{n_agents - 1}, got {edges.tolist()}")
-    if np.any(edges[:, 0] == edges[:, 1]):
-        raise ValueError("edges must not be self-loops")
-    d = np.zeros((n_agents, edges.shape[0]))
-    d[edges[:, 0], np.arange(edges.shape[0])] = -1.0
-    d[edges[:, 1], np.arange(edges.shape[0])] = 1.0
-    return d
-
-
-@dataclass(frozen=True)
-class FormationGraph:
-    """Relative-state specification: edges (E, 2) [tail, head] and desired offsets z_ref (E, 2) [m]."""
-
-    edges: np.ndarray
-    offsets: np.ndarray
-    n_agents: int
-
-    def __post_init__(self) -> None:
-        edges = np.asarray(self.edges, dtype=int).reshape(-1, 2)
-        offsets = np.asarray(self.offsets, dtype=float).reshape(-1, 2)
-        if edges.shape[0] != offsets.shape[0]:
-            raise ValueError(f"offsets must have one row per edge ({edges.shape[0]}), got {offsets.shape[0]}")
-        object.__setattr__(self, "edges", edges)
-        object.__setattr__(self, "offsets", offsets)
-        object.__setattr__(self, "incidence", incidence_matrix(edges, self.n_agents))
-
-    @classmethod
-    def from_positions(cls, positions: np.ndarray, edges) -> FormationGraph:
-        """The graph whose z_ref are the relative positions of ``positions`` (N, 2) along ``edges``."""
-        positions = np.asarray(positions, dtype=float)
-        edges = np.asarray(edges, dtype=int).reshape(-1, 2)
-        return cls(edges, positions[edges[:, 1]] - positions[edges[:, 0]], positions.shape[0])
-
-    def error(self, positions: np.ndarray) -> np.ndarray:
-        """e = z_ref - z, (E, 2), with z = D^T x."""
-        return self.offsets - self.incidence.T @ positions
+from safe_swarm_env.formation import FormationGraph
+from safe_swarm_env.scenarios import Scenario
 
 
 @dataclass(frozen=True)
@@ -97,3 +58,32 @@ class PDFormationController:
             norm = np.hypot(u[:, 0], u[:, 1])
             u *= np.minimum(1.0, self.max_accel / np.maximum(norm, 1e-12))[:, None]
         return u
+
+
+# Gains of the default PD controller, tuned on billiard/random/line (formation in ~15-30 s):
+PD_GAIN = 2.0  # k of (15)
+PD_ANCHOR_GAIN = 3.0  # k_a of the anchor term
+PD_DAMPING = 0.5  # k_d of the absolute damping; 0 leaves the formation's common motion underdamped
+
+
+def scenario_policy(
+    scenario: Scenario,
+    gain: float = PD_GAIN,
+    anchor_gain: float = PD_ANCHOR_GAIN,
+    damping: float = PD_DAMPING,
+    max_accel: float | None = None,
+) -> PDFormationController:
+    """The paper's PD formation controller (15) for a scenario's graph and anchors.
+
+    ``max_accel`` scales each command down to that norm (keeping its direction). An env that
+    clips actions per component needs it: clipping [a_x, a_y] to a box turns commands, and on the
+    billiard scene that alone deadlocks 11 of 16 seeds (README, "The environments").
+    """
+    return PDFormationController(
+        scenario.graph,
+        gain=gain,
+        anchors=scenario.anchors,
+        anchor_gain=anchor_gain,
+        damping=damping,
+        max_accel=max_accel,
+    )

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from safe_swarm_env.rollout import PD_ANCHOR_GAIN, PD_DAMPING, PD_GAIN
+from agents.formation import PD_ANCHOR_GAIN, PD_DAMPING, PD_GAIN
 
 SHIPPED_CHECKPOINT = "swarm_ppo.zip"
 """The checkpoint ``make_policy("learned", env)`` loads: the swarm-feature residual policy (``SwarmPolicy``)."""

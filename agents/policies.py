@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .formation import PDFormationController
+from .formation import PDFormationController, scenario_policy
 
 POLICIES = ("pd", "zero", "random", "learned")
 
@@ -22,8 +22,8 @@ class PDPolicy:
     so the policy reads the joint state from ``env.unwrapped.state()`` and the graph from
     ``env.unwrapped.scenario`` at call time, and rebuilds the controller when ``reset`` draws a new
     scene. The observations are accepted for the common signature and give the live agents. The
-    controller is ``rollout.scenario_policy`` (its tuned gains unless ``gain``, ``anchor_gain``,
-    ``damping`` are given), so an env episode matches ``rollout.rollout`` bit for bit. For
+    controller is ``formation.scenario_policy`` (its tuned gains unless ``gain``, ``anchor_gain``,
+    ``damping`` are given), so an env episode matches ``evaluation.rollout.rollout`` bit for bit. For
     acceleration actions its command is scaled to the action bound's norm, so the env's
     per-component clipping never turns it. (The per-robot
     observation also carries the signed edge errors, so a decentralized policy can learn (15).)
@@ -45,8 +45,6 @@ class PDPolicy:
         if scenario is None:
             raise ValueError("the env has no scene yet: call env.reset() before the policy")
         if self._scene is not scenario:
-            from safe_swarm_env.rollout import scenario_policy  # the reference gains live with the rollout
-
             # acceleration actions are clipped per component by the env; saturating the norm at the
             # action bound first keeps the command's direction (clipping alone deadlocks billiard)
             bound = None

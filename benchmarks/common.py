@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safe_swarm_env.rollout import rollout, scenario_policy
+from agents import scenario_policy
+from evaluation.rollout import rollout
 from safe_swarm_env.scenarios import make_scenario
 from shields import CascadedCBFShield, ShieldConfig
 from shields.barriers import double_integrator_matrix, unicycle_matrix

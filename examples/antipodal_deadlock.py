@@ -7,7 +7,7 @@ Writes outputs/antipodal.md (the README table) and outputs/antipodal.json.
 import argparse
 from pathlib import Path
 
-from safe_swarm_env.paper import antipodal_table, swap_markdown, write_json
+from evaluation.paper import antipodal_table, swap_markdown, write_json
 
 
 def main() -> None:

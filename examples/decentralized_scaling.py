@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 
 import shields
+from agents import scenario_policy
 from agents.orca import ORCAPlanner
+from evaluation.paper import write_json
+from evaluation.rollout import measure
 from safe_swarm_env import dynamics
-from safe_swarm_env.paper import write_json
-from safe_swarm_env.rollout import measure, scenario_policy
 from safe_swarm_env.scenarios import make_scenario
 from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig
 

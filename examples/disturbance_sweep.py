@@ -16,7 +16,7 @@ import math
 import time
 from pathlib import Path
 
-from safe_swarm_env.campaigns import as_dicts, perturbation_row
+from evaluation.campaigns import as_dicts, perturbation_row
 from shields import DISTANCE_TOLERANCE
 
 LEVELS = {

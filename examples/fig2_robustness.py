@@ -7,7 +7,7 @@ Writes outputs/fig2_robustness.png and outputs/fig2_robustness.json.
 import argparse
 from pathlib import Path
 
-from safe_swarm_env.paper import fig2, fig2_metrics, plot_fig2, write_json
+from evaluation.paper import fig2, fig2_metrics, plot_fig2, write_json
 
 
 def main() -> None:

@@ -7,7 +7,7 @@ Writes outputs/fig4_billiard.png and outputs/fig4_billiard.json.
 import argparse
 from pathlib import Path
 
-from safe_swarm_env.paper import fig4, fig4_metrics, plot_fig4, write_json
+from evaluation.paper import fig4, fig4_metrics, plot_fig4, write_json
 
 
 def main() -> None:

@@ -18,7 +18,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from safe_swarm_env.campaigns import (
+from evaluation.campaigns import (
     NEAR_BOUNDARY,
     as_dicts,
     dt_scaling,

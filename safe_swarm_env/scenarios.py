@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.formation import FormationGraph
+from .formation import FormationGraph
 
 SCENARIOS = ("billiard", "two_robots", "antipodal", "random", "line", "circle", "crossing")
 

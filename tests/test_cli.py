@@ -5,7 +5,7 @@ import pytest
 
 import safe_swarm_env
 from agents.policies import POLICIES
-from safe_swarm_env import cli
+from evaluation import cli
 from safe_swarm_env.extras import EXTRAS, missing_extra
 from safe_swarm_env.scenarios import SCENARIOS
 

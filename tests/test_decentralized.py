@@ -75,7 +75,8 @@ def test_capability_split_keeps_a_lone_row_feasible():
 
 @pytest.mark.parametrize("seed", range(3))
 def test_decentralized_keeps_sparse_scenes_safe(seed):
-    from safe_swarm_env.rollout import rollout, scenario_policy
+    from agents import scenario_policy
+    from evaluation.rollout import rollout
     from safe_swarm_env.scenarios import make_scenario
 
     scenario = make_scenario("random", np.random.default_rng(seed), n_agents=8)
@@ -110,7 +111,8 @@ def test_communication_radius_below_the_derived_minimum_is_rejected():
 
 
 def _swap(n, shield, resolve, steps=1500, seed=0):
-    from safe_swarm_env.rollout import rollout, scenario_policy
+    from agents import scenario_policy
+    from evaluation.rollout import rollout
     from safe_swarm_env.scenarios import make_scenario
 
     scenario = make_scenario("antipodal", np.random.default_rng(seed), n_agents=n)

@@ -7,9 +7,9 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test, render_test
 
 import safe_swarm_env
-from agents import make_policy
+from agents import make_policy, scenario_policy
+from evaluation.rollout import rollout
 from safe_swarm_env import safe_swarm_v0
-from safe_swarm_env.rollout import rollout, scenario_policy
 from safe_swarm_env.scenarios import SCENARIOS, make_scenario
 from shields import DISTANCE_TOLERANCE, ShieldConfig, wrap_angle
 
@@ -328,7 +328,7 @@ def test_bad_reset_states():
 def test_cli_demo_writes_a_gif(tmp_path, capsys):
     import imageio.v3 as iio
 
-    from safe_swarm_env.cli import main
+    from evaluation.cli import main
 
     out = tmp_path / "demo.gif"
     argv = ["demo", "--scenario", "antipodal", "--n-agents", "3", "--max-steps", "20", "--every", "5"]

@@ -29,7 +29,7 @@ def test_pd_from_observation_is_the_pd_controller(scenario):
     pd = make_policy("pd", env)
     for _ in range(30):  # moving robots, so the rate and damping terms count
         observations, *_ = env.step(pd(observations))
-    from safe_swarm_env.rollout import scenario_policy
+    from agents.formation import scenario_policy
 
     reference = scenario_policy(env.scenario)(env.state())  # the unsaturated (15) the prior rebuilds
     np.testing.assert_allclose(pd_from_observation(_batch(observations), env.n), reference, atol=1e-5)

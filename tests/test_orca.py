@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from agents.orca import ORCAPlanner, orca_half_planes
-from safe_swarm_env.rollout import rollout
+from evaluation.rollout import rollout
 from safe_swarm_env.scenarios import make_scenario
 from shields import DISTANCE_TOLERANCE, ShieldConfig
 

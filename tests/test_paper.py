@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from safe_swarm_env.paper import antipodal_table, fig2, fig2_metrics, fig4, fig4_metrics
-from safe_swarm_env.rollout import rollout, scenario_policy
+from agents import scenario_policy
+from evaluation.paper import antipodal_table, fig2, fig2_metrics, fig4, fig4_metrics
+from evaluation.rollout import rollout
 from safe_swarm_env.scenarios import make_scenario
 from shields import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, ShieldConfig
 
@@ -80,7 +81,7 @@ def test_rollouts_are_deterministic():
 def test_paper_plots_leave_the_callers_matplotlib_backend_alone(tmp_path):
     import matplotlib
 
-    from safe_swarm_env.paper import fig2, plot_fig2
+    from evaluation.paper import fig2, plot_fig2
 
     before = matplotlib.get_backend()
     matplotlib.use("svg")

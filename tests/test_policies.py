@@ -5,7 +5,7 @@ import pytest
 
 import safe_swarm_env
 from agents import make_policy
-from safe_swarm_env.rollout import scenario_policy
+from agents.formation import scenario_policy
 
 
 def test_pd_is_the_scenario_controller_on_the_env_state():

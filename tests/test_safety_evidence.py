@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import safe_swarm_env
-from safe_swarm_env import campaigns
-from safe_swarm_env.campaigns import (
+from evaluation import campaigns
+from evaluation.campaigns import (
     COMMANDS,
     adversarial_command,
     episode_generators,
@@ -18,7 +18,7 @@ from safe_swarm_env.campaigns import (
     stress_campaign,
     unsafe_start,
 )
-from safe_swarm_env.rollout import rollout
+from evaluation.rollout import rollout
 from shields import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig
 from shields.barriers import cartesian, headway_rows, unicycle_matrix
 from shields.unicycle import input_bounds

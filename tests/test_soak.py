@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import safe_swarm_env
-from safe_swarm_env.campaigns import soak
+from evaluation.campaigns import soak
 
 TRACED_LIMIT = 256 * 1024  # [B] traced memory still alive after the window; one leaked array per step is ~MBs
 RSS_LIMIT = 16 * 1024 * 1024  # [B] resident growth over 100k steps (allocator noise is well below)

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import safe_swarm_env
-from agents import FormationGraph, make_policy
+from agents import make_policy
 from agents.features import SwarmTask, feature_dim, feature_names, residual_command, robot_features
+from safe_swarm_env.formation import FormationGraph
 
 pytest.importorskip("stable_baselines3")
 

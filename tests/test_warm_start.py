@@ -6,7 +6,8 @@ import daqp
 import numpy as np
 import pytest
 
-from safe_swarm_env.rollout import rollout, scenario_policy
+from agents import scenario_policy
+from evaluation.rollout import rollout
 from safe_swarm_env.scenarios import make_scenario
 from shields import CascadedCBFShield, ShieldConfig, qp
 from shields.barriers import PairConstraints

@@ -234,8 +234,8 @@ def build_model(args: Args, vec_env, tensorboard_log: str | None):
     """The PPO model with the shared MLP policy; its metadata tells ``LearnedPolicy`` how to act."""
     from stable_baselines3 import PPO
 
+    from agents.formation import PD_ANCHOR_GAIN, PD_DAMPING, PD_GAIN
     from agents.learned import META_KEY
-    from safe_swarm_env.rollout import PD_ANCHOR_GAIN, PD_DAMPING, PD_GAIN
 
     model = PPO(
         "MlpPolicy",

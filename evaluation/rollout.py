@@ -10,11 +10,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from safe_swarm_env import dynamics
+from safe_swarm_env.scenarios import Scenario
 from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig, feedback_linearize
 from shields.unicycle import clip_to_limits
-
-from . import dynamics
-from .scenarios import Scenario
 
 SHIELD_MODES = ("cascaded", "fl_qp2", "decentralized", "none")
 
@@ -122,35 +121,4 @@ def rollout(
         intervention=np.array(interv),
         solve_time=np.array(times),
         dt=config.dt,
-    )
-
-
-# Gains of the default PD controller, tuned on billiard/random/line (formation in ~15-30 s):
-PD_GAIN = 2.0  # k of (15)
-PD_ANCHOR_GAIN = 3.0  # k_a of the anchor term
-PD_DAMPING = 0.5  # k_d of the absolute damping; 0 leaves the formation's common motion underdamped
-
-
-def scenario_policy(
-    scenario: Scenario,
-    gain: float = PD_GAIN,
-    anchor_gain: float = PD_ANCHOR_GAIN,
-    damping: float = PD_DAMPING,
-    max_accel: float | None = None,
-):
-    """The paper's PD formation controller (15) for a scenario's graph and anchors.
-
-    ``max_accel`` scales each command down to that norm (keeping its direction). An env that
-    clips actions per component needs it: clipping [a_x, a_y] to a box turns commands, and on the
-    billiard scene that alone deadlocks 11 of 16 seeds (README, "The environments").
-    """
-    from agents.formation import PDFormationController
-
-    return PDFormationController(
-        scenario.graph,
-        gain=gain,
-        anchors=scenario.anchors,
-        anchor_gain=anchor_gain,
-        damping=damping,
-        max_accel=max_accel,
     )

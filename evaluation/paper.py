@@ -12,10 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from agents import scenario_policy
+from safe_swarm_env.scenarios import Scenario, make_scenario
 from shields import DISTANCE_TOLERANCE, ShieldConfig
 
-from .rollout import Trajectory, rollout, scenario_policy
-from .scenarios import Scenario, make_scenario
+from .rollout import Trajectory, rollout
 
 GOAL_TOLERANCE = 0.05  # [m] a robot is home when this close to its goal ...
 REST_SPEED = 0.05  # [m/s] ... and slower than this

@@ -1,5 +1,7 @@
 """Command line: ``safe-swarm demo --scenario billiard --policy pd --shield cascaded --out demo.gif``.
 
+It lives above ``agents`` (it builds policies), so the env package never imports one.
+
 Subcommands are argparse subparsers, each a ``_cmd_<name>(args)`` function; add one with a
 ``_add_<name>(subparsers)`` builder and an entry in ``COMMANDS``.
 """
@@ -11,9 +13,9 @@ import difflib
 import sys
 from pathlib import Path
 
-from .extras import exit_on_missing_extra
-from .parallel_env import DISTURBANCES, SHIELDS
-from .scenarios import SCENARIOS
+from safe_swarm_env.extras import exit_on_missing_extra
+from safe_swarm_env.parallel_env import DISTURBANCES, SHIELDS
+from safe_swarm_env.scenarios import SCENARIOS
 
 
 def _choice(choices: tuple[str, ...]):
@@ -54,9 +56,8 @@ def _add_demo(subparsers) -> None:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from agents import make_policy
-
-    from . import parallel_env
-    from .render import record_episode
+    from safe_swarm_env import parallel_env
+    from safe_swarm_env.render import record_episode
 
     options = {"scenario": args.scenario, "shield": args.shield, "disturbance": args.disturbance}
     if args.n_agents is not None:

@@ -24,13 +24,14 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from agents.formation import FormationGraph
+from agents import scenario_policy
+from safe_swarm_env import dynamics
+from safe_swarm_env.formation import FormationGraph
+from safe_swarm_env.scenarios import Scenario, make_scenario
 from shields import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig
 from shields.barriers import cartesian, headway_rows, unicycle_constraints
 
-from . import dynamics
-from .rollout import Trajectory, measure, rollout, scenario_policy
-from .scenarios import Scenario, make_scenario
+from .rollout import Trajectory, measure, rollout
 
 COMMANDS = ("centroid", "pairs", "nearest", "obstacles", "swap", "random")
 LIMIT_TOL = 1e-9  # [same units as the limit] floating-point allowance on |a|, |omega|, |v|
@@ -817,7 +818,7 @@ def soak(
     """
     import tracemalloc
 
-    from . import parallel_env
+    from safe_swarm_env import parallel_env
 
     traced_steps = steps if traced_steps is None else traced_steps
     if steps < 1 or samples < 2 or warmup < 0 or not 0 <= traced_steps <= steps:
