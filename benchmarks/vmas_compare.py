@@ -55,7 +55,7 @@ def _ours(shield: str, seed: int):
     venv = safe_swarm_env.vector_env(N_ENVS, scenario="random", n_agents=N_AGENTS, shield=shield)
     venv.seed(seed)
     venv.reset()
-    timer = venv._batch._filter = _Timed(venv._batch._filter)
+    timer = venv._batch.command_filter = _Timed(venv._batch.command_filter)
     rng = np.random.default_rng(seed)
     pool = [rng.uniform(-1.0, 1.0, (venv.num_envs, 2)).astype(np.float32) for _ in range(64)]
 

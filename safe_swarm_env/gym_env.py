@@ -57,7 +57,7 @@ class SafeSwarmGymEnv(gym.Env):
         self.render_mode = render_mode
         par = self.parallel
         self.n = par.n
-        self._scale = np.tile(par._action_high, self.n)  # (2N,) symmetric bounds
+        self._scale = np.tile(par.action_high, self.n)  # (2N,) symmetric bounds
         obs_space = par.observation_space(par.possible_agents[0])
         self.observation_space = spaces.Box(
             np.tile(obs_space.low, self.n), np.tile(obs_space.high, self.n), dtype=np.float32
@@ -67,7 +67,7 @@ class SafeSwarmGymEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         observations, infos = self.parallel.reset(seed=seed, options=options)
-        self._np_random = self.parallel._rng  # one generator: the parallel env's
+        self._np_random = self.parallel.rng  # one generator: the parallel env's
         return self._joint(observations), self._joint_info(infos)
 
     def step(self, action):

@@ -15,24 +15,24 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from shields import DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig, feedback_linearize, wrap_angle
-from shields.barriers import barrier_rows, candidate_pairs, cartesian
-from shields.config import MAX_MAGNITUDE
-from shields.unicycle import clip_to_limits
+from shields import DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig
 
-from . import DEFAULT_MAX_STEPS, dynamics
-from .observations import ObservationLayout, observe, per_agent_min, scene_arrays, violation_cost
+from . import DEFAULT_MAX_STEPS
+from .core import (
+    SHIELD_STATUSES,
+    SwarmLoop,
+    reset_states_option,
+    single_swarm,
+    state_barriers,
+    unshielded,
+)
+from .observations import ObservationLayout
 from .scenarios import SCENARIOS, Scenario, make_scenario
 
 SHIELDS = ("cascaded", "fl_qp2", "none")
 ACTION_TYPES = ("acceleration", "unicycle")
 DISTURBANCES = ("none", "bounded", "lag")
 AGENT_PREFIX = "robot_"
-# infos[agent]["shield_status"] is the index of the QP2 status in this tuple: numeric, so array-only
-# clients (TorchRL, BenchMARL) can stack it; ``SHIELD_STATUSES[code]`` gives the name back
-SHIELD_STATUSES = ("skipped", "optimal", "relaxed", "failed")
-_STATUS_CODE = {name: code for code, name in enumerate(SHIELD_STATUSES)}
-
 # a command filter maps (states (N, 4), commands (N, 2), obstacles (M, 3) | None) to
 # (inputs (N, 2) [a, omega], info) with at least the info keys of ``_unshielded_info``
 CommandFilter = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], tuple[np.ndarray, dict]]
@@ -298,22 +298,21 @@ class SafeSwarmParallelEnv(ParallelEnv):
         self.n = probe.n_agents
         self.possible_agents = [f"{AGENT_PREFIX}{k}" for k in range(self.n)]
         self.agents: list[str] = []
-        self.command_filter: CommandFilter = self._default_filter()
 
         if opts.action_type == "acceleration":
             bound = opts.accel_bound if opts.accel_bound is not None else config.a_max
             low, high = np.array([-bound, -bound]), np.array([bound, bound])
         else:
             low, high = np.array([-config.a_max, -config.omega_max]), np.array([config.a_max, config.omega_max])
-        self._action_low, self._action_high = low, high
+        self.action_low, self.action_high = low, high  # (2,) the action box, float64
         self._action_spaces = {
             a: spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
             for a in self.possible_agents
         }
-        self._layout = ObservationLayout(
+        self.observation_layout = ObservationLayout(
             self.n, opts.k_robots, opts.k_obstacles, config.v_max, position_bound(probe, config, opts.max_cycles)
         )
-        self.obs_dim = self._layout.obs_dim
+        self.obs_dim = self.observation_layout.obs_dim
         obs_low, obs_high = self._observation_bounds()
         self._observation_spaces = {a: spaces.Box(obs_low, obs_high, dtype=np.float32) for a in self.possible_agents}
         inf = np.inf
@@ -322,11 +321,11 @@ class SafeSwarmParallelEnv(ParallelEnv):
             np.tile([inf, inf, inf, np.pi], (self.n, 1)),
             dtype=np.float64,
         )
-        self._lag_keep = math.exp(-self.dt / opts.lag_time)
-        self._bound = np.array(opts.disturbance_bound)
-        self._rng: np.random.Generator | None = None
+        # the closed loop (safe_swarm_env.core) with B = 1: state, held input, generator, scene arrays
+        self._loop = SwarmLoop(1, opts, config, self.observation_layout, self.n)
+        self._loop.states[0] = probe.states
+        self.command_filter = self._default_filter()
         self.scenario: Scenario | None = None
-        self._states = probe.states
         self._renderer = None
         self._history: dict[str, list] = {}
 
@@ -338,9 +337,19 @@ class SafeSwarmParallelEnv(ParallelEnv):
         return self._action_spaces[agent]
 
     def _observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._layout.bounds()
+        return self.observation_layout.bounds()
 
     # ------------------------------------------------------------------ filter
+    @property
+    def command_filter(self) -> CommandFilter:
+        """The one-swarm filter applied each step (the shield hook; ``shields.ShieldWrapper`` sets it)."""
+        return self._command_filter
+
+    @command_filter.setter
+    def command_filter(self, value: CommandFilter) -> None:
+        self._command_filter = value
+        self._loop.command_filter = single_swarm(value)
+
     def _default_filter(self) -> CommandFilter:
         if self.shield == "none":
             return UnshieldedFilter(self.shield_config, self.n, linearize=self.action_type == "acceleration")
@@ -349,86 +358,55 @@ class SafeSwarmParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ episode
     def reset(self, seed: int | None = None, options: dict | None = None):
-        if seed is not None or self._rng is None:
-            self._rng = np.random.default_rng(seed)
-        scenario = make_scenario(self.options.scenario, self._rng, self.options.n_agents)
-        states = scenario.states.copy()
-        if options and "states" in options:
-            states = reset_states_option(options["states"], self.n)
-        states[:, 3] = wrap_angle(states[:, 3])
-        self.scenario = replace(scenario, states=states.copy())
-        self._states = states
-        self._obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
-        self._prepare_graph(scenario)
-        self._applied = np.zeros((self.n, 2))
+        self.scenario = self._loop.reset_swarm(0, seed, options)
         reset_filter = getattr(getattr(self.command_filter, "__self__", None), "reset", None)
         if callable(reset_filter):
             reset_filter()
-        self.steps = 0
         self.agents = self.possible_agents[:]
         self._live = set(self.agents)
-        rows = self._rows(states)
-        h_agent = per_agent_min(rows.h, rows.i, rows.j, self.n)
-        obs, dmin, clearance, _, _ = self._observe(states)
-        cost = self._cost(dmin, clearance)
+        seen, cost, h_agent = self._loop.reset_measures(np.array([0]))
         zeros = np.zeros((self.n, 2))
-        infos = self._infos(cost, dmin, clearance, h_agent, np.zeros(self.n), False, "skipped", zeros, zeros)
+        infos = self._infos(
+            cost[0], seen.min_distance[0], seen.clearance[0], h_agent[0], np.zeros(self.n), False, 0, zeros, zeros
+        )
         if self.render_mode is not None:
             # t = 0 included, so a frame of the reset state already has a point in each panel
             self._history = {
-                "positions": [states[:, :2].copy()],
+                "positions": [self._loop.states[0, :, :2].copy()],
                 "min_barrier": [float(np.min(h_agent))],
                 "intervention": [0.0],
             }
-        return {a: obs[k] for k, a in enumerate(self.agents)}, infos
-
-    def _prepare_graph(self, scenario: Scenario) -> None:
-        """Index arrays and scatter matrices of the scene, so each step's observation is a few array ops."""
-        self._scene = scene_arrays(scenario, self._layout, self.shield_config.safe_distance)
+        return {a: seen.obs[0, k] for k, a in enumerate(self.agents)}, infos
 
     def step(self, actions: dict):
         if not self.agents:
             raise RuntimeError("step() called without a running episode: call reset() first")
         commands = self._commands(actions)
-        states = self._states
-        u, info = self.command_filter(states, commands, self._obstacles)
-        if self.options.disturbance == "lag":
-            u = self._lag_keep * self._applied + (1.0 - self._lag_keep) * u
-        self._applied = u
-        w = self._rng.uniform(-self._bound, self._bound, (self.n, 4)) if self.options.disturbance == "bounded" else None
-        states = dynamics.step(states, u, self.dt, w)
-        self._states = states
-        self.steps += 1
-
-        h_agent = per_agent_min(
-            info["barrier_values"], info["barrier_pairs"][:, 0], info["barrier_pairs"][:, 1], self.n
-        )
-        obs, dmin, clearance, phi, reached = self._observe(states)
-        cost = self._cost(dmin, clearance)
-        reward = -self.dt * phi + (self.options.success_bonus if reached else 0.0)
-        truncated = self.steps >= self.options.max_cycles
+        result = self._loop.step(commands[None])
+        seen, h_agent = result.seen, result.min_barrier[0]
+        reached, truncated = bool(seen.reached[0]), bool(result.truncated[0])
         infos = self._infos(
-            cost,
-            dmin,
-            clearance,
+            result.cost[0],
+            seen.min_distance[0],
+            seen.clearance[0],
             h_agent,
-            info["intervention"],
-            bool(info["fallback"]),
-            info["qp2_status"],
+            result.intervention[0],
+            bool(result.fallback[0]),
+            result.status,
             commands,
-            u,
+            result.applied[0],
         )
         agents = self.agents
-        observations = {a: obs[k] for k, a in enumerate(agents)}
-        rewards = dict.fromkeys(agents, float(reward))
+        observations = {a: seen.obs[0, k] for k, a in enumerate(agents)}
+        rewards = dict.fromkeys(agents, float(result.reward[0]))
         terminations = dict.fromkeys(agents, reached)
-        truncations = dict.fromkeys(agents, truncated and not reached)
+        truncations = dict.fromkeys(agents, truncated)
         if reached or truncated:
             self.agents = []
         if self.render_mode is not None:
-            self._history["positions"].append(states[:, :2].copy())
+            self._history["positions"].append(self._loop.states[0, :, :2].copy())
             self._history["min_barrier"].append(float(np.min(h_agent)))
-            self._history["intervention"].append(float(np.max(info["intervention"])))
+            self._history["intervention"].append(float(np.max(result.intervention[0])))
             if self.render_mode == "human":
                 self.render()
         return observations, rewards, terminations, truncations, infos
@@ -452,7 +430,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
             or not np.isfinite(commands).all()
         ):
             self._diagnose(actions)
-        return np.clip(commands.astype(np.float64, copy=False), self._action_low, self._action_high)
+        return np.clip(commands.astype(np.float64, copy=False), self.action_low, self.action_high)
 
     def _diagnose(self, actions: dict) -> None:
         """Raise the ValueError that names the first agent with a bad action."""
@@ -470,26 +448,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
         raise ValueError("actions could not be stacked into (N, 2)")  # unreachable for valid single actions
 
     # ------------------------------------------------------------------ measurements
-    def _rows(self, states: np.ndarray):
-        return state_barriers(self.shield_config, states, self._obstacles)
-
-    def _observe(self, states: np.ndarray):
-        """Observations (N, obs_dim) float32, nearest-robot distance (N,), obstacle clearance (N,),
-        formation error Phi [m] and whether the formation is reached at rest."""
-        opts = self.options
-        seen = observe(states[None], self._scene, self._layout, opts.goal_tolerance, opts.rest_speed)
-        return (
-            seen.obs[0],
-            seen.min_distance[0],
-            seen.clearance[0],
-            float(seen.formation_error[0]),
-            bool(seen.reached[0]),
-        )
-
-    def _cost(self, dmin: np.ndarray, clearance: np.ndarray) -> np.ndarray:
-        return violation_cost(dmin, clearance, self.shield_config.safe_distance, self.options.collision_tolerance)
-
-    def _infos(self, cost, dmin, clearance, h_agent, intervention, fallback, status, nominal, applied) -> dict:
+    def _infos(self, cost, dmin, clearance, h_agent, intervention, fallback, status: int, nominal, applied) -> dict:
         return {
             a: {
                 "cost": float(cost[k]),
@@ -498,7 +457,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
                 "min_barrier": float(h_agent[k]),
                 "shield_intervention": float(intervention[k]),
                 "shield_fallback": fallback,
-                "shield_status": _STATUS_CODE[status],
+                "shield_status": status,
                 "nominal_action": nominal[k].copy(),
                 "applied_action": applied[k].copy(),
             }
@@ -508,7 +467,17 @@ class SafeSwarmParallelEnv(ParallelEnv):
     # ------------------------------------------------------------------ API
     def state(self) -> np.ndarray:
         """Joint state (N, 4) float64, rows [x, y, v, phi] in agent order (a copy)."""
-        return self._states.copy()
+        return self._loop.states[0].copy()
+
+    @property
+    def rng(self) -> np.random.Generator | None:
+        """The one generator of the env (made by ``reset(seed=...)``): scenes and disturbances."""
+        return self._loop.rngs[0]
+
+    @property
+    def steps(self) -> int:
+        """Steps taken in the running episode."""
+        return int(self._loop.steps[0])
 
     @property
     def obstacles(self) -> np.ndarray:
@@ -536,16 +505,6 @@ class SafeSwarmParallelEnv(ParallelEnv):
             self._renderer = None
 
 
-def state_barriers(config: ShieldConfig, states: np.ndarray, obstacles: np.ndarray | None):
-    """The shield's barrier rows (h and the pairs) at states (N, 4), obstacles (M, 3) or None: what a
-    reset reports as ``min_barrier`` before any shield call."""
-    positions, velocities = cartesian(states)
-    i, j = candidate_pairs(positions, None, config.dense_below)
-    return barrier_rows(
-        config.barrier, positions, velocities, i, j, obstacles, config.safe_distance, config.headway, config.a_max
-    )
-
-
 def position_bound(scenario: Scenario, config: ShieldConfig, max_cycles: int) -> float:
     """Bound [m] of the positions and offsets in observations: twice the farthest a robot gets from the
     origin in an episode (the scene's extent plus v_max dt max_cycles), so offsets between robots fit too."""
@@ -560,46 +519,13 @@ class UnshieldedFilter:
 
     def __init__(self, config: ShieldConfig, n_agents: int, linearize: bool = True) -> None:
         self.config, self.linearize = config, linearize
-        self._i, self._j = np.triu_indices(n_agents, k=1)
-        self._n = n_agents
+        self.n_agents = n_agents
 
     def __call__(self, states: np.ndarray, commands: np.ndarray, obstacles: np.ndarray | None):
-        cfg = self.config
-        u = feedback_linearize(states, commands, cfg) if self.linearize else commands
-        u = clip_to_limits(states, u, cfg)
-        positions, velocities = cartesian(states)
-        rows = barrier_rows(
-            cfg.barrier, positions, velocities, self._i, self._j, obstacles, cfg.safe_distance, cfg.headway, cfg.a_max
-        )
-        info = {
-            "min_barrier": float(rows.h.min(initial=np.inf)),
-            "barrier_values": rows.h,
-            "barrier_pairs": np.stack([rows.i, rows.j], axis=1),
-            "qp1_status": "skipped",
-            "qp2_status": "skipped",
-            "feasible": True,
-            "fallback": False,
-            "braking_fallback": False,
-            "intervention": np.zeros(self._n),
-        }
-        return u, info
-
-
-def reset_states_option(value, n: int) -> np.ndarray:
-    """The ``reset(options={"states": ...})`` states as a float64 (n, 4) array, each entry finite and within the
-    shield's domain (|entry| <= shields.config.MAX_MAGNITUDE); else a ValueError naming ``states``."""
-    try:
-        states = np.array(value)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"reset option states must be a numeric ({n}, 4) array: {err}") from None
-    if states.dtype.kind not in "biuf":  # words, objects, complex
-        raise ValueError(f"reset option states must be real numbers, got dtype {states.dtype}: {value!r:.80}")
-    states = states.astype(np.float64, copy=False)
-    if states.shape != (n, 4) or not np.all(np.isfinite(states)):
-        raise ValueError(f"reset option states must be a finite ({n}, 4) array, got shape {states.shape}")
-    if np.abs(states).max() > MAX_MAGNITUDE:
-        raise ValueError(f"reset option states must be within the shield's domain |entry| <= {MAX_MAGNITUDE:g}")
-    return states
+        batch_obstacles = None if obstacles is None else np.asarray(obstacles, dtype=float).reshape(1, -1, 3)
+        u, info = unshielded(self.config, states[None], commands[None], batch_obstacles, self.linearize)
+        info.update(fallback=False, braking_fallback=False, intervention=info["intervention"][0])
+        return u[0], info
 
 
 __all__ = [
@@ -613,5 +539,6 @@ __all__ = [
     "UnshieldedFilter",
     "parse_options",
     "position_bound",
+    "reset_states_option",
     "state_barriers",
 ]

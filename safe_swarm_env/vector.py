@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 from shields import ShieldConfig
 from shields.config import real_array
 
-from .batch import SwarmBatch, unshielded_batch
+from .batch import SwarmBatch
 
 
 class SwarmVecEnv(VecEnv):
@@ -63,7 +63,7 @@ class SwarmVecEnv(VecEnv):
         self.dt = batch.dt
         self.n_swarms, self.n_agents = batch.n_swarms, batch.n_agents
         self._layout = batch.layout
-        self._action_low, self._action_high = batch.action_low, batch.action_high
+        self.action_low, self.action_high = batch.action_low, batch.action_high  # (2,) the action box
         prototype = batch.prototype
         agent = prototype.possible_agents[0]
         super().__init__(
@@ -183,4 +183,4 @@ def vector_env(num_envs: int = 1, **options) -> SwarmVecEnv:
     return SwarmVecEnv(num_envs, **options)
 
 
-__all__ = ["SwarmVecEnv", "unshielded_batch", "vector_env"]
+__all__ = ["SwarmVecEnv", "vector_env"]

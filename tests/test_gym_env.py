@@ -47,7 +47,7 @@ def test_render_rgb_array():
 def test_one_generator_and_determinism():
     env = SafeSwarmGymEnv(scenario="random", disturbance="bounded")
     env.reset(seed=4)
-    assert env.np_random is env.parallel._rng
+    assert env.np_random is env.parallel.rng
     a = [env.step(np.full(12, 0.3))[0] for _ in range(20)]
     env.reset(seed=4)
     b = [env.step(np.full(12, 0.3))[0] for _ in range(20)]

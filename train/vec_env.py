@@ -51,7 +51,7 @@ class ResidualVecEnv(VecEnvWrapper):
         self.n = inner.n_agents
         self.k_robots = inner.options.k_robots
         self.meta = {"prior": prior, "residual_scale": float(residual_scale), "gate": bool(gate)}
-        self._low, self._high = inner._action_low, inner._action_high
+        self._low, self._high = inner.action_low, inner.action_high
         self._obs: np.ndarray | None = None
         self._stats = np.zeros((n_envs, 3))  # per swarm: return, length, cost
         self._t0 = np.full(n_envs, time.time())
