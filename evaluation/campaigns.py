@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -28,10 +28,10 @@ from agents import scenario_policy
 from safe_swarm_env import dynamics
 from safe_swarm_env.formation import FormationGraph
 from safe_swarm_env.scenarios import Scenario, make_scenario
-from shields import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig
+from shields import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, ShieldConfig
 from shields.barriers import cartesian, headway_rows, unicycle_constraints
 
-from .rollout import Trajectory, measure, rollout
+from .rollout import Trajectory, closed_loop, measure, rollout, scene_shield
 
 COMMANDS = ("centroid", "pairs", "nearest", "obstacles", "swap", "random")
 LIMIT_TOL = 1e-9  # [same units as the limit] floating-point allowance on |a|, |omega|, |v|
@@ -324,6 +324,12 @@ class StressEpisode:
     def collision(self) -> bool:
         return self.min_distance_margin < -DISTANCE_TOLERANCE or self.min_clearance < -DISTANCE_TOLERANCE
 
+    @classmethod
+    def crashed(cls, **known) -> StressEpisode:
+        """The row of an episode that raised: the ``known`` fields, every measurement nan (counts 0, no steps)."""
+        blank = {"float": float("nan"), "int": 0, "bool": False, "str": ""}
+        return cls(**{f.name: known[f.name] if f.name in known else blank[f.type] for f in fields(cls)})
+
 
 def stress_episode(
     index: int, rng: np.random.Generator, config: ShieldConfig | None = None, seconds: float = 12.0
@@ -347,11 +353,16 @@ def stress_episode(
     try:
         traj = rollout(scenario, policy, config, "cascaded", steps)
     except Exception as err:  # measured, not hidden: the row says what was raised
-        nan = float("nan")
-        return StressEpisode(
-            index, n, n_obstacles, kind, magnitude, 0, start_h, nan, nan, nan, nan, 0, 0, 0, 0, 0, nan, nan, nan,
-            False, f"{type(err).__name__}: {err}", nan, nan, nan, nan, time.perf_counter() - t0,
-        )  # fmt: skip
+        return StressEpisode.crashed(
+            index=index,
+            n_agents=n,
+            n_obstacles=n_obstacles,
+            command=kind,
+            magnitude=magnitude,
+            start_min_barrier=start_h,
+            exception=f"{type(err).__name__}: {err}",
+            seconds=time.perf_counter() - t0,
+        )
     elapsed = time.perf_counter() - t0
     slack = slack_measurements(traj, obstacles, config)
     a, w, v = _limit_excess(traj, config)
@@ -496,13 +507,8 @@ def perturbed_rollout(
 
     Unperturbed, it reproduces ``rollout(..., "cascaded")`` state for state (tested).
     """
-    if scenario.safe_distance is not None:
-        config = replace(config, safe_distance=scenario.safe_distance)
-    shield = CascadedCBFShield(config)
+    config, shield = scene_shield(scenario, config)
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
-    keep = math.exp(-config.dt / lag_time) if lag_time is not None else 0.0
-    states = scenario.states.copy()
-    applied = np.zeros((states.shape[0], 2))
     h, dmin, clr, s1, s2 = [], [], [], [], []
     max_speed, max_a, max_w, finite = 0.0, 0.0, 0.0, True
 
@@ -512,14 +518,9 @@ def perturbed_rollout(
         dmin.append(d)
         clr.append(c)
 
-    record(states)
-    for k in range(steps):
-        seen = states if noise is None else states + noise(states)
-        u, info = shield.filter(seen, policy(seen), obstacles)
-        applied = keep * applied + (1.0 - keep) * u if lag_time is not None else u
-        active = disturbance is not None and (disturbance_steps is None or k < disturbance_steps)
-        w = disturbance(states) if active else None
-        states = dynamics.step(states, applied, config.dt, w)
+    record(scenario.states)
+    loop = closed_loop(scenario, policy, shield, config.dt, steps, disturbance, disturbance_steps, lag_time, noise)
+    for states, applied, _, info in loop:
         if not np.isfinite(states).all():
             finite = False
             break

@@ -1,19 +1,21 @@
 """Closed-loop rollouts of nominal policy -> shield -> dynamics, without the RL environment.
 
-Used by the paper reproductions, the benchmarks and the tests.
+Used by the paper reproductions, the campaigns, the benchmarks and the tests. The loop itself is the
+env's (``safe_swarm_env.core.closed_loop_step`` with B = 1); this module adds the policy on states and
+the per-sample measurements of a trajectory.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from safe_swarm_env import dynamics
+from safe_swarm_env.core import ActuatorLag, closed_loop_step, single_swarm
+from safe_swarm_env.parallel_env import UnshieldedFilter
 from safe_swarm_env.scenarios import Scenario
-from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig, feedback_linearize
-from shields.unicycle import clip_to_limits
+from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig
 
 SHIELD_MODES = ("cascaded", "fl_qp2", "decentralized", "none")
 
@@ -53,6 +55,63 @@ def measure(states, obstacles, config: ShieldConfig):
     return rows, min_distance, clearance
 
 
+def scene_shield(
+    scenario: Scenario, config: ShieldConfig, shield: str = "cascaded", resolve_deadlocks: bool = False
+) -> tuple[ShieldConfig, Callable]:
+    """The config of a scene (its own ``safe_distance`` if it has one, ``mode=shield``) and its command filter.
+
+    ``shield="none"`` is FL and the actuator box (``UnshieldedFilter``); ``resolve_deadlocks`` wraps the
+    shield in ``shields.DeadlockResolver`` (right-hand detours). The filter maps (states (N, 4),
+    u_nominal (N, 2), obstacles (M, 3) | None) to ([a, omega] (N, 2), info).
+    """
+    if shield not in SHIELD_MODES:
+        raise ValueError(f"shield must be one of {SHIELD_MODES}, got {shield!r}")
+    if scenario.safe_distance is not None:
+        config = replace(config, safe_distance=scenario.safe_distance)
+    if shield == "none":
+        return config, UnshieldedFilter(config, scenario.n_agents)
+    config = replace(config, mode=shield)
+    filt = CascadedCBFShield(config)
+    return config, (DeadlockResolver(filt) if resolve_deadlocks else filt).filter
+
+
+def closed_loop(
+    scenario: Scenario,
+    policy: Callable[[np.ndarray], np.ndarray],
+    command_filter: Callable,
+    dt: float,
+    steps: int,
+    disturbance: Callable[[np.ndarray], np.ndarray] | None = None,
+    disturbance_steps: int | None = None,
+    lag_time: float | None = None,
+    noise: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, dict]]:
+    """Yield (states (N, 4) after, applied u (N, 2), u_nominal (N, 2), filter info) for ``steps`` periods.
+
+    One swarm of ``core.closed_loop_step``: ``policy`` and the filter see the states plus
+    ``noise(states) -> (N, 4)`` if given; ``disturbance(states) -> (N, 4)`` is the additive w on
+    x_dot (for the first ``disturbance_steps`` only, if given); ``lag_time`` [s] adds the actuator lag.
+    """
+    obstacles = scenario.obstacles[None] if scenario.obstacles.shape[0] else None  # (1, M, 3)
+    batch_filter = single_swarm(command_filter)
+    lag = ActuatorLag(dt, lag_time) if lag_time is not None else None
+    states = scenario.states.copy()[None]  # (1, N, 4)
+    held = np.zeros((1, scenario.n_agents, 2))
+    for k in range(steps):
+        observed = None if noise is None else states + noise(states[0])[None]
+        u_nominal = policy(states[0] if observed is None else observed[0])
+        w = None
+        if disturbance is not None and (disturbance_steps is None or k < disturbance_steps):
+
+            def w(true_states):
+                return disturbance(true_states[0])[None]
+
+        states, held, info = closed_loop_step(
+            batch_filter, states, u_nominal[None], obstacles, dt, lag, held, w, observed
+        )
+        yield states[0], held[0], u_nominal, info
+
+
 def rollout(
     scenario: Scenario,
     policy: Callable[[np.ndarray], np.ndarray],
@@ -66,15 +125,7 @@ def rollout(
 
     ``resolve_deadlocks`` wraps the shield in ``shields.DeadlockResolver`` (right-hand detours).
     """
-    if shield not in SHIELD_MODES:
-        raise ValueError(f"shield must be one of {SHIELD_MODES}, got {shield!r}")
-    if scenario.safe_distance is not None:
-        config = replace(config, safe_distance=scenario.safe_distance)
-    if shield != "none":
-        config = replace(config, mode=shield)
-    filt = CascadedCBFShield(config)
-    if resolve_deadlocks:
-        filt = DeadlockResolver(filt)
+    config, filt = scene_shield(scenario, config, shield, resolve_deadlocks)
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
     states = scenario.states.copy()
     history, inputs, nominal, barriers = [states], [], [], []
@@ -83,20 +134,7 @@ def rollout(
     barriers.append(rows.h)
     min_distance.append(dmin)
     clearance.append(clr)
-    for _ in range(steps):
-        u_nom = policy(states)
-        if shield == "none":
-            u = clip_to_limits(states, feedback_linearize(states, u_nom, config), config)
-            info = {
-                "qp1_status": "skipped",
-                "qp2_status": "skipped",
-                "intervention": np.zeros(len(u)),
-                "solve_time": {"total": 0.0},
-            }
-        else:
-            u, info = filt.filter(states, u_nom, obstacles)
-        w = disturbance(states) if disturbance is not None else None
-        states = dynamics.step(states, u, config.dt, w)
+    for states, u, u_nom, info in closed_loop(scenario, policy, filt, config.dt, steps, disturbance):
         rows, dmin, clr = measure(states, obstacles, config)
         history.append(states)
         inputs.append(u)

@@ -16,7 +16,7 @@ import json
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +25,9 @@ import shields
 from agents import scenario_policy
 from agents.orca import ORCAPlanner
 from evaluation.paper import write_json
-from evaluation.rollout import measure
-from safe_swarm_env import dynamics
+from evaluation.rollout import closed_loop, measure, scene_shield
 from safe_swarm_env.scenarios import make_scenario
-from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig
+from shields import ShieldConfig
 
 VARIANTS = {  # key: (label, shield mode, resolve deadlocks, nominal policy)
     "cascaded": ("cascaded", "cascaded", False, "pd"),
@@ -83,13 +82,6 @@ def code_version() -> str | None:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
-def scene_config(scenario, mode="cascaded") -> ShieldConfig:
-    config = ShieldConfig()
-    if scenario.safe_distance is not None:
-        config = replace(config, safe_distance=scenario.safe_distance)
-    return replace(config, mode=mode)
-
-
 def rvo2_reference(scenario, config: ShieldConfig):
     """RVO2's ORCA on the scene: point robots of radius D_s / 2, no acceleration or turn-rate limit.
 
@@ -140,16 +132,33 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
     """
     _, mode, resolve, nominal = VARIANTS[variant]
     scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
-    config = scene_config(scenario, mode or "cascaded")
+    config, filt = scene_shield(scenario, ShieldConfig(), mode or "cascaded", resolve)
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
     steps = int(seconds / config.dt)
+    planning = [0.0]  # the nominal planner's time of the last step (ORCA's; a PD command is a few products)
+    times = []  # per step: the shield's time plus the planner's, or RVO2's doStep
     if mode is None:
         reference = rvo2_reference(scenario, config)
+
+        def periods():
+            states = scenario.states.copy()
+            for _ in range(steps):
+                states, elapsed = reference(states)
+                times.append(elapsed)
+                yield states
     else:
-        filt = CascadedCBFShield(config)
-        if resolve:
-            filt = DeadlockResolver(filt)
         policy = nominal_policy(nominal, scenario, config)
+
+        def timed(states):
+            begin = time.perf_counter()
+            command = policy(states)
+            planning[0] = time.perf_counter() - begin if nominal == "orca" else 0.0
+            return command
+
+        def periods():
+            for states, _, _, info in closed_loop(scenario, timed, filt, config.dt, steps):
+                times.append(info["solve_time"]["total"] + planning[0])
+                yield states
 
     def at_home(states):
         return (np.linalg.norm(states[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(states[:, 2]) < 0.05)
@@ -160,18 +169,8 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
     home = at_home(states)
     finish = 0.0 if home.all() else float("inf")
     share = 0.0 if home.mean() >= HOME_SHARE else float("inf")
-    times, stopped_at = [], None
-    for k in range(1, steps + 1):
-        if mode is None:
-            states, elapsed = reference(states)
-            times.append(elapsed)
-        else:
-            begin = time.perf_counter()
-            command = policy(states)
-            planning = time.perf_counter() - begin if nominal == "orca" else 0.0
-            u, info = filt.filter(states, command, obstacles)
-            states = dynamics.step(states, u, config.dt)
-            times.append(info["solve_time"]["total"] + planning)
+    stopped_at = None
+    for k, states in enumerate(periods(), start=1):
         dmin = min(dmin, measure(states, obstacles, config)[1])
         home = at_home(states)
         if home.all() and not np.isfinite(finish):
