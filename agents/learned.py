@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.formation import PD_ANCHOR_GAIN, PD_DAMPING, PD_GAIN
+from safe_swarm_env.observations import ObservationLayout
+from shields import ShieldConfig
 
 SHIPPED_CHECKPOINT = "swarm_ppo.zip"
 """The checkpoint ``make_policy("learned", env)`` loads: the swarm-feature residual policy (``SwarmPolicy``)."""
@@ -49,16 +51,22 @@ def pd_from_observation(
     """The PD formation command (15) of each robot (B, 2) from its own observation (B, obs_dim) alone.
 
     u_i = k sum_j (sum_k D_ik e_k + sum_k D_ik e_dot_k) - k_d v_i + [anchored] k_a ((p*_i - p_i) - v_i),
-    read off the parallel env's observation layout: v_i at 2:4, anchor error at 7:9 and flag at 9,
-    the per-neighbour edge errors and rates at 10:10+5(N-1). Equal to ``PDPolicy`` up to float32
-    rounding of the observation, so the learned residual sits on a decentralized prior.
+    read off the parallel env's ``ObservationLayout``: own velocity, anchor error and flag, and the
+    per-neighbour edge errors and rates. Equal to ``PDPolicy`` up to float32 rounding of the
+    observation, so the learned residual sits on a decentralized prior.
     """
     obs = np.asarray(obs, dtype=np.float64)
-    velocity = obs[:, 2:4]  # (B, 2)
-    formation = obs[:, 10 : 10 + 5 * (n_agents - 1)].reshape(-1, n_agents - 1, 5)  # (B, N-1, 5)
+    layout = ObservationLayout(n_agents, 0, 0)
+    velocity = obs[:, layout.VELOCITY]  # (B, 2)
+    formation = _formation_block(obs, layout)  # (B, N-1, 5)
     relative = (formation[..., 0:2] + formation[..., 2:4]).sum(axis=1)  # (B, 2)
-    anchored = obs[:, 9:10]  # (B, 1)
-    return gain * relative - damping * velocity + anchored * anchor_gain * (obs[:, 7:9] - velocity)
+    anchored = obs[:, layout.ANCHOR_FLAG, None]  # (B, 1)
+    return gain * relative - damping * velocity + anchored * anchor_gain * (obs[:, layout.ANCHOR] - velocity)
+
+
+def _formation_block(obs: np.ndarray, layout: ObservationLayout) -> np.ndarray:
+    """(B, N - 1, 5) per other robot: summed edge error (2), its rate (2), edge flag."""
+    return obs[:, layout.formation].reshape(-1, layout.n_agents - 1, layout.FORMATION_WIDTH)
 
 
 PRIORS = ("pd_pass_right", "pd", "none")
@@ -67,6 +75,9 @@ PASS_RIGHT_GAIN = 0.5
 """k_t of the pass-on-the-right term [m/s^2]."""
 PASS_RIGHT_RADIUS = 0.55
 """The term acts on neighbours closer than this [m], below the billiard rack's 0.6 m spacing."""
+PASS_RIGHT_CONTACT = ShieldConfig().safe_distance
+"""... and is at full strength at this distance [m]: D_s of the default ``ShieldConfig`` (the checkpoints'),
+fixed so a prior does not change with the scene's D_s."""
 
 
 def pass_right(
@@ -76,19 +87,20 @@ def pass_right(
     k_robots: int,
     gain: float = PASS_RIGHT_GAIN,
     radius: float = PASS_RIGHT_RADIUS,
+    contact: float = PASS_RIGHT_CONTACT,
 ) -> np.ndarray:
     """A deadlock breaker (B, 2): for each near neighbour j the command pushes towards, a push to the
-    right of the line of sight, gain * w_j * rot(-90 deg) d_ij / |d_ij|, w_j = (radius - |d_ij|) / (radius - 0.3)
+    right of the line of sight, gain * w_j * rot(-90 deg) d_ij / |d_ij|, w_j = (radius - |d_ij|) / (radius - contact)
     clipped to [0, 1]. Two robots meeting head-on then both veer right and pass, where the shield alone
     stops them face to face; at rest in the formation (neighbours >= 0.6 m away) it is zero.
     """
-    start = 10 + 5 * (n_agents - 1)
-    robots = obs[:, start : start + 5 * k_robots].reshape(-1, k_robots, 5)  # (B, k, 5) dx, dy, dvx, dvy, flag
+    layout = ObservationLayout(n_agents, k_robots, 0)
+    robots = obs[:, layout.robots].reshape(-1, k_robots, layout.ROBOT_WIDTH)  # (B, k, 5) dx, dy, dvx, dvy, flag
     d = robots[..., 0:2]
     dist = np.hypot(d[..., 0], d[..., 1]) + 1e-9  # (B, k)
     unit = d / dist[..., None]
     towards = (command[:, None, :] * unit).sum(axis=-1) > 0  # (B, k)
-    weight = robots[..., 4] * np.clip((radius - dist) / (radius - 0.3), 0.0, 1.0) * towards
+    weight = robots[..., 4] * np.clip((radius - dist) / (radius - contact), 0.0, 1.0) * towards
     right = np.stack([unit[..., 1], -unit[..., 0]], axis=-1)  # (B, k, 2)
     return gain * (weight[..., None] * right).sum(axis=1)
 
@@ -117,9 +129,11 @@ def residual_gate(obs: np.ndarray, n_agents: int, tolerance: float = GATE_TOLERA
     """Weight (B, 1) in [0, 1] of the learned residual: clip((e_i - tolerance) / width, 0, 1), e_i the
     largest edge (per neighbour) or anchor error robot i observes [m]. Zero inside the goal tolerance,
     so a residual can neither move the formation's rest point nor keep a robot from stopping there."""
-    formation = obs[:, 10 : 10 + 5 * (n_agents - 1)].reshape(-1, n_agents - 1, 5)
+    layout = ObservationLayout(n_agents, 0, 0)
+    formation = _formation_block(obs, layout)
     edge = np.hypot(formation[..., 0], formation[..., 1]).max(axis=1, initial=0.0)  # (B,)
-    error = np.maximum(edge, np.hypot(obs[:, 7], obs[:, 8]))
+    anchor = obs[:, layout.ANCHOR]  # (B, 2)
+    error = np.maximum(edge, np.hypot(anchor[:, 0], anchor[:, 1]))
     return np.clip((error - tolerance) / width, 0.0, 1.0)[:, None]
 
 

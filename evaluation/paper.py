@@ -20,6 +20,7 @@ from .rollout import Trajectory, rollout
 
 GOAL_TOLERANCE = 0.05  # [m] a robot is home when this close to its goal ...
 REST_SPEED = 0.05  # [m/s] ... and slower than this
+EARLY_SECONDS = 0.5  # [s] Fig. 2's robots must first move apart within this long
 
 
 def formation_time(traj: Trajectory, goals: np.ndarray) -> float:
@@ -60,7 +61,7 @@ def fig2_metrics(scenario: Scenario, traj: Trajectory) -> Fig2Metrics:
     recovered = np.flatnonzero(traj.min_distance >= ds - DISTANCE_TOLERANCE)
     k = int(recovered[0]) if recovered.size else len(traj.min_distance) - 1
     x = traj.states[:, :, 0]
-    early = min(25, len(x) - 1)  # the first 0.5 s
+    early = min(round(EARLY_SECONDS / traj.dt), len(x) - 1)
     return Fig2Metrics(
         initial_distance=float(traj.min_distance[0]),
         initial_barrier=float(traj.barriers[0].min()),

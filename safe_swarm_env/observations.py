@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import ClassVar
 
 import numpy as np
 
@@ -29,6 +30,14 @@ class ObservationLayout:
     k_obstacles: int
     speed_bound: float = np.inf
     position_bound: float = np.inf
+
+    # fixed columns of the own and anchor blocks, and the width of one entry of each repeated block
+    VELOCITY: ClassVar[slice] = slice(2, 4)  # v cos phi, v sin phi [m/s]
+    ANCHOR: ClassVar[slice] = slice(7, 9)  # p*_i - p_i [m]
+    ANCHOR_FLAG: ClassVar[int] = 9  # 1 if robot i is anchored
+    FORMATION_WIDTH: ClassVar[int] = 5  # per other robot: edge error (2), its rate (2), edge flag
+    ROBOT_WIDTH: ClassVar[int] = 5  # per near robot: dx, dy, dvx, dvy, flag
+    OBSTACLE_WIDTH: ClassVar[int] = 4  # per near obstacle: dx, dy, radius, flag
 
     @property
     def obs_dim(self) -> int:
@@ -63,15 +72,15 @@ class ObservationLayout:
         high = np.full(self.obs_dim, position, np.float32)
         high[2:5] = speed  # v cos phi, v sin phi, v
         high[5:7] = 1  # cos, sin
-        high[9] = 1
-        formation = high[self.formation].reshape(self.n_agents - 1, 5)  # views: the writes land in high
+        high[self.ANCHOR_FLAG] = 1
+        formation = high[self.formation].reshape(self.n_agents - 1, self.FORMATION_WIDTH)  # views: the writes land in high
         formation[:, 2:4], formation[:, 4] = 2 * speed, 1
-        robots = high[self.robots].reshape(self.k_robots, 5)
+        robots = high[self.robots].reshape(self.k_robots, self.ROBOT_WIDTH)
         robots[:, 2:4], robots[:, 4] = 2 * speed, 1
-        obstacles = high[self.obstacles].reshape(self.k_obstacles, 4)
+        obstacles = high[self.obstacles].reshape(self.k_obstacles, self.OBSTACLE_WIDTH)
         obstacles[:, 3] = 1
         low = -high
-        flags = [9, *range(self.formation.start + 4, self.formation.stop, 5)]
+        flags = [self.ANCHOR_FLAG, *range(self.formation.start + 4, self.formation.stop, 5)]
         flags += [*range(self.robots.start + 4, self.robots.stop, 5), *range(self.obstacles.start + 3, self.obs_dim, 4)]
         radii = list(range(self.obstacles.start + 2, self.obs_dim, 4))
         low[flags + radii] = 0
