@@ -64,7 +64,7 @@ class ScaleRow:
     wall_s: float | None  # None: not recorded (row parsed back from the markdown table)
     seconds: float = 40.0  # [s] episode length asked for (DEFAULT_SECONDS)
     stopped_at: float | None = None  # [s] simulated time reached when the wall budget stopped the episode
-    commit: str | None = None  # git commit of the code measured, '+dirty' if shields/ or safe_swarm_env/ differ
+    commit: str | None = None  # git commit measured, '+dirty' if shields/, safe_swarm_env/ or evaluation/ differ
     share_time: float | None = None  # [s] HOME_SHARE of the robots first home at once, inf if never; None: not recorded
 
 
@@ -72,9 +72,8 @@ def code_version() -> str | None:
     root = Path(shields.__file__).resolve().parents[1]  # the checkout the shield is imported from
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True)
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "shields", "safe_swarm_env"], cwd=root, capture_output=True, text=True
-        )
+        packages = ["shields", "safe_swarm_env", "evaluation"]
+        dirty = subprocess.run(["git", "status", "--porcelain", *packages], cwd=root, capture_output=True, text=True)
     except OSError:
         return None
     if head.returncode:

@@ -1,4 +1,4 @@
-"""Simulator of shielded unicycle swarms: dynamics, scenarios, rollouts and the RL environments.
+"""Simulator of shielded unicycle swarms: the task (scenes, formation graphs), dynamics, closed loop and RL envs.
 
 ``parallel_env(**options)`` is the PettingZoo parallel env, ``env(**options)`` its AEC view,
 ``vector_env(num_envs, **options)`` B swarms as one stable-baselines3 VecEnv, and

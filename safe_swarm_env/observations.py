@@ -73,7 +73,8 @@ class ObservationLayout:
         high[2:5] = speed  # v cos phi, v sin phi, v
         high[5:7] = 1  # cos, sin
         high[self.ANCHOR_FLAG] = 1
-        formation = high[self.formation].reshape(self.n_agents - 1, self.FORMATION_WIDTH)  # views: the writes land in high
+        # reshapes of slices are views: the writes land in high
+        formation = high[self.formation].reshape(self.n_agents - 1, self.FORMATION_WIDTH)
         formation[:, 2:4], formation[:, 4] = 2 * speed, 1
         robots = high[self.robots].reshape(self.k_robots, self.ROBOT_WIDTH)
         robots[:, 2:4], robots[:, 4] = 2 * speed, 1
