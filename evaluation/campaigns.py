@@ -349,31 +349,20 @@ def stress_episode(
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
     start_h = float(_all_barriers(scenario.states, obstacles, config).min(initial=np.inf))
     steps = round(seconds / config.dt)
+    scene = {"index": index, "n_agents": n, "n_obstacles": n_obstacles, "command": kind, "magnitude": magnitude}
+    scene["start_min_barrier"] = start_h
     t0 = time.perf_counter()
     try:
         traj = rollout(scenario, policy, config, "cascaded", steps)
     except Exception as err:  # measured, not hidden: the row says what was raised
-        return StressEpisode.crashed(
-            index=index,
-            n_agents=n,
-            n_obstacles=n_obstacles,
-            command=kind,
-            magnitude=magnitude,
-            start_min_barrier=start_h,
-            exception=f"{type(err).__name__}: {err}",
-            seconds=time.perf_counter() - t0,
-        )
+        raised = f"{type(err).__name__}: {err}"
+        return StressEpisode.crashed(**scene, exception=raised, seconds=time.perf_counter() - t0)
     elapsed = time.perf_counter() - t0
     slack = slack_measurements(traj, obstacles, config)
     a, w, v = _limit_excess(traj, config)
     return StressEpisode(
-        index=index,
-        n_agents=n,
-        n_obstacles=n_obstacles,
-        command=kind,
-        magnitude=magnitude,
+        **scene,
         steps=steps,
-        start_min_barrier=start_h,
         min_distance_margin=float(traj.min_distance.min()) - config.safe_distance,
         min_clearance=float(traj.min_clearance.min()),
         min_barrier=float(traj.barriers[1:].min()) if traj.barriers.shape[1] else float("inf"),
