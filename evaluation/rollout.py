@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from safe_swarm_env.core import ActuatorLag, closed_loop_step, single_swarm
+from safe_swarm_env.core import ActuatorLag, SingleSwarm, closed_loop_step
 from safe_swarm_env.parallel_env import UnshieldedFilter
 from safe_swarm_env.scenarios import Scenario
 from shields import CascadedCBFShield, DeadlockResolver, ShieldConfig
@@ -93,7 +93,7 @@ def closed_loop(
     x_dot (for the first ``disturbance_steps`` only, if given); ``lag_time`` [s] adds the actuator lag.
     """
     obstacles = scenario.obstacles[None] if scenario.obstacles.shape[0] else None  # (1, M, 3)
-    batch_filter = single_swarm(command_filter)
+    batch_filter = SingleSwarm(command_filter)
     lag = ActuatorLag(dt, lag_time) if lag_time is not None else None
     states = scenario.states.copy()[None]  # (1, N, 4)
     held = np.zeros((1, scenario.n_agents, 2))

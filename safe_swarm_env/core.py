@@ -41,7 +41,7 @@ SHIELD_STATUSES = ("skipped", "optimal", "relaxed", "failed")
 STATUS_CODE = {name: code for code, name in enumerate(SHIELD_STATUSES)}
 
 # a batch command filter maps (states (B, N, 4), commands (B, N, 2), obstacles (B, M, 3) | None) to
-# (inputs (B, N, 2) [a, omega], info); ``single_swarm`` makes one of a one-swarm filter
+# (inputs (B, N, 2) [a, omega], info); ``SingleSwarm`` makes one of a one-swarm filter
 BatchFilter = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], tuple[np.ndarray, dict]]
 
 
@@ -119,17 +119,19 @@ def unshielded(
     return u.reshape(n_swarms, n, 2), info
 
 
-def single_swarm(command_filter: Callable) -> BatchFilter:
+class SingleSwarm:
     """A one-swarm filter (states (N, 4), commands (N, 2), obstacles (M, 3) | None) as a B = 1 batch filter.
 
-    Its info is passed through unchanged (one swarm's, e.g. ``fallback`` a bool).
+    Its info is passed through unchanged (one swarm's, e.g. ``fallback`` a bool). A class, not a
+    closure, so an env holding one pickles.
     """
 
-    def batch_filter(states, commands, obstacles):
-        u, info = command_filter(states[0], commands[0], None if obstacles is None else obstacles[0])
-        return u[None], info
+    def __init__(self, command_filter: Callable) -> None:
+        self.command_filter = command_filter
 
-    return batch_filter
+    def __call__(self, states, commands, obstacles) -> tuple[np.ndarray, dict]:
+        u, info = self.command_filter(states[0], commands[0], None if obstacles is None else obstacles[0])
+        return u[None], info
 
 
 def closed_loop_step(
@@ -191,7 +193,7 @@ class SwarmLoop:
     ``reset_swarm`` draws swarm b's episode, ``step`` runs ``closed_loop_step`` on all B through
     ``command_filter`` (a ``BatchFilter``) with the env's disturbance and lag, and measures the result
     (observation, cost, reward, barriers). The parallel env sets ``command_filter`` from its replaceable
-    one-swarm hook (``single_swarm``); ``batch.SwarmBatch`` defines it as its one batched shield call.
+    one-swarm hook (``SingleSwarm``); ``batch.SwarmBatch`` defines it as its one batched shield call.
     """
 
     command_filter: BatchFilter
@@ -324,11 +326,11 @@ __all__ = [
     "ActuatorLag",
     "BatchFilter",
     "BatchStep",
+    "SingleSwarm",
     "SwarmLoop",
     "bounded_disturbance",
     "closed_loop_step",
     "reset_states_option",
-    "single_swarm",
     "state_barriers",
     "unshielded",
 ]

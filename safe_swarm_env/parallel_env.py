@@ -20,9 +20,9 @@ from shields import DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig
 from . import DEFAULT_MAX_STEPS
 from .core import (
     SHIELD_STATUSES,
+    SingleSwarm,
     SwarmLoop,
     reset_states_option,
-    single_swarm,
     state_barriers,
     unshielded,
 )
@@ -348,7 +348,7 @@ class SafeSwarmParallelEnv(ParallelEnv):
     @command_filter.setter
     def command_filter(self, value: CommandFilter) -> None:
         self._command_filter = value
-        self._loop.command_filter = single_swarm(value)
+        self._loop.command_filter = SingleSwarm(value)
 
     def _default_filter(self) -> CommandFilter:
         if self.shield == "none":

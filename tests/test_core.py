@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from safe_swarm_env.core import ActuatorLag, bounded_disturbance, closed_loop_step, single_swarm, unshielded
+from safe_swarm_env.core import ActuatorLag, SingleSwarm, bounded_disturbance, closed_loop_step, unshielded
 from safe_swarm_env.parallel_env import UnshieldedFilter
 from shields import ShieldConfig
 
@@ -44,7 +44,7 @@ def test_batch_of_swarms_steps_as_the_swarms_one_by_one():
         return unshielded(config, s, c, o)
 
     after, applied, _ = closed_loop_step(batch_filter, states, commands, obstacles, config.dt, lag, held)
-    one = single_swarm(UnshieldedFilter(config, 5))
+    one = SingleSwarm(UnshieldedFilter(config, 5))
     for b in range(2):
         alone, u, _ = closed_loop_step(
             one, states[b : b + 1], commands[b : b + 1], obstacles[b : b + 1], config.dt, lag, held[b : b + 1]
