@@ -8,19 +8,14 @@ import time
 import numpy as np
 
 from ._compile import jit, registers_warm_up, warm_up
-from .barriers import (
-    barrier_rows,
-    batch_obstacle_pairs,
-    candidate_pairs,
-    cartesian,
-    headway_rows_of_states,
-)
+from .barriers import batch_obstacle_pairs
 from .config import MAX_MAGNITUDE, ShieldConfig, real_array
 from .decentralized import Decentralized
 from .linearization import feedback_linearize
-from .mass_point import MassPointQP, reachable_half_widths
+from .mass_point import MassPointQP
+from .neighbours import interaction_reach, shield_rows
 from .passes import Pass
-from .sampled import class_k_term, far_margin, parameters
+from .sampled import class_k_term, parameters
 from .unicycle import UnicycleQP, clip_to_limits, input_bounds
 
 
@@ -45,9 +40,6 @@ def _checked(name: str, value, columns: int, n_rows: int | None = None, bound: f
 
 
 _PER_ROBOT = ("u_nominal", "u_qp1", "u_fl", "u_qp2", "intervention", "intervention_qp1")  # info arrays over robots
-# robot x obstacle rows from which only the obstacles within each robot's reach get rows (a k-d tree); below,
-# every robot is paired with every obstacle (a cached layout, cheaper than the tree for a few obstacles)
-OBSTACLE_TREE_FROM = 2_000
 
 
 @jit
@@ -121,9 +113,8 @@ class CascadedCBFShield:
         self._row_parameters = parameters(self.config)  # the sampled-data kernel's scalars (shields.sampled)
         strategy = Decentralized if self.config.mode == "decentralized" else Centralized
         self._strategy = strategy(self.config)
-        self._cold: Centralized | Decentralized | None = (
-            None  # filter_batch's per-swarm re-solves, without the batch's memory
-        )
+        # filter_batch's per-swarm re-solves, without the batch's memory
+        self._cold: Centralized | Decentralized | None = None
         self._qp2_alone: UnicycleQP | None = None  # filter_unicycle's layer
         warm_up()
 
@@ -134,58 +125,8 @@ class CascadedCBFShield:
             self._qp2_alone.reset()
 
     def interaction_reach(self, states: np.ndarray) -> np.ndarray | None:
-        """Per-robot reach rho (N,) [m]: a robot pair farther apart than rho_i + rho_j has a row that holds for
-        every input QP2 (and the reachable QP1) may choose, so dropping it changes neither answer. None for the
-        braking barrier (no such bound is derived for (12)).
-
-        Proof, for the headway barrier (14) and a pair row r = drift + alpha(h) + tau n . (p_ddot_i - p_ddot_j)
-        at distance d. Let S = |v_i| + |v_j| >= |dv|. Then h = d - D_s + tau n . dv >= d - D_s - tau S, and
-        drift = n . dv + tau (|dv|^2 - (n . dv)^2) / d >= -S. Inside QP2's box, p_ddot_k = a e_k + v_k omega e_k_perp
-        with |a| <= a_max, |omega| <= omega_max, so |n . p_ddot_k| <= sqrt(a_max^2 + (omega_max v_k)^2) <= A_k =
-        sqrt(a_max^2 + max(omega_max |v_k|, a_max)^2), which also bounds it on QP1's reachable rectangle
-        (``mass_point.reachable_half_widths``). Hence r >= -S + alpha(d - D_s - tau S) - tau (A_i + A_j), and with
-        alpha(x) = c x^p increasing, r >= 0 once d >= D_s + tau S + ((S + tau (A_i + A_j)) / c)^(1/p). As
-        (x + y)^(1/p) <= x^(1/p) + y^(1/p) for p >= 1 (equality at p = 1), that distance is at most rho_i + rho_j
-        with rho_k = D_s / 2 + tau |v_k| + ((|v_k| + tau A_k) / c)^(1/p). Only rows that hold for every input in
-        the box are dropped, so the QP restricted to the kept rows has the same feasible set and optimum
-        (as in ``unicycle.redundant``). The paper's unbounded QP1 (qp1_bounds "none" or "scaled") may still
-        violate a dropped row; QP2 enforces it.
-
-        With the sampled-data rows (``shields.sampled``) the row's constant is min(alpha(h'), h'/T_s - mu) with
-        h' = h - tau w, w = 2 |w_p| for a pair (|w_p| for an obstacle). The same argument then needs h' >= the
-        alpha part above and h' >= T_s (S + tau (A_i + A_j) + mu); with mu <= mu_bar for every pair beyond the
-        reach (``sampled.far_margin`` at the smallest alpha-reach, mu falling with the gap), each robot adds
-        tau |w_p| and takes the larger of its alpha part and T_s (|v_k| + tau A_k + mu_bar). A reach rho is kept
-        only when ``far_margin`` at min(rho) is at most the mu_bar it was built with (then every row beyond it is
-        covered); a few such steps tighten mu_bar from its value at the smallest alpha-reach.
-        """
-        cfg = self.config
-        if cfg.barrier != "headway":
-            return None
-        speed = np.abs(states[:, 2])
-        half = reachable_half_widths(states, cfg)  # |n . p_ddot_k| <= A_k = |half_k| (the docstring's bound)
-        reach = np.hypot(half[:, 0], half[:, 1])
-        need = ((speed + cfg.headway * reach) / cfg.alpha) ** (1 / cfg.alpha_exponent)
-        if not cfg.sampled_data:
-            return cfg.safe_distance / 2 + cfg.headway * speed + need
-        base = cfg.safe_distance / 2 + cfg.headway * (speed + math.hypot(*cfg.disturbance[:2]))
-        top = float(speed.max(initial=0.0))
-
-        def bound(distance: float) -> float:  # mu_bar for rows at least ``distance`` apart
-            return far_margin(distance, top, cfg)
-
-        def reach_for(mu_bar: float) -> np.ndarray:
-            return base + np.maximum(need, cfg.dt * (speed + cfg.headway * reach + mu_bar))
-
-        mu_bar = bound(float((base + need).min(initial=cfg.safe_distance)))  # every row beyond is at least this far
-        rho = reach_for(mu_bar)
-        for _ in range(3):  # tighten: rows beyond a reach are at least min(rho) apart, where mu is smaller
-            tighter = bound(float(rho.min(initial=cfg.safe_distance)))
-            candidate = reach_for(tighter)
-            if bound(float(candidate.min(initial=cfg.safe_distance))) > tighter:
-                break  # the smaller reach would let closer rows through than ``tighter`` covers
-            rho, mu_bar = candidate, tighter
-        return rho
+        """Per-robot reach rho (N,) [m] beyond which no pair row can bind (``neighbours.interaction_reach``)."""
+        return interaction_reach(states, self.config)
 
     def interaction_radius(self, states: np.ndarray) -> float:
         """Distance beyond which every pair row holds for every admissible input: 2 max_k rho_k
@@ -193,55 +134,8 @@ class CascadedCBFShield:
         reach = self.interaction_reach(states)
         return float("inf") if reach is None else 2 * float(reach.max(initial=0.0))
 
-    def _near_obstacles(self, states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray):
-        """(robot, obstacle) index pairs (robot-major, as the full layout) within rho_i + r of each other.
-
-        A farther obstacle row holds for every admissible input: ``interaction_reach``'s argument with the
-        obstacle at rest (S = |v_i|, A_j = 0) and D_s / 2 + r in place of D_s / 2 + rho_j.
-        """
-        from scipy.spatial import cKDTree
-
-        limit = float(reach.max(initial=0.0) + obstacles[:, 2].max(initial=0.0))
-        near = cKDTree(states[:, :2]).sparse_distance_matrix(
-            cKDTree(obstacles[:, :2]), limit, output_type="ndarray"
-        )  # (K,) records i, j, v
-        robot, obstacle, dist = near["i"].astype(np.intp), near["j"].astype(np.intp), near["v"]
-        keep = dist <= reach[robot] + obstacles[obstacle, 2]
-        robot, obstacle = robot[keep], obstacle[keep]
-        order = np.argsort(robot * obstacles.shape[0] + obstacle, kind="stable")
-        return robot[order], obstacle[order]
-
-    def _rows(self, states: np.ndarray, obstacles: np.ndarray | None, n_swarms: int = 1, obstacle_pairs=None):
-        cfg = self.config
-        dense = states.shape[0] // n_swarms < cfg.dense_below
-        reach = None if dense else self.interaction_reach(states)
-        many_obstacles = obstacles is not None and states.shape[0] * obstacles.shape[0] >= OBSTACLE_TREE_FROM
-        if obstacle_pairs is None and many_obstacles and cfg.barrier == "headway":
-            obstacle_pairs = self._near_obstacles(states, obstacles, self.interaction_reach(states))
-        radius = None if reach is None else 2 * float(reach.max(initial=0.0))
-        if radius is not None and cfg.mode == "decentralized":
-            radius = min(radius, cfg.communication_radius)
-        i, j = candidate_pairs(states[:, :2], radius, cfg.dense_below, n_swarms)
-        if reach is not None and i.shape[0]:  # each pair's own reach (the k-d tree searched the largest)
-            d = states[i, :2] - states[j, :2]
-            keep = d[:, 0] ** 2 + d[:, 1] ** 2 <= (reach[i] + reach[j]) ** 2
-            if not keep.all():
-                i, j = i[keep], j[keep]
-        if cfg.barrier == "headway":
-            return headway_rows_of_states(states, i, j, obstacles, cfg.safe_distance, cfg.headway, obstacle_pairs)
-        positions, velocities = cartesian(states)
-        return barrier_rows(
-            cfg.barrier,
-            positions,
-            velocities,
-            i,
-            j,
-            obstacles,
-            cfg.safe_distance,
-            cfg.headway,
-            cfg.a_max,
-            obstacle_pairs,
-        )
+    def _rows(self, states, obstacles, n_swarms: int = 1, obstacle_pairs=None):
+        return shield_rows(states, obstacles, self.config, n_swarms, obstacle_pairs)
 
     def _validate(self, states, command, command_name, obstacles):
         states = _checked("states", states, 4, bound=MAX_MAGNITUDE)

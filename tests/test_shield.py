@@ -634,8 +634,10 @@ def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monke
     """With many obstacles only those within rho_i + r of robot i get rows (a k-d tree); every (robot, obstacle)
     row left out holds for every input in QP2's box and QP1's rectangle, and the filter's answer is that of the
     full set of rows."""
+    from shields import neighbours
     from shields.barriers import unicycle_constraints
     from shields.mass_point import mass_point_problem
+    from shields.neighbours import near_obstacles
     from shields.qp import redundant
 
     config = ShieldConfig(warm_start=False, qp1_bounds="reachable")
@@ -646,7 +648,7 @@ def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monke
     gap = np.hypot(*(states[None, :, :2] - obstacles[:, None, :2]).transpose(2, 0, 1)) - obstacles[:, 2:3]
     obstacles = obstacles[gap.min(axis=1) > 0.3]
     m = obstacles.shape[0]
-    robot, obstacle = shield._near_obstacles(states, obstacles, shield.interaction_reach(states))
+    robot, obstacle = near_obstacles(states, obstacles, shield.interaction_reach(states))
     kept = np.zeros((80, m), dtype=bool)
     kept[robot, obstacle] = True
     assert 0 < kept.sum() < kept.size // 4
@@ -662,9 +664,7 @@ def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monke
     u_nominal = 3.0 * rng.uniform(-1.0, 1.0, (80, 2))
     u, info = shield.filter(states, u_nominal, obstacles)
     assert len(info["barrier_values"]) < len(shield._rows(states, None)) + 80 * m
-    from shields import cascade
-
-    monkeypatch.setattr(cascade, "OBSTACLE_TREE_FROM", 10**9)  # no k-d tree: every robot x every obstacle
+    monkeypatch.setattr(neighbours, "OBSTACLE_TREE_FROM", 10**9)  # no k-d tree: every robot x every obstacle
     full = CascadedCBFShield(dataclasses.replace(config, dense_below=10**6))  # and every pair
     u_full, info_full = full.filter(states, u_nominal, obstacles)
     assert len(info_full["barrier_values"]) == 80 * 79 // 2 + 80 * m

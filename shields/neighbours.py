@@ -1,0 +1,128 @@
+"""Which rows the shield poses: every pair of a small swarm, else only the pairs (and obstacles) within reach.
+
+A row whose pair is farther apart than the sum of the robots' reaches holds for every input the layers may
+choose (``interaction_reach``), so leaving it out changes no answer; this is what keeps large swarms near
+O(N) rows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .barriers import BarrierRows, barrier_rows, candidate_pairs, cartesian, headway_rows_of_states
+from .config import ShieldConfig
+from .mass_point import reachable_half_widths
+from .sampled import far_margin
+
+# robot x obstacle rows from which only the obstacles within each robot's reach get rows (a k-d tree); below,
+# every robot is paired with every obstacle (a cached layout, cheaper than the tree for a few obstacles)
+OBSTACLE_TREE_FROM = 2_000
+
+
+def interaction_reach(states: np.ndarray, cfg: ShieldConfig) -> np.ndarray | None:
+    """Per-robot reach rho (N,) [m]: a robot pair farther apart than rho_i + rho_j has a row that holds for
+    every input QP2 (and the reachable QP1) may choose, so dropping it changes neither answer. None for the
+    braking barrier (no such bound is derived for (12)).
+
+    Proof, for the headway barrier (14) and a pair row r = drift + alpha(h) + tau n . (p_ddot_i - p_ddot_j)
+    at distance d. Let S = |v_i| + |v_j| >= |dv|. Then h = d - D_s + tau n . dv >= d - D_s - tau S, and
+    drift = n . dv + tau (|dv|^2 - (n . dv)^2) / d >= -S. Inside QP2's box, p_ddot_k = a e_k + v_k omega e_k_perp
+    with |a| <= a_max, |omega| <= omega_max, so |n . p_ddot_k| <= sqrt(a_max^2 + (omega_max v_k)^2) <= A_k =
+    sqrt(a_max^2 + max(omega_max |v_k|, a_max)^2), which also bounds it on QP1's reachable rectangle
+    (``mass_point.reachable_half_widths``). Hence r >= -S + alpha(d - D_s - tau S) - tau (A_i + A_j), and with
+    alpha(x) = c x^p increasing, r >= 0 once d >= D_s + tau S + ((S + tau (A_i + A_j)) / c)^(1/p). As
+    (x + y)^(1/p) <= x^(1/p) + y^(1/p) for p >= 1 (equality at p = 1), that distance is at most rho_i + rho_j
+    with rho_k = D_s / 2 + tau |v_k| + ((|v_k| + tau A_k) / c)^(1/p). Only rows that hold for every input in
+    the box are dropped, so the QP restricted to the kept rows has the same feasible set and optimum
+    (as ``qp.redundant`` tests). The paper's unbounded QP1 (qp1_bounds "none" or "scaled") may still
+    violate a dropped row; QP2 enforces it.
+
+    With the sampled-data rows (``shields.sampled``) the row's constant is min(alpha(h'), h'/T_s - mu) with
+    h' = h - tau w, w = 2 |w_p| for a pair (|w_p| for an obstacle). The same argument then needs h' >= the
+    alpha part above and h' >= T_s (S + tau (A_i + A_j) + mu); with mu <= mu_bar for every pair beyond the
+    reach (``sampled.far_margin`` at the smallest alpha-reach, mu falling with the gap), each robot adds
+    tau |w_p| and takes the larger of its alpha part and T_s (|v_k| + tau A_k + mu_bar). A reach rho is kept
+    only when ``far_margin`` at min(rho) is at most the mu_bar it was built with (then every row beyond it is
+    covered); a few such steps tighten mu_bar from its value at the smallest alpha-reach.
+    """
+    if cfg.barrier != "headway":
+        return None
+    speed = np.abs(states[:, 2])
+    half = reachable_half_widths(states, cfg)  # |n . p_ddot_k| <= A_k = |half_k| (the docstring's bound)
+    reach = np.hypot(half[:, 0], half[:, 1])
+    need = ((speed + cfg.headway * reach) / cfg.alpha) ** (1 / cfg.alpha_exponent)
+    if not cfg.sampled_data:
+        return cfg.safe_distance / 2 + cfg.headway * speed + need
+    base = cfg.safe_distance / 2 + cfg.headway * (speed + math.hypot(*cfg.disturbance[:2]))
+    top = float(speed.max(initial=0.0))
+
+    def bound(distance: float) -> float:  # mu_bar for rows at least ``distance`` apart
+        return far_margin(distance, top, cfg)
+
+    def reach_for(mu_bar: float) -> np.ndarray:
+        return base + np.maximum(need, cfg.dt * (speed + cfg.headway * reach + mu_bar))
+
+    mu_bar = bound(float((base + need).min(initial=cfg.safe_distance)))  # every row beyond is at least this far
+    rho = reach_for(mu_bar)
+    for _ in range(3):  # tighten: rows beyond a reach are at least min(rho) apart, where mu is smaller
+        tighter = bound(float(rho.min(initial=cfg.safe_distance)))
+        candidate = reach_for(tighter)
+        if bound(float(candidate.min(initial=cfg.safe_distance))) > tighter:
+            break  # the smaller reach would let closer rows through than ``tighter`` covers
+        rho, mu_bar = candidate, tighter
+    return rho
+
+
+def near_obstacles(states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray):
+    """(robot, obstacle) index pairs (robot-major, as the full layout) within rho_i + r of each other.
+
+    A farther obstacle row holds for every admissible input: ``interaction_reach``'s argument with the
+    obstacle at rest (S = |v_i|, A_j = 0) and D_s / 2 + r in place of D_s / 2 + rho_j.
+    """
+    from scipy.spatial import cKDTree
+
+    limit = float(reach.max(initial=0.0) + obstacles[:, 2].max(initial=0.0))
+    near = cKDTree(states[:, :2]).sparse_distance_matrix(
+        cKDTree(obstacles[:, :2]), limit, output_type="ndarray"
+    )  # (K,) records i, j, v
+    robot, obstacle, dist = near["i"].astype(np.intp), near["j"].astype(np.intp), near["v"]
+    keep = dist <= reach[robot] + obstacles[obstacle, 2]
+    robot, obstacle = robot[keep], obstacle[keep]
+    order = np.argsort(robot * obstacles.shape[0] + obstacle, kind="stable")
+    return robot[order], obstacle[order]
+
+
+def shield_rows(states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacle_pairs=None) -> BarrierRows:
+    """The rows the shield poses for states (B N, 4) of ``n_swarms`` swarms: every pair of a small swarm, else the
+    pairs within each other's reach (a k-d tree), and the obstacle rows (those within reach when many)."""
+    dense = states.shape[0] // n_swarms < cfg.dense_below
+    reach = None if dense else interaction_reach(states, cfg)
+    many_obstacles = obstacles is not None and states.shape[0] * obstacles.shape[0] >= OBSTACLE_TREE_FROM
+    if obstacle_pairs is None and many_obstacles and cfg.barrier == "headway":
+        obstacle_pairs = near_obstacles(states, obstacles, interaction_reach(states, cfg))
+    radius = None if reach is None else 2 * float(reach.max(initial=0.0))
+    if radius is not None and cfg.mode == "decentralized":
+        radius = min(radius, cfg.communication_radius)
+    i, j = candidate_pairs(states[:, :2], radius, cfg.dense_below, n_swarms)
+    if reach is not None and i.shape[0]:  # each pair's own reach (the k-d tree searched the largest)
+        d = states[i, :2] - states[j, :2]
+        keep = d[:, 0] ** 2 + d[:, 1] ** 2 <= (reach[i] + reach[j]) ** 2
+        if not keep.all():
+            i, j = i[keep], j[keep]
+    if cfg.barrier == "headway":
+        return headway_rows_of_states(states, i, j, obstacles, cfg.safe_distance, cfg.headway, obstacle_pairs)
+    positions, velocities = cartesian(states)
+    return barrier_rows(
+        cfg.barrier,
+        positions,
+        velocities,
+        i,
+        j,
+        obstacles,
+        cfg.safe_distance,
+        cfg.headway,
+        cfg.a_max,
+        obstacle_pairs,
+    )
