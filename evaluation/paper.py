@@ -21,6 +21,9 @@ from .rollout import Trajectory, rollout
 GOAL_TOLERANCE = 0.05  # [m] a robot is home when this close to its goal ...
 REST_SPEED = 0.05  # [m/s] ... and slower than this
 EARLY_SECONDS = 0.5  # [s] Fig. 2's robots must first move apart within this long
+# the paper's shield: its QP1 (16) poses the raw nominal, unbounded (the library's default bounds QP1 by what
+# the robots can realise, ShieldConfig.qp1_bounds; README "QP1's bound"); every other value is the default's
+PAPER_CONFIG = ShieldConfig(qp1_bounds="none")
 
 
 def formation_time(traj: Trajectory, goals: np.ndarray) -> float:
@@ -52,7 +55,7 @@ class Fig2Metrics:
 
 def fig2(seed: int = 0, seconds: float = 8.0) -> tuple[Scenario, Trajectory]:
     scenario = make_scenario("two_robots", np.random.default_rng(seed))
-    config = ShieldConfig()
+    config = PAPER_CONFIG
     return scenario, rollout(scenario, scenario_policy(scenario), config, steps=round(seconds / config.dt))
 
 
@@ -90,8 +93,8 @@ class Fig4Metrics:
 def fig4(
     seed: int = 0, seconds: float = 70.0, shield: str = "cascaded", config: ShieldConfig | None = None
 ) -> tuple[Scenario, Trajectory]:
-    """The billiard scene of Fig. 4 under ``shield``; ``config`` defaults to the paper's values."""
-    config = ShieldConfig() if config is None else config
+    """The billiard scene of Fig. 4 under ``shield``; ``config`` defaults to the paper's shield (``PAPER_CONFIG``)."""
+    config = PAPER_CONFIG if config is None else config
     scenario = make_scenario("billiard", np.random.default_rng(seed))
     return scenario, rollout(scenario, scenario_policy(scenario), config, shield, steps=round(seconds / config.dt))
 
@@ -127,8 +130,8 @@ class SwapRow:
 def antipodal_table(
     sizes=(4, 8, 12, 16), seeds=range(5), seconds: float = 40.0, shields=("cascaded", "fl_qp2"), config=None
 ):
-    """One row per (size, shield): fraction home, time to goal, minimum distance (``config``: paper values)."""
-    config = ShieldConfig() if config is None else config
+    """One row per (size, shield): fraction home, time to goal, minimum distance (``config``: ``PAPER_CONFIG``)."""
+    config = PAPER_CONFIG if config is None else config
     rows = []
     for n in sizes:
         for shield in shields:

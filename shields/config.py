@@ -108,7 +108,7 @@ class ShieldConfig:
     warm_start            -          start each call's QPs from the previous call's active sets
     sampled_data          -          rows that hold between samples (``shields.sampled``)
     disturbance_bound     m/s, m/s^2, rad/s   |w| on [x_dot, y_dot, v_dot, phi_dot] the rows cover
-    qp1_bounds            -          "none" (the paper's QP1), "reachable" or "scaled" (``shields.mass_point``)
+    qp1_bounds            -          "reachable" (default), "none" (paper) or "scaled" (``shields.mass_point``)
     ====================  =========  ==================================================================
     """
 
@@ -161,13 +161,14 @@ class ShieldConfig:
     disturbance_bound: float | tuple[float, float, float, float] = 0.0
     """Declared bound of an additive disturbance w on x_dot (Remark 5), |w| <= [w_x, w_y (m/s), w_v (m/s^2),
     w_phi (rad/s)] componentwise; one number applies to all four. The sampled-data rows then also cover it."""
-    qp1_bounds: str = "none"
+    qp1_bounds: str = "reachable"
     """What QP1 (16) may ask of a robot (mode "cascaded"). "none": the paper's QP1, the raw nominal and no bound;
     "reachable": QP1 keeps its answer in the robot's reachable Cartesian acceleration set of (11), p_ddot = a e +
     v omega e_perp with |a| <= a_max, |omega| <= omega_max (a rectangle a_max x max(omega_max |v|, a_max) in the
     heading frame), so its cost no longer grows with the command's size; "scaled": the nominal is scaled into that
-    rectangle (direction kept), QP1 unbounded. "none" stays the default: with "reachable" the stress campaign's
-    worst episode left the sampled-data tolerances (README "Limits"). See ``shields.mass_point`` and README "Speed"."""
+    rectangle (direction kept), QP1 unbounded. "reachable" is the default: it bounds the shield's cost by the
+    crowd instead of the command, and on the sampled-data rows its 1,000-episode stress campaign is as clean as
+    the paper's QP1's (README "Safety evidence"). See ``shields.mass_point`` and README "Speed"."""
 
     def __post_init__(self) -> None:
         positive = {

@@ -127,8 +127,9 @@ def test_issue_bang_bang_pair_stays_out(overrides):
 
 
 def test_the_continuous_time_rows_do_let_the_bang_bang_pair_in():
-    """The same pair with ``sampled_data=False`` (the paper's rows): the check above can fail."""
-    assert _issue_pair(ShieldConfig(sampled_data=False)) < -0.02
+    """The same pair under the paper's shield (its continuous-time rows, ``sampled_data=False``, and its unbounded
+    QP1): the check above can fail."""
+    assert _issue_pair(ShieldConfig(sampled_data=False, qp1_bounds="none")) < -0.02
 
 
 @pytest.mark.parametrize("mode", ["cascaded", "decentralized"])

@@ -86,10 +86,15 @@ def test_output_satisfies_cbf_rows_and_limits(rng, mode):
     assert active > 10  # the scenes really exercised the constraints
 
 
-def test_qp1_rows_hold_for_its_output(rng, config):
+@pytest.mark.parametrize("qp1_bounds", ["none", "reachable"])
+def test_qp1_rows_hold_for_its_output(rng, config, qp1_bounds):
+    """The paper's unbounded QP1 is always feasible and its answer keeps every row; the bounded (default) QP1,
+    whose box can make a crowded QP1 infeasible, keeps them whenever it reports optimal."""
     from shields.barriers import double_integrator_matrix
 
+    config = dataclasses.replace(config, qp1_bounds=qp1_bounds)
     shield = CascadedCBFShield(config)
+    optimal = 0
     for _ in range(30):
         states, u_nominal = _crowded(rng)
         _, info = shield.filter(states, u_nominal)
@@ -97,7 +102,12 @@ def test_qp1_rows_hold_for_its_output(rng, config):
         i, j = np.triu_indices(6, k=1)
         rows = headway_rows(p, v, i, j, None, config.safe_distance, config.headway)
         lhs = rows.drift + double_integrator_matrix(rows, 6) @ info["u_qp1"].ravel() + config.alpha_fn(rows.h)
-        assert info["qp1_status"] == "optimal" and lhs.min() >= -1e-6
+        if qp1_bounds == "none":
+            assert info["qp1_status"] == "optimal"
+        if info["qp1_status"] == "optimal":
+            assert lhs.min() >= -1e-6
+            optimal += 1
+    assert optimal >= 20
 
 
 def test_output_equals_reference_when_no_constraint_is_active(config):
