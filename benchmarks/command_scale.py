@@ -120,8 +120,8 @@ def closed_loop(n, config, limit, steps, budget, seed=0, label="", skip=0) -> Lo
     return LoopResult(label, n, len(times), _stats(times), statuses, closest, skip)
 
 
-QP1_VARIANTS = {"reachable": "reachable", "none": "none (the paper's QP1, default)"}
-TARGET_VARIANT = "reachable"  # the QP1 the targets are checked on (the default "none" cannot meet them)
+QP1_VARIANTS = {"reachable": "reachable (default)", "none": "none (the paper's QP1)"}
+TARGET_VARIANT = "reachable"  # the QP1 the targets are checked on: the default (the paper's cannot meet them)
 
 
 def run_crossing(quick: bool = False, config: ShieldConfig | None = None) -> list[LoopResult]:
