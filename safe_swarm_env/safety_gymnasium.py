@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+from pettingzoo.utils import BaseParallelWrapper
 
 from .parallel_env import SafeSwarmParallelEnv
 
@@ -27,7 +28,7 @@ class SafetyGymnasiumEnv(gym.Wrapper):
         return obs, reward, float(info["cost"]), terminated, truncated, info
 
 
-class SafetyGymnasiumParallelEnv:
+class SafetyGymnasiumParallelEnv(BaseParallelWrapper):
     """Multi-agent, Safety-Gymnasium's ``make_ma`` convention: per-agent dicts, costs beside rewards.
 
     ``observations, rewards, costs, terminations, truncations, infos = env.step(actions)`` with
@@ -39,15 +40,7 @@ class SafetyGymnasiumParallelEnv:
     def __init__(self, env: SafeSwarmParallelEnv) -> None:
         if not isinstance(env, SafeSwarmParallelEnv):
             raise ValueError(f"env must be a SafeSwarmParallelEnv, got {type(env).__name__}")
-        self.env = env
-
-    def __getattr__(self, name: str):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(self.env, name)
-
-    def reset(self, seed: int | None = None, options: dict | None = None):
-        return self.env.reset(seed=seed, options=options)
+        super().__init__(env)  # PettingZoo's wrapper: every attribute but ``step`` is the wrapped env's
 
     def step(self, actions: dict):
         observations, rewards, terminations, truncations, infos = self.env.step(actions)
