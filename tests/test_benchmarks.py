@@ -53,8 +53,9 @@ def test_issue_14_tables_render_a_small_run():
     from benchmarks import command_scale
 
     config = ShieldConfig(qp1_bounds="reachable")
+    label = command_scale.QP1_VARIANTS["reachable"]
     crossing = [
-        command_scale.closed_loop(n, config, None, 3, 5.0, label="unbounded PD, QP1 reachable") for n in (100, 1000)
+        command_scale.closed_loop(n, config, None, 3, 5.0, label=f"unbounded PD, QP1 {label}") for n in (100, 1000)
     ]
     assert all(r.calls == 3 and np.isfinite(r.stats["median"]) for r in crossing)
     assert all(r.min_distance > config.safe_distance - 0.01 for r in crossing)
