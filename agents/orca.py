@@ -18,16 +18,25 @@ the least-violating velocity, as ORCA's fallback linear program does.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from shields._compile import jit, registers_warm_up
 from shields.config import real_number
 from shields.decentralized import solve_planar_qps
 
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
 SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
+_POLYGON_NORMALS = np.column_stack(
+    (
+        np.cos(2 * np.pi * np.arange(SPEED_POLYGON_SIDES) / SPEED_POLYGON_SIDES),
+        np.sin(2 * np.pi * np.arange(SPEED_POLYGON_SIDES) / SPEED_POLYGON_SIDES),
+    )
+)
+BRUTE_FORCE_ROBOTS = 512  # up to this many robots the neighbours are found by the compiled O(N^2) scan, else a k-d tree
 
 
 def orca_half_planes(positions, velocities, i, j, radius, time_horizon, dt):
@@ -69,6 +78,107 @@ def orca_half_planes(positions, velocities, i, j, radius, time_horizon, dt):
     G = np.column_stack((-direction[:, 1], direction[:, 0]))
     c = direction[:, 1] * point[:, 0] - direction[:, 0] * point[:, 1]
     return G, c
+
+
+@jit
+def _nearest(positions, k, max_distance):
+    """The k nearest other robots within max_distance of each robot, nearest first: index (N, k), count (N,).
+
+    A compiled O(N^2) scan with an insertion into each robot's k best (cKDTree's query costs more than the
+    whole scan below a few hundred robots); slots past count are -1.
+    """
+    n = positions.shape[0]
+    index = np.full((n, k), -1, dtype=np.int64)
+    best = np.empty(k)
+    count = np.zeros(n, dtype=np.int64)
+    limit = max_distance * max_distance
+    for i in range(n):
+        m = 0
+        xi, yi = positions[i, 0], positions[i, 1]
+        for j in range(n):
+            if j == i:
+                continue
+            dx, dy = positions[j, 0] - xi, positions[j, 1] - yi
+            d = dx * dx + dy * dy
+            if d >= limit or (m == k and d >= best[k - 1]):
+                continue
+            slot = m if m < k else k - 1
+            while slot > 0 and best[slot - 1] > d:
+                best[slot] = best[slot - 1]
+                index[i, slot] = index[i, slot - 1]
+                slot -= 1
+            best[slot] = d
+            index[i, slot] = j
+            if m < k:
+                m += 1
+        count[i] = m
+    return index, count
+
+
+@jit
+def _orca_rows(positions, velocities, index, count, radius, time_horizon, dt, G, c, mask):
+    """``orca_half_planes`` of every robot against its neighbours index[i, :count[i]], into G, c, mask[:, :k].
+
+    The same arithmetic as the numpy version (RVO2's ``Agent::computeNewVelocity``), pair by pair.
+    """
+    r = 2.0 * radius
+    r_sq = r * r
+    for i in range(index.shape[0]):
+        vix, viy = velocities[i, 0], velocities[i, 1]
+        for s in range(count[i]):
+            j = index[i, s]
+            x, y = positions[j, 0] - positions[i, 0], positions[j, 1] - positions[i, 1]
+            rvx, rvy = vix - velocities[j, 0], viy - velocities[j, 1]
+            dist_sq = x * x + y * y
+            apart = dist_sq > r_sq
+            inv = 1.0 / time_horizon if apart else 1.0 / dt
+            wx, wy = rvx - inv * x, rvy - inv * y
+            w_len = max(math.sqrt(wx * wx + wy * wy), 1e-12)
+            dot1 = wx * x + wy * y
+            if not apart or (dot1 < 0 and dot1 * dot1 > r_sq * w_len * w_len):
+                ux, uy = wx / w_len, wy / w_len
+                dx, dy = uy, -ux
+                scale = r * inv - w_len
+                ux, uy = scale * ux, scale * uy
+            else:
+                leg = math.sqrt(max(dist_sq - r_sq, 0.0))
+                safe_sq = max(dist_sq, 1e-12)
+                if x * wy - y * wx > 0:
+                    dx, dy = (x * leg - y * r) / safe_sq, (x * r + y * leg) / safe_sq
+                else:
+                    dx, dy = -(x * leg + y * r) / safe_sq, -(-x * r + y * leg) / safe_sq
+                along = rvx * dx + rvy * dy
+                ux, uy = along * dx - rvx, along * dy - rvy
+            px, py = vix + 0.5 * ux, viy + 0.5 * uy
+            G[i, s, 0], G[i, s, 1] = -dy, dx
+            c[i, s] = dy * px - dx * py
+            mask[i, s] = True
+
+
+@jit
+def _blocked(positions, preferred, index, count):
+    """(N,) bool: a neighbour index[i, :count[i]] lies ahead of robot i, in the half-plane of its preferred velocity."""
+    n = index.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        for s in range(count[i]):
+            j = index[i, s]
+            ahead = (positions[j, 0] - positions[i, 0]) * preferred[i, 0]
+            ahead += (positions[j, 1] - positions[i, 1]) * preferred[i, 1]
+            if ahead > 0:
+                out[i] = True
+                break
+    return out
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    positions = np.array([[0.0, 0.0], [1.0, 0.0], [0.2, 0.1]])
+    velocities = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]])
+    index, count = _nearest(positions, 2, 1.5)
+    G, c, mask = np.zeros((3, 2, 2)), np.zeros((3, 2)), np.zeros((3, 2), dtype=bool)
+    _orca_rows(positions, velocities, index, count, 0.25, 1.0, 0.02, G, c, mask)
+    _blocked(positions, velocities, index, count)
 
 
 @dataclass(frozen=True)
@@ -155,33 +265,32 @@ class ORCAPlanner:
         preferred = self.preferred_velocity(positions)
         k = int(min(self.max_neighbors, max(n - 1, 0)))
         sides = SPEED_POLYGON_SIDES
-        angles = 2 * np.pi * np.arange(sides) / sides
-        normals = np.column_stack((np.cos(angles), np.sin(angles)))  # n . v <= max_speed
         G = np.empty((n, k + sides, 2))
         c = np.empty((n, k + sides))
         mask = np.zeros((n, k + sides), dtype=bool)
-        G[:, k:] = -normals
+        G[:, k:] = -_POLYGON_NORMALS  # n . v <= max_speed
         c[:, k:] = self.max_speed
         mask[:, k:] = True
         if k:
-            distance, index = cKDTree(positions).query(positions, k=k + 1, distance_upper_bound=self.neighbor_distance)
-            distance, index = distance[:, 1:], index[:, 1:]  # (N, k), nearest first; itself dropped
-            seen = np.isfinite(distance)
-            rows, slots = np.nonzero(seen)
-            Gp, cp = orca_half_planes(
-                positions, velocities, rows, index[rows, slots], self.radius, self.time_horizon, self.dt
-            )
-            G[rows, slots], c[rows, slots], mask[rows, slots] = Gp, cp, True
+            positions = np.ascontiguousarray(positions)
+            index, count = self.neighbors(positions, k)
+            _orca_rows(positions, velocities, index, count, self.radius, self.time_horizon, self.dt, G, c, mask)
             if self.right_bias:
-                preferred = self._biased(positions, preferred, rows, index[rows, slots])
+                preferred = self._biased(positions, preferred, _blocked(positions, preferred, index, count))
         return solve_planar_qps(preferred, G, c, mask)[0]
 
-    def _biased(self, positions, preferred, i, j):
-        """The preferred velocities (N, 2), turned clockwise by right_bias where a neighbour is ahead."""
-        ahead = np.einsum("md,md->m", positions[j] - positions[i], preferred[i]) > 0
-        blocked = np.zeros(positions.shape[0], dtype=bool)
-        blocked[i[ahead]] = True
-        blocked &= np.hypot(*(self.goals - positions).T) > self.bias_distance
+    def neighbors(self, positions: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The k nearest other robots within ``neighbor_distance``, nearest first: index (N, k), count (N,)."""
+        positions = np.ascontiguousarray(positions, dtype=float)
+        if positions.shape[0] <= BRUTE_FORCE_ROBOTS:
+            return _nearest(positions, k, float(self.neighbor_distance))
+        distance, index = cKDTree(positions).query(positions, k=k + 1, distance_upper_bound=self.neighbor_distance)
+        seen = np.isfinite(distance[:, 1:])
+        return np.where(seen, index[:, 1:], -1), seen.sum(axis=1)
+
+    def _biased(self, positions, preferred, blocked):
+        """The preferred velocities (N, 2), turned clockwise by right_bias where ``blocked`` (a neighbour ahead)."""
+        blocked = blocked & (np.hypot(*(self.goals - positions).T) > self.bias_distance)
         cos, sin = np.cos(self.right_bias), np.sin(self.right_bias)
         turned = preferred @ np.array([[cos, -sin], [sin, cos]])  # row-vector form of R(-bias)
         return np.where(blocked[:, None], turned, preferred)

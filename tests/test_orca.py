@@ -98,3 +98,27 @@ def test_for_shield_takes_the_shields_limits():
 def test_planner_rejects_a_swarm_of_another_size():
     with pytest.raises(ValueError, match="goals"):
         ORCAPlanner(np.zeros((3, 2)))(np.zeros((4, 4)))
+
+
+def test_compiled_rows_and_neighbours_match_the_numpy_reference(rng):
+    """The planner's kernels: RVO2's lines as ``orca_half_planes`` builds them, the k nearest as cKDTree finds them."""
+    from scipy.spatial import cKDTree
+
+    from agents.orca import _nearest, _orca_rows
+
+    n, k, reach = 60, 10, 1.5
+    positions = rng.uniform(-3.0, 3.0, (n, 2))
+    positions[1] = positions[0] + [0.2, 0.05]  # an overlapping pair takes the one-step branch
+    velocities = rng.uniform(-1.0, 1.0, (n, 2))
+    index, count = _nearest(positions, k, reach)
+    distance, tree = cKDTree(positions).query(positions, k=k + 1, distance_upper_bound=reach)
+    np.testing.assert_array_equal(count, np.isfinite(distance[:, 1:]).sum(axis=1))
+    for i in range(n):
+        assert set(index[i, : count[i]]) == set(tree[i, 1 : count[i] + 1])
+    G, c, mask = np.zeros((n, k, 2)), np.zeros((n, k)), np.zeros((n, k), dtype=bool)
+    _orca_rows(positions, velocities, index, count, 0.25, 1.0, 0.02, G, c, mask)
+    rows, slots = np.nonzero(mask)
+    Gp, cp = orca_half_planes(positions, velocities, rows, index[rows, slots], 0.25, 1.0, 0.02)
+    assert rows.size == count.sum() > n
+    np.testing.assert_allclose(G[rows, slots], Gp, atol=1e-12)
+    np.testing.assert_allclose(c[rows, slots], cp, atol=1e-12)
