@@ -1,4 +1,4 @@
-"""A velocity-obstacle nominal planner (ORCA, van den Berg et al. 2011) for unicycle swarms, in numpy.
+"""A velocity-obstacle nominal planner (ORCA, van den Berg et al. 2011) for unicycle swarms, compiled with numba.
 
 Each robot picks the velocity closest to its preferred one (towards its goal) among those that
 take at most half of the avoidance of every neighbour within ``neighbor_distance`` for
@@ -13,7 +13,9 @@ limits and its guarantee, so this planner needs to be good, not safe.
 Every robot decides from its own goal and the positions and velocities of the robots it sees:
 the planner is decentralized. The per-robot velocity QPs are the planar QPs of the
 decentralized shield (``shields.decentralized.solve_planar_qps``); an infeasible robot takes
-the least-violating velocity, as ORCA's fallback linear program does.
+the least-violating velocity, as ORCA's fallback linear program does. The neighbour scan, the
+half-planes and the bias test are numba kernels (``_nearest``, ``_orca_rows``, ``_blocked``);
+``orca_half_planes`` is their numpy reference, checked against RVO2's own lines in the tests.
 """
 
 from __future__ import annotations
