@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -321,9 +322,10 @@ def unicycle_coefficients(i, j, normal, states, gain):
     return a, b
 
 
-@dataclass(frozen=True)
-class PairConstraints:
-    """M rows  c + a . u_i + b . u_j >= 0  on inputs u (N, 2); j = -1 means the row has no second robot."""
+class PairConstraints(NamedTuple):
+    """M rows  c + a . u_i + b . u_j >= 0  on inputs u (N, 2); j = -1 means the row has no second robot.
+
+    A NamedTuple (immutable, cheap to build: a few are built per shield call)."""
 
     i: np.ndarray  # (M,) int
     j: np.ndarray  # (M,) int, -1 for an obstacle row

@@ -18,8 +18,8 @@ QP1 unbounded.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -90,8 +90,7 @@ def scale_into(y: np.ndarray, half: np.ndarray) -> np.ndarray:
     return y * factor[:, None]
 
 
-@dataclass(frozen=True)
-class MassPointProblem:
+class MassPointProblem(NamedTuple):
     """QP1 as posed to its ``qp.CBFQP``: min |x - reference|^2 s.t. the rows and lo <= x <= hi.
 
     x is the Cartesian acceleration (N, 2) for qp1_bounds "none" and "scaled", the heading-frame
@@ -169,7 +168,7 @@ class MassPointQP:
     def solve(self, rows: BarrierRows, states, u_nominal, alpha_values) -> QPResult:
         """QP1 on ``rows`` for the nominal (N, 2); ``alpha_values`` as in ``mass_point_problem``."""
         problem = mass_point_problem(rows, u_nominal, self.config, states, alpha_values)
-        result = self.qp.solve(problem.cons, problem.reference, problem.lo, problem.hi)
+        result = self.qp.solve(problem.cons, problem.reference, problem.lo, problem.hi, problem.start)
         if result.x is None:
             return QPResult(u_nominal, "failed", result.max_slack)
         return QPResult(problem.world(result.x), result.status, result.max_slack)

@@ -25,7 +25,7 @@ the next call; any other outcome but the shortcut empties it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -41,7 +41,8 @@ DENSE_ROWS_BELOW = 64  # fewer rows than this: the QP is one dense problem with 
 # rows from which a layer keeps its active set for the next call: below, daqp needs a few iterations from
 # a cold start and keeping the memory cost more than it saved (measured at N = 6: 56 -> 73 us per call)
 REMEMBER_FROM_ROWS = 64
-# rows from which the rows that hold on the whole box are dropped before solving (a handful cost less to keep)
+# rows from which a QP solved by generation first drops the rows that hold on the whole box (a handful cost less
+# to keep); a dense QP keeps them: daqp never activates them, and the test costs more than it saves there
 CULL_FROM_ROWS = 64
 
 
@@ -72,9 +73,9 @@ def redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> np.ndarr
     return redundant_rows(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
 
 
-@dataclass(frozen=True)
-class QPResult:
-    """Outcome of one layer call."""
+class QPResult(NamedTuple):
+    """Outcome of one layer call (a NamedTuple: built a few times per shield call, where a frozen dataclass's
+    construction cost a microsecond each)."""
 
     x: np.ndarray | None  # (N, 2) solution, None when status == "failed"
     status: str  # "optimal", "relaxed" or "failed"
@@ -108,23 +109,28 @@ class CBFQP:
             w = self._weights[n] = np.tile(self.weight, (n, 1))
         return w
 
-    def solve(self, cons: PairConstraints, reference: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> QPResult:
-        """The ladder on rows ``cons`` with reference, lo, hi (N, 2) (infinite bounds allowed); see the module."""
+    def solve(
+        self, cons: PairConstraints, reference: np.ndarray, lo: np.ndarray, hi: np.ndarray, start=None
+    ) -> QPResult:
+        """The ladder on rows ``cons`` with reference, lo, hi (N, 2) (infinite bounds allowed); see the module.
+
+        ``start``: the reference clipped into the box when the caller has it (an unbounded QP1: the reference).
+        """
         n, m = reference.shape[0], cons.c.shape[0]
-        start = np.minimum(np.maximum(reference, lo), hi)  # the box-only optimum, W being diagonal
+        if start is None:
+            start = np.minimum(np.maximum(reference, lo), hi)  # the box-only optimum, W being diagonal
         if m == 0 or not any_violated(cons.i, cons.j, cons.a, cons.b, cons.c, start):
             return QPResult(start, "optimal", 0.0)
         memory = self.memory if m >= REMEMBER_FROM_ROWS else None
         keys = None if memory is None else row_keys(cons.i, cons.j, n)
-        if self.cull and m >= CULL_FROM_ROWS:
+        weights = self.weights(n)
+        if m < DENSE_ROWS_BELOW or dense_when_warm(memory, m, n):
+            return self._dense(cons, weights, reference, lo, hi, memory, keys)
+        if self.cull and m >= CULL_FROM_ROWS:  # generation checks every row each round: drop those that cannot bind
             keep = ~redundant(cons, lo, hi)
             if not keep.all():
                 cons = cons.take(keep)
                 keys = None if keys is None else keys[keep]
-                m = cons.c.shape[0]
-        weights = self.weights(n)
-        if m < DENSE_ROWS_BELOW or dense_when_warm(memory, m, n):
-            return self._dense(cons, weights, reference, lo, hi, memory, keys)
         return self._generated(cons, weights, reference, lo, hi, start, memory, keys)
 
     def _dense(self, cons, weights, reference, lo, hi, memory, keys) -> QPResult:

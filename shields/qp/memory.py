@@ -112,9 +112,12 @@ class ActiveSetMemory:
 
 
 def dense_when_warm(memory: ActiveSetMemory | None, m: int, n: int) -> bool:
-    """Whether a QP of m rows over n robots that ``memory`` remembers is solved with every row in one
-    warm-started daqp call (fewer rows x robots than ``WARM_ALL_ROWS_BELOW``) instead of by generation."""
-    return memory is not None and memory.n == n and memory.keys.shape[0] > 0 and m * n < WARM_ALL_ROWS_BELOW
+    """Whether a QP of m rows over n robots whose layer remembers its last exact solve on this swarm is solved
+    with every row in one warm-started daqp call (fewer rows x robots than ``WARM_ALL_ROWS_BELOW``) instead of
+    by generation. A remembered set without rows (only bounds bound, or no row did) counts: consecutive
+    steps mostly pose the same few violated rows, and one dense call beat generation's rounds there
+    (N = 20 antipodal control loop, QP2: median call 150 -> 115 us, the small path's figure before the layers)."""
+    return memory is not None and memory.n == n and m * n < WARM_ALL_ROWS_BELOW
 
 
 @registers_warm_up
