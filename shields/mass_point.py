@@ -36,11 +36,23 @@ def reachable_half_widths(states: np.ndarray, config: ShieldConfig) -> np.ndarra
 
 
 @jit
+def _lateral_half(v, a_max, omega_max):
+    """The rectangle's lateral half-width max(omega_max |v|, a_max) for a robot of speed v."""
+    return max(omega_max * abs(v), a_max)
+
+
+@jit
+def _rotated(c, s, x, y):
+    """(x, y) rotated by the angle of (cos, sin) = (c, s)."""
+    return c * x - s * y, s * x + c * y
+
+
+@jit
 def _half_widths(states, a_max, omega_max):
     out = np.empty((states.shape[0], 2))
     for k in range(states.shape[0]):
         out[k, 0] = a_max
-        out[k, 1] = max(omega_max * abs(states[k, 2]), a_max)
+        out[k, 1] = _lateral_half(states[k, 2], a_max, omega_max)
     return out
 
 
@@ -49,9 +61,7 @@ def _rotate(states, u, sign):
     """Each u_k (N, 2) rotated by sign * phi_k: +1 maps heading-frame vectors to the world, -1 back."""
     out = np.empty((states.shape[0], 2))
     for k in range(states.shape[0]):
-        c, s = math.cos(states[k, 3]), sign * math.sin(states[k, 3])
-        out[k, 0] = c * u[k, 0] - s * u[k, 1]
-        out[k, 1] = s * u[k, 0] + c * u[k, 1]
+        out[k, 0], out[k, 1] = _rotated(math.cos(states[k, 3]), sign * math.sin(states[k, 3]), u[k, 0], u[k, 1])
     return out
 
 
@@ -66,13 +76,21 @@ def to_world_frame(states: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 @jit
-def _heading_frame_rows(i, j, normal, states, gain):
-    """QP1's row coefficients in the heading frame: (a, b) = gain [n . e_k, n . e_k_perp] (b negated), i.e.
-    ``barriers.unicycle_coefficients`` at unit speed."""
+def _heading_frame_problem(i, j, normal, states, gain, u, a_max, omega_max):
+    """QP1 "reachable" in one pass: the rows' heading-frame coefficients (a, b) = gain [n . e_k, n . e_k_perp]
+    (b negated; ``barriers.unicycle_coefficients`` at unit speed), the nominal u in each robot's heading frame
+    y (N, 2) (``to_heading_frame``), the rectangle's half-widths (N, 2) (``reachable_half_widths``) and y
+    clipped into it (N, 2)."""
     m, n = i.shape[0], states.shape[0]
     cos, sin = np.empty(n), np.empty(n)
+    y, half, start = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
     for k in range(n):
-        cos[k], sin[k] = math.cos(states[k, 3]), math.sin(states[k, 3])
+        c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
+        cos[k], sin[k] = c, s
+        y[k, 0], y[k, 1] = _rotated(c, -s, u[k, 0], u[k, 1])
+        half[k, 0], half[k, 1] = a_max, _lateral_half(states[k, 2], a_max, omega_max)
+        for d in range(2):
+            start[k, d] = min(max(y[k, d], -half[k, d]), half[k, d])
     a = np.empty((m, 2))
     b = np.empty((m, 2))
     for r in range(m):
@@ -81,7 +99,7 @@ def _heading_frame_rows(i, j, normal, states, gain):
         a0, a1 = unicycle_row(nx, ny, cos[p], sin[p], 1.0, gain)
         b0, b1 = unicycle_row(nx, ny, cos[q], sin[q], 1.0, gain)
         a[r, 0], a[r, 1], b[r, 0], b[r, 1] = a0, a1, -b0, -b1
-    return a, b
+    return a, b, y, half, start
 
 
 def scale_into(y: np.ndarray, half: np.ndarray) -> np.ndarray:
@@ -102,15 +120,10 @@ class MassPointProblem(NamedTuple):
     lo: np.ndarray  # (N, 2)
     hi: np.ndarray  # (N, 2)
     states: np.ndarray | None  # (N, 4), set when x is in the heading frame
+    start: np.ndarray  # (N, 2) the reference clipped into the box: QP1's answer when it satisfies every row
 
     def world(self, x: np.ndarray) -> np.ndarray:
         return x if self.states is None else to_world_frame(self.states, x)
-
-    @property
-    def start(self) -> np.ndarray:
-        """The reference clipped into the box: QP1's answer when it satisfies every row (the reference itself
-        when QP1 is unbounded)."""
-        return self.reference if self.states is None else np.minimum(np.maximum(self.reference, self.lo), self.hi)
 
 
 @lru_cache(maxsize=64)
@@ -135,17 +148,19 @@ def mass_point_problem(
     alpha_h = config.alpha_fn(rows.h) if alpha_values is None else alpha_values
     if config.qp1_bounds == "none":
         lo, hi = _unbounded(u_nominal.shape[0])
-        return MassPointProblem(double_integrator_constraints(rows, alpha_h), u_nominal, lo, hi, None)
+        return MassPointProblem(double_integrator_constraints(rows, alpha_h), u_nominal, lo, hi, None, u_nominal)
     if states is None:
         raise ValueError(f"qp1_bounds={config.qp1_bounds!r} needs the robots' states")
-    half = reachable_half_widths(states, config)
-    y = to_heading_frame(states, u_nominal)
     if config.qp1_bounds == "scaled":
+        half = reachable_half_widths(states, config)
         lo, hi = _unbounded(u_nominal.shape[0])
-        reference = to_world_frame(states, scale_into(y, half))
-        return MassPointProblem(double_integrator_constraints(rows, alpha_h), reference, lo, hi, None)
-    a, b = _heading_frame_rows(rows.i, rows.j, rows.normal, states, rows.gain)
-    return MassPointProblem(PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_h), y, -half, half, states)
+        reference = to_world_frame(states, scale_into(to_heading_frame(states, u_nominal), half))
+        return MassPointProblem(double_integrator_constraints(rows, alpha_h), reference, lo, hi, None, reference)
+    a, b, y, half, start = _heading_frame_problem(
+        rows.i, rows.j, rows.normal, states, rows.gain, u_nominal, config.a_max, config.omega_max
+    )
+    cons = PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_h)
+    return MassPointProblem(cons, y, -half, half, states, start)
 
 
 class MassPointQP:
@@ -185,6 +200,6 @@ def mass_point_qp(rows: BarrierRows, u_nominal, config: ShieldConfig, states=Non
 def _warm_up() -> None:
     states = np.array([[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, 0.02, 3.0]])
     i, j, normal = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp), np.ones((2, 2))
-    _heading_frame_rows(i, j, normal, states, 0.8)
+    _heading_frame_problem(i, j, normal, states, 0.8, np.ones((2, 2)), 1.0, 6.0)
     to_world_frame(states, to_heading_frame(states, np.ones((2, 2))))
     _half_widths(states, 1.0, 6.0)
