@@ -13,6 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .formation import PDFormationController
+from .prior import PlannerPrior
+
+SWARM_PRIORS = ("pd", "orca_pd")
+"""Priors of the swarm-feature policy: PD (15) (``swarm_v1``), or ORCA handing over to PD (``swarm_v2``)."""
 
 K_ROBOTS = 4
 """Nearest robots each robot sees (padded with zeros and a 0 flag)."""
@@ -29,19 +33,24 @@ _OWN = ("vx", "vy", "v", "cos_phi", "sin_phi")
 _PRIOR = ("pd_x", "pd_y", "rel_x", "rel_y", "anchor_x", "anchor_y", "anchored", "degree", "gate")
 _ROBOT = ("dx", "dy", "dvx", "dvy", "gap", "flag")
 _OBSTACLE = ("dx", "dy", "radius", "clearance", "flag")
+_PLANNER = ("pd_cmd_x", "pd_cmd_y", "handed_over")
+"""Columns the planner prior adds (``planner=True``): PD's own command and the prior's phase flag."""
 
 
-def feature_names(k_robots: int = K_ROBOTS, k_obstacles: int = K_OBSTACLES) -> list[str]:
-    """Names of the feature columns, in order (the table of ``robot_features``)."""
-    names = [*_OWN, *_PRIOR]
+def feature_names(k_robots: int = K_ROBOTS, k_obstacles: int = K_OBSTACLES, planner: bool = False) -> list[str]:
+    """Names of the feature columns, in order (the table of ``robot_features``); ``planner``: the
+    ``swarm_v2`` features of a policy on the ORCA->PD prior (``pd_x, pd_y`` are then the prior's command)."""
+    names = [*_OWN, *_PRIOR, *(_PLANNER if planner else ())]
     names += [f"robot{k}_{n}" for k in range(k_robots) for n in _ROBOT]
     names += [f"obstacle{k}_{n}" for k in range(k_obstacles) for n in _OBSTACLE]
     return names
 
 
-def feature_dim(k_robots: int = K_ROBOTS, k_obstacles: int = K_OBSTACLES) -> int:
-    """Length of one robot's feature vector: 14 + 6 k_robots + 5 k_obstacles (53 with the defaults)."""
-    return len(_OWN) + len(_PRIOR) + len(_ROBOT) * k_robots + len(_OBSTACLE) * k_obstacles
+def feature_dim(k_robots: int = K_ROBOTS, k_obstacles: int = K_OBSTACLES, planner: bool = False) -> int:
+    """Length of one robot's feature vector: 14 + 6 k_robots + 5 k_obstacles (53 with the defaults),
+    3 more with ``planner`` (56)."""
+    extra = len(_PLANNER) if planner else 0
+    return len(_OWN) + len(_PRIOR) + extra + len(_ROBOT) * k_robots + len(_OBSTACLE) * k_obstacles
 
 
 @dataclass(frozen=True)
@@ -54,14 +63,31 @@ class SwarmTask:
     """(M, 3) [x, y, r] [m]."""
     safe_distance: float
     """D_s [m]."""
+    planner: PlannerPrior | None = None
+    """The ORCA->PD prior of this episode (``agents.prior``); None: the prior is PD (``controller``)."""
 
     @classmethod
-    def from_scenario(cls, scenario, safe_distance: float, max_accel: float, **gains) -> SwarmTask:
-        """The task of a ``safe_swarm_env`` scenario; PD's gains are ``rollout.scenario_policy``'s unless given."""
+    def from_scenario(
+        cls, scenario, safe_distance: float, max_accel: float, prior: str = "pd", config=None, **gains
+    ) -> SwarmTask:
+        """The task of a ``safe_swarm_env`` scenario; PD's gains are ``rollout.scenario_policy``'s unless given.
+        ``prior="orca_pd"`` adds a fresh ``PlannerPrior`` (one per episode) for the shield's ``config``."""
         from safe_swarm_env.rollout import scenario_policy  # the reference gains live with the rollout
 
+        if prior not in SWARM_PRIORS:
+            raise ValueError(f"prior must be one of {SWARM_PRIORS}, got {prior!r}")
         controller = scenario_policy(scenario, max_accel=max_accel, **gains)
-        return cls(controller, np.asarray(scenario.obstacles, dtype=float).reshape(-1, 3), float(safe_distance))
+        planner = None
+        if prior == "orca_pd":
+            if config is None:
+                raise ValueError('prior="orca_pd" needs the shield\'s ShieldConfig (config=)')
+            planner = PlannerPrior.for_scenario(scenario, config, controller)
+        obstacles = np.asarray(scenario.obstacles, dtype=float).reshape(-1, 3)
+        return cls(controller, obstacles, float(safe_distance), planner)
+
+    def prior(self, states: np.ndarray) -> np.ndarray:
+        """The prior command (N, 2) [m/s^2]: the planner's if there is one, else PD's."""
+        return self.controller(states) if self.planner is None else self.planner(states)
 
 
 def formation_terms(states: np.ndarray, controller: PDFormationController):
@@ -108,6 +134,9 @@ def robot_features(
                        -      graph degree / 4; residual gate in [0, 1]
     k_robots x 6       m, m/s nearest robots by distance: dx, dy, dvx, dvy, distance - D_s, 1
     k_obstacles x 5    m      nearest obstacles by clearance: dx, dy, r, clearance, 1
+    planner (3)        m/s^2  only with the ORCA->PD prior (``task.planner``; then the first two
+                              prior columns are that prior's command): PD's command (15), and 1
+                              once the prior has handed over to PD
     =================  =====  ================================================================
 
     Sums over graph neighbours and sorted nearest-k lists make every row invariant to how the
@@ -117,11 +146,14 @@ def robot_features(
     n = states.shape[0]
     positions = states[:, :2]
     velocities = states[:, 2:3] * np.column_stack([np.cos(states[:, 3]), np.sin(states[:, 3])])
-    prior = task.controller(states)  # (N, 2)
+    prior = task.prior(states)  # (N, 2)
     relative, anchor, anchored, degree, largest = formation_terms(states, task.controller)
     gate = residual_gate(largest)
     own = np.column_stack([velocities, states[:, 2], np.cos(states[:, 3]), np.sin(states[:, 3])])
     head = np.column_stack([prior, relative, anchor, anchored, degree / 4.0, gate])
+    if task.planner is not None:  # swarm_v2: PD's own command and the prior's phase
+        flag = np.full(n, float(task.planner.handed_over))
+        head = np.column_stack([head, task.controller(states), flag])
 
     robots = np.zeros((n, k_robots, len(_ROBOT)))
     k = min(k_robots, n - 1)
@@ -165,6 +197,7 @@ __all__ = [
     "FEATURE_CLIP",
     "K_OBSTACLES",
     "K_ROBOTS",
+    "SWARM_PRIORS",
     "SwarmTask",
     "feature_dim",
     "feature_names",

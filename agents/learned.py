@@ -25,6 +25,8 @@ LEGACY_CHECKPOINT = "billiard_ppo.zip"
 """The earlier billiard-only checkpoint (observation (67,), ``LearnedPolicy``), kept loadable by path."""
 SWARM_FEATURES = "swarm_v1"
 """``features`` value in a model's metadata: it reads ``agents.features.robot_features``, not the env's observation."""
+SWARM_PLANNER_FEATURES = "swarm_v2"
+"""``features`` of a model on the ORCA->PD prior (``agents.prior``): ``robot_features`` with ``planner=True``."""
 META_KEY = "safe_swarm_meta"
 """Attribute of a saved model (kept in its zip by SB3) that says how its action is used; see ``LearnedPolicy``."""
 
@@ -194,16 +196,44 @@ class PriorPolicy:
         return dict(zip(agents, np.clip(u, self._low, self._high), strict=True))
 
 
+class PlannerPriorPolicy:
+    """The shipped policy's prior alone (``agents.prior.PlannerPrior``, ORCA handing over to PD): the
+    learned policy with a zero residual, for comparison (``python -m train.evaluate --policies orca_pd``)."""
+
+    def __init__(self, env) -> None:
+        self.env = env.unwrapped
+        self.bound = float(self.env.options.accel_bound or self.env.shield_config.a_max)
+        self._task = None
+        self._scene = None
+
+    def __call__(self, observations: dict) -> dict:
+        from .features import SwarmTask
+
+        scenario = self.env.scenario
+        if scenario is None:
+            raise ValueError("the env has no scene yet: call env.reset() before the policy")
+        if self._scene is not scenario:
+            config = self.env.shield_config
+            self._task = SwarmTask.from_scenario(scenario, config.safe_distance, self.bound, "orca_pd", config)
+            self._scene = scenario
+        u = self._task.prior(self.env.state())
+        index = {a: k for k, a in enumerate(self.env.possible_agents)}
+        return {a: u[index[a]] for a in observations}
+
+
 class SwarmPolicy:
     """A saved SB3 model over ``agents.features`` as a policy ``observations -> actions`` for any swarm.
 
     Each call reads the joint state (``env.state()``) and the scene (``env.scenario``: graph,
     anchors, obstacles), builds every robot's permutation-invariant features
     (``agents.features.robot_features``) and runs all robots as one batch of the shared network
-    (parameter sharing). The command is a bounded residual on PD (15) with the gains of
-    ``make_policy("pd", env)``: ``residual_command(prior, gate, action, residual_scale, bound)``,
-    i.e. bound_norm(u_PD + residual_scale * gate * clip(action, -1, 1)); the gate is zero inside the
-    goal tolerance, so at the formation the command is PD's. The observations only give the live agents.
+    (parameter sharing). The command is a bounded residual on a prior:
+    ``residual_command(prior, gate, action, residual_scale, bound)``, i.e.
+    bound_norm(u_prior + residual_scale * gate * clip(action, -1, 1)); the gate is zero inside the goal
+    tolerance, so at the formation the command is the prior's. The prior is the metadata's ``prior``:
+    ``"orca_pd"`` (``swarm_v2``, the shipped checkpoint) is ``agents.prior.PlannerPrior``, ORCA until a
+    robot is blocked, then PD for the rest of the episode; ``"pd"`` (``swarm_v1``) is PD (15) with the
+    gains of ``make_policy("pd", env)``. The observations only give the live agents.
 
     The model's metadata (``META_KEY``) lists the scenarios and swarm sizes it was trained on; an
     env outside them (or with unicycle actions, or another action bound) is a ``ValueError``.
@@ -220,8 +250,12 @@ class SwarmPolicy:
         self.k_robots = int(meta.get("k_robots", 4))
         self.k_obstacles = int(meta.get("k_obstacles", 3))
         self.pd_gains = dict(meta.get("pd_gains") or {})
+        self.prior = str(meta.get("prior", "pd"))
+        planner = meta.get("features") == SWARM_PLANNER_FEATURES
+        if planner != (self.prior == "orca_pd"):
+            raise ValueError(f"model metadata: features {meta.get('features')!r} do not go with prior {self.prior!r}")
         check_swarm_support(meta, self.env)
-        if model.observation_space.shape != (feature_dim(self.k_robots, self.k_obstacles),):
+        if model.observation_space.shape != (feature_dim(self.k_robots, self.k_obstacles, planner),):
             raise ValueError(f"model observation space {model.observation_space} is not the swarm feature vector")
         self.bound = float(self.env.options.accel_bound or self.env.shield_config.a_max)
         self._task = None
@@ -234,8 +268,9 @@ class SwarmPolicy:
         if scenario is None:
             raise ValueError("the env has no scene yet: call env.reset() before the policy")
         if self._scene is not scenario:
+            config = self.env.shield_config
             self._task = SwarmTask.from_scenario(
-                scenario, self.env.shield_config.safe_distance, self.bound, **self.pd_gains
+                scenario, config.safe_distance, self.bound, prior=self.prior, config=config, **self.pd_gains
             )
             self._scene = scenario
         return self._task
@@ -345,7 +380,7 @@ def make_learned_policy(name, env, algo: str | None = None, device: str = "cpu")
     observation). Loading runs code from the file (pickle): load only files you trust."""
     path = shipped_checkpoint() if name == "learned" else Path(name)
     model = load_model(path, algo=algo, device=device)
-    if (getattr(model, META_KEY, None) or {}).get("features") == SWARM_FEATURES:
+    if (getattr(model, META_KEY, None) or {}).get("features") in (SWARM_FEATURES, SWARM_PLANNER_FEATURES):
         return SwarmPolicy(model, env)
     check_spaces(model, env)
     return LearnedPolicy(model, env)
@@ -357,7 +392,9 @@ __all__ = [
     "PRIORS",
     "SHIPPED_CHECKPOINT",
     "SWARM_FEATURES",
+    "SWARM_PLANNER_FEATURES",
     "LearnedPolicy",
+    "PlannerPriorPolicy",
     "PriorPolicy",
     "SwarmPolicy",
     "check_spaces",

@@ -112,6 +112,10 @@ def _chunk(task: tuple) -> tuple[str, str, list[dict]]:
         from agents.learned import PriorPolicy
 
         policy = PriorPolicy(env)
+    elif policy_name == "orca_pd":  # the shipped policy's prior (ORCA handing over to PD), zero residual
+        from agents.learned import PlannerPriorPolicy
+
+        policy = PlannerPriorPolicy(env)
     else:
         policy = make_policy(checkpoint if policy_name == "learned" and checkpoint else policy_name, env)
     return policy_name, shield, [run_episode(env, policy, s) for s in seeds]
@@ -251,8 +255,8 @@ def main(argv: list[str] | None = None) -> dict:
         "--policies",
         nargs="+",
         default=["pd", "learned"],
-        help="make_policy names or model paths; 'prior' = the legacy billiard model's prior with a zero residual "
-        "(the shipped policy's prior is PD itself)",
+        help="make_policy names or model paths; 'orca_pd' = the shipped policy's prior (ORCA handing over to PD) "
+        "with a zero residual; 'prior' = the legacy billiard model's prior with a zero residual",
     )
     parser.add_argument("--shields", nargs="+", default=["cascaded", "fl_qp2", "none"])
     parser.add_argument("--checkpoint", default="", help="model file used for 'learned' (default: the shipped one)")

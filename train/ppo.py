@@ -71,6 +71,8 @@ class Args:
     swarms: tuple[str, ...] = ()
     """Train the swarm-feature policy (``agents.features``, any N) on these swarms, ``NAME`` or ``NAME:N``
     each (one parallel env per swarm); empty = the env-observation policy on ``scenario`` (67 for billiard)."""
+    swarm_prior: str = "orca_pd"
+    """Swarm-feature runs: the prior of the residual, "orca_pd" (ORCA handing over to PD, agents.prior) or "pd"."""
     time_penalty: float = 0.0
     """Swarm-feature runs: subtracted from the team reward every step until the episode ends."""
     cost_penalty: float = 0.0
@@ -256,11 +258,11 @@ def build_model(args: Args, vec_env, tensorboard_log: str | None):
     )
     if args.swarms:
         from agents.features import K_OBSTACLES, K_ROBOTS
-        from agents.learned import SWARM_FEATURES
+        from agents.learned import SWARM_FEATURES, SWARM_PLANNER_FEATURES
 
         meta = {
-            "features": SWARM_FEATURES,
-            "prior": "pd",
+            "features": SWARM_PLANNER_FEATURES if args.swarm_prior == "orca_pd" else SWARM_FEATURES,
+            "prior": args.swarm_prior,
             "residual_scale": args.residual_scale,
             "gate": True,
             "k_robots": K_ROBOTS,
@@ -305,6 +307,7 @@ def train(args: Args) -> dict:
             residual_scale=args.residual_scale,
             time_penalty=args.time_penalty,
             cost_penalty=args.cost_penalty,
+            prior=args.swarm_prior,
         )
     else:
         vec_env = ResidualVecEnv(

@@ -134,9 +134,14 @@ class SwarmFeatureVecEnv(VecEnv):
         cost_penalty: float = 0.0,
         k_robots: int = 4,
         k_obstacles: int = 3,
+        prior: str = "pd",
     ) -> None:
         import safe_swarm_env
-        from agents.features import feature_dim
+        from agents.features import SWARM_PRIORS, feature_dim
+
+        if prior not in SWARM_PRIORS:
+            raise ValueError(f"prior must be one of {SWARM_PRIORS}, got {prior!r}")
+        self.prior = prior
 
         if not residual_scale > 0:
             raise ValueError(f"residual_scale must be > 0, got {residual_scale}")
@@ -155,7 +160,7 @@ class SwarmFeatureVecEnv(VecEnv):
         self.k_robots, self.k_obstacles = k_robots, k_obstacles
         first = self.envs[0].unwrapped
         self.bound = float(first.options.accel_bound or first.shield_config.a_max)
-        obs_space = spaces.Box(-np.inf, np.inf, (feature_dim(k_robots, k_obstacles),), np.float32)
+        obs_space = spaces.Box(-np.inf, np.inf, (feature_dim(k_robots, k_obstacles, prior == "orca_pd"),), np.float32)
         act_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.render_mode = None
         super().__init__(int(self.offsets[-1]), obs_space, act_space)
@@ -189,7 +194,10 @@ class SwarmFeatureVecEnv(VecEnv):
         env = self.envs[b]
         env.reset(seed=seed)
         base = env.unwrapped
-        self._tasks[b] = SwarmTask.from_scenario(base.scenario, base.shield_config.safe_distance, self.bound)
+        config = base.shield_config
+        self._tasks[b] = SwarmTask.from_scenario(
+            base.scenario, config.safe_distance, self.bound, prior=self.prior, config=config
+        )
         self._stats[b] = 0.0
         self._t0[b] = time.time()
         return self._features(b)
