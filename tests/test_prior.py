@@ -67,3 +67,27 @@ def test_planner_features_add_pd_and_the_phase():
         SwarmTask.from_scenario(env.unwrapped.scenario, 0.3, 1.0, prior="orca_pd")
     with pytest.raises(ValueError, match="prior must be one of"):
         SwarmTask.from_scenario(env.unwrapped.scenario, 0.3, 1.0, prior="orca")
+
+
+@pytest.mark.parametrize(("scenario", "n_agents"), [("billiard", None), ("random", 8)])
+def test_planner_features_are_permutation_invariant(scenario, n_agents):
+    from dataclasses import replace
+
+    from tests.test_swarm_policy import _moving_scene, _relabelled
+
+    env = _moving_scene(scenario, n_agents)
+    base = env.unwrapped
+    states = base.state()
+    scene = replace(base.scenario, states=states)
+    config = base.shield_config
+
+    def features_of(s):
+        task = SwarmTask.from_scenario(s, config.safe_distance, config.a_max, prior="orca_pd", config=config)
+        return robot_features(s.states, task)
+
+    features, prior, gate = features_of(scene)
+    perm = np.random.default_rng(0).permutation(base.n)
+    f2, p2, g2 = features_of(_relabelled(scene, perm))
+    np.testing.assert_allclose(f2, features[perm], atol=1e-5)
+    np.testing.assert_allclose(p2, prior[perm], atol=1e-7)
+    np.testing.assert_array_equal(g2, gate[perm])

@@ -76,7 +76,8 @@ def test_residual_is_bounded_and_off_in_formation():
     assert (np.hypot(*u.T) <= 1.0 + 1e-12).all()  # never beyond the action bound's norm
     np.testing.assert_allclose(u[0], [0.8, -0.5])
     np.testing.assert_array_equal(u[2], prior[2])  # gate 0: exactly PD
-    # at the formation every gate is 0: the learned policy's command is PD's, so the rest point is PD's
+    # at the formation every gate is 0: the learned policy's command is the prior's, which at rest in the
+    # formation is PD's (zero), so the rest point is PD's
     env = safe_swarm_env.parallel_env()
     env.reset(seed=0)
     goals = np.column_stack([env.scenario.goals, np.zeros((env.n, 2))])
@@ -85,21 +86,24 @@ def test_residual_is_bounded_and_off_in_formation():
     np.testing.assert_allclose(np.stack(list(learned.values())), np.stack(list(pd.values())), atol=1e-12)
 
 
-def test_shipped_checkpoint_is_small_and_a_bounded_residual_on_pd():
+def test_shipped_checkpoint_is_small_and_a_bounded_residual_on_the_orca_pd_prior():
     path = shipped_checkpoint()
     assert path.is_file() and path.stat().st_size < 1_000_000
     env = safe_swarm_env.parallel_env(scenario="antipodal", n_agents=8)  # an 8-robot env the old (67,) model refused
     policy = make_policy("learned", env)
-    assert isinstance(policy, SwarmPolicy) and getattr(policy.model, META_KEY)["prior"] == "pd"
+    assert isinstance(policy, SwarmPolicy) and getattr(policy.model, META_KEY)["prior"] == "orca_pd"
     observations, _ = env.reset(seed=3)
     for _ in range(20):
         learned = np.stack(list(policy(observations).values()))
         pd = np.stack(list(make_policy("pd", env)(observations).values()))
-        features, prior, gate = robot_features(env.state(), policy.task())
-        np.testing.assert_allclose(prior, pd, atol=1e-12)  # the prior is make_policy("pd", env)
+        task = policy.task()
+        features, prior, gate = robot_features(env.state(), task)  # the same state: the prior does not advance
+        assert task.planner is not None and not task.planner.handed_over
+        np.testing.assert_allclose(prior, task.planner.planner(env.state()), atol=1e-12)  # ORCA before a stall
+        np.testing.assert_allclose(features[:, feature_names(planner=True).index("pd_cmd_x")], pd[:, 0], atol=1e-6)
         raw, _ = policy.model.predict(features, deterministic=True)
-        expected = residual_command(pd, gate, raw, policy.residual_scale, policy.bound)
-        np.testing.assert_allclose(learned, expected, atol=1e-12)  # PD + scale * gate * clip(action), norm-bounded
+        expected = residual_command(prior, gate, raw, policy.residual_scale, policy.bound)
+        np.testing.assert_allclose(learned, expected, atol=1e-12)  # prior + scale * gate * clip(action), bounded
         assert (np.hypot(*learned.T) <= policy.bound + 1e-9).all()
         observations, *_ = env.step(dict(zip(observations, learned, strict=True)))
 
