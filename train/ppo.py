@@ -77,6 +77,8 @@ class Args:
     """Swarm-feature runs: subtracted from the team reward every step until the episode ends."""
     cost_penalty: float = 0.0
     """Swarm-feature runs: subtracted per step from robot i's reward while it is in a violation (safe-RL penalty)."""
+    zero_init_residual: bool = True
+    """Start the policy's mean action at exactly 0 (action layer zeroed): the untrained policy is its prior."""
     net_arch: tuple[int, ...] = (64, 64)
     """Hidden layers of the policy and value networks."""
     time_budget_s: float = 0.0
@@ -320,6 +322,12 @@ def train(args: Args) -> dict:
             max_steps=args.max_steps,
         )
     model = build_model(args, vec_env, tensorboard_log=str(run_dir))
+    if args.zero_init_residual:
+        import torch
+
+        with torch.no_grad():  # mean action 0 everywhere: PPO starts from the prior, not a random residual
+            model.policy.action_net.weight.zero_()
+            model.policy.action_net.bias.zero_()
     if args.init_from:
         from agents.learned import load_model
 
