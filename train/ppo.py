@@ -1,8 +1,9 @@
 """PPO with parameter sharing behind the cascaded shield: one policy, every robot a VecEnv entry.
 
 CleanRL-style single entry. ``--swarms NAME[:N] ...`` trains the swarm-feature policy that ships as
-``agents/checkpoints/swarm_ppo.zip`` (a bounded residual on PD over ``agents.features``, any swarm
-size; the README's "A learned nominal policy" gives the exact command: 810 s, seed 1). Without
+``agents/checkpoints/swarm_ppo.zip`` (a bounded residual over ``agents.features`` on the ORCA->PD prior
+of ``agents.prior``, ``--swarm-prior orca_pd``, or on PD, ``--swarm-prior pd``; any swarm size; the
+README's "A learned nominal policy" gives the exact command: 840 s, seed 2). Without
 ``--swarms`` it trains the legacy policy on the env's observation of one scenario, a residual on a
 hand-written prior: PD (15) plus a pass-on-the-right deadlock breaker (``--prior pd`` for PD alone,
 ``--prior none`` from scratch); see ``agents.learned`` and ``train.vec_env``.
