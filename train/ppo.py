@@ -1,8 +1,9 @@
 """PPO with parameter sharing behind the cascaded shield: one policy, every robot a VecEnv entry.
 
 CleanRL-style single entry. ``--swarms NAME[:N] ...`` trains the swarm-feature policy that ships as
-``agents/checkpoints/swarm_ppo.zip`` (a bounded residual on PD over ``agents.features``, any swarm
-size; the README's "A learned nominal policy" gives the exact command: 810 s, seed 1). Without
+``agents/checkpoints/swarm_ppo.zip`` (a bounded residual over ``agents.features`` on the ORCA->PD prior
+of ``agents.prior``, ``--swarm-prior orca_pd``, or on PD, ``--swarm-prior pd``; any swarm size; the
+README's "A learned nominal policy" gives the exact command: 840 s, seed 2). Without
 ``--swarms`` it trains the legacy policy on the env's observation of one scenario, a residual on a
 hand-written prior: PD (15) plus a pass-on-the-right deadlock breaker (``--prior pd`` for PD alone,
 ``--prior none`` from scratch); see ``agents.learned`` and ``train.vec_env``.
@@ -71,10 +72,14 @@ class Args:
     swarms: tuple[str, ...] = ()
     """Train the swarm-feature policy (``agents.features``, any N) on these swarms, ``NAME`` or ``NAME:N``
     each (one parallel env per swarm); empty = the env-observation policy on ``scenario`` (67 for billiard)."""
+    swarm_prior: str = "orca_pd"
+    """Swarm-feature runs: the prior of the residual, "orca_pd" (ORCA handing over to PD, agents.prior) or "pd"."""
     time_penalty: float = 0.0
     """Swarm-feature runs: subtracted from the team reward every step until the episode ends."""
     cost_penalty: float = 0.0
     """Swarm-feature runs: subtracted per step from robot i's reward while it is in a violation (safe-RL penalty)."""
+    zero_init_residual: bool = True
+    """Start the policy's mean action at exactly 0 (action layer zeroed): the untrained policy is its prior."""
     net_arch: tuple[int, ...] = (64, 64)
     """Hidden layers of the policy and value networks."""
     time_budget_s: float = 0.0
@@ -256,11 +261,11 @@ def build_model(args: Args, vec_env, tensorboard_log: str | None):
     )
     if args.swarms:
         from agents.features import K_OBSTACLES, K_ROBOTS
-        from agents.learned import SWARM_FEATURES
+        from agents.learned import SWARM_FEATURES, SWARM_PLANNER_FEATURES
 
         meta = {
-            "features": SWARM_FEATURES,
-            "prior": "pd",
+            "features": SWARM_PLANNER_FEATURES if args.swarm_prior == "orca_pd" else SWARM_FEATURES,
+            "prior": args.swarm_prior,
             "residual_scale": args.residual_scale,
             "gate": True,
             "k_robots": K_ROBOTS,
@@ -305,6 +310,7 @@ def train(args: Args) -> dict:
             residual_scale=args.residual_scale,
             time_penalty=args.time_penalty,
             cost_penalty=args.cost_penalty,
+            prior=args.swarm_prior,
         )
     else:
         vec_env = ResidualVecEnv(
@@ -317,6 +323,12 @@ def train(args: Args) -> dict:
             max_steps=args.max_steps,
         )
     model = build_model(args, vec_env, tensorboard_log=str(run_dir))
+    if args.zero_init_residual:
+        import torch
+
+        with torch.no_grad():  # mean action 0 everywhere: PPO starts from the prior, not a random residual
+            model.policy.action_net.weight.zero_()
+            model.policy.action_net.bias.zero_()
     if args.init_from:
         from agents.learned import load_model
 
