@@ -242,7 +242,8 @@ class CascadedCBFShield:
         t_qp2 = time.perf_counter()
         info = self._info(rows, p.u, p.u_unshielded, p.qp1_status, p.qp1_slack, p.qp2_status, p.qp2_slack)
         info.update(self._layer_outputs(u_nominal, p.u_qp1, p.u_fl, p.u, (t0, t_rows, p.t_qp1, p.t_fl, t_qp2)))
-        info.update(p.extra)
+        if p.extra:
+            info.update(p.extra)
         return p.u, info
 
     def filter_unicycle(self, states, u_reference, obstacles=None) -> tuple[np.ndarray, dict]:

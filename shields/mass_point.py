@@ -186,6 +186,8 @@ class MassPointQP:
         result = self.qp.solve(problem.cons, problem.reference, problem.lo, problem.hi, problem.start)
         if result.x is None:
             return QPResult(u_nominal, "failed", result.max_slack)
+        if problem.states is None:  # x is already the Cartesian acceleration
+            return result
         return QPResult(problem.world(result.x), result.status, result.max_slack)
 
 

@@ -138,14 +138,15 @@ class CBFQP:
         n, m = reference.shape[0], cons.c.shape[0]
         solver = choose_solver(self.solver, m, 2 * n)
         w, r, lb, ub = weights.ravel(), reference.ravel(), lo.ravel(), hi.ravel()
-        rungs = ((None, "optimal"), (self.relax_penalty, "relaxed"))
         if solver == "daqp":
             x = daqp_remembered(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lb, ub, n, memory, keys)
             if x is not None:
                 return QPResult(x.reshape(n, 2), "optimal", 0.0)
-            rungs = rungs[1:]
-        elif memory is not None:
-            memory.clear()
+            rungs = ((self.relax_penalty, "relaxed"),)
+        else:
+            rungs = ((None, "optimal"), (self.relax_penalty, "relaxed"))
+            if memory is not None:
+                memory.clear()
         A = cons.dense(n_robots=n)  # (M, 2N)
         for penalty, status in rungs:
             x = solve_matrix(A, cons.c, w, r, lb, ub, solver, penalty)
