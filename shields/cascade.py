@@ -15,6 +15,7 @@ from .linearization import feedback_linearize
 from .mass_point import MassPointQP
 from .neighbours import interaction_reach, shield_rows
 from .passes import Pass
+from .qp import REMEMBER_FROM_ROWS, row_keys
 from .sampled import class_k_term, parameters
 from .unicycle import UnicycleQP, clip_to_limits, input_bounds
 
@@ -74,6 +75,7 @@ class Centralized:
         self.config = config
         self.qp1 = MassPointQP(config, warm_start) if config.mode == "cascaded" else None
         self.qp2 = UnicycleQP(config, warm_start)
+        self.remember = self.qp2.qp.memory is not None
 
     def reset(self) -> None:
         if self.qp1 is not None:
@@ -82,14 +84,16 @@ class Centralized:
 
     def solve(self, states, u_nominal, rows, alpha_h, bounds) -> Pass:
         cfg = self.config
+        # the rows' identity across calls, for both layers' memories (``qp.row_keys``; the layers skip it below)
+        keys = row_keys(rows.i, rows.j, states.shape[0]) if self.remember and len(rows) >= REMEMBER_FROM_ROWS else None
         u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
         if self.qp1 is not None:
-            qp1 = self.qp1.solve(rows, states, u_nominal, alpha_h)
+            qp1 = self.qp1.solve(rows, states, u_nominal, alpha_h, keys)
             u_qp1, qp1_status, qp1_slack = qp1.x, qp1.status, qp1.max_slack
         t_qp1 = time.perf_counter()
         u_fl = feedback_linearize(states, u_qp1, cfg)
         t_fl = time.perf_counter()
-        qp2 = self.qp2.solve(rows, states, u_fl, alpha_h, bounds)
+        qp2 = self.qp2.solve(rows, states, u_fl, alpha_h, bounds, keys)
         # intervention is measured against what the unshielded robot would do: FL of the nominal,
         # saturated by its own actuators, so plain limit clipping does not count as the shield acting
         same = u_qp1 is u_nominal or (u_qp1 == u_nominal).all()
@@ -156,7 +160,7 @@ class CascadedCBFShield:
         """
         states, u_nominal, obstacles = self._validate(states, u_nominal, "u_nominal", obstacles)
         t0 = time.perf_counter()
-        rows = self._rows(states, obstacles)
+        rows = shield_rows(states, obstacles, self.config)
         return self._cascade(states, u_nominal, rows, t0)
 
     def filter_batch(self, states, u_nominal, obstacles=None) -> tuple[np.ndarray, dict]:

@@ -180,10 +180,11 @@ class MassPointQP:
     def reset(self) -> None:
         self.qp.reset()
 
-    def solve(self, rows: BarrierRows, states, u_nominal, alpha_values) -> QPResult:
-        """QP1 on ``rows`` for the nominal (N, 2); ``alpha_values`` as in ``mass_point_problem``."""
+    def solve(self, rows: BarrierRows, states, u_nominal, alpha_values, keys=None) -> QPResult:
+        """QP1 on ``rows`` for the nominal (N, 2); ``alpha_values`` as in ``mass_point_problem``; ``keys``: the
+        rows' ``qp.row_keys`` when the caller has them."""
         problem = mass_point_problem(rows, u_nominal, self.config, states, alpha_values)
-        result = self.qp.solve(problem.cons, problem.reference, problem.lo, problem.hi, problem.start)
+        result = self.qp.solve(problem.cons, problem.reference, problem.lo, problem.hi, problem.start, keys)
         if result.x is None:
             return QPResult(u_nominal, "failed", result.max_slack)
         if problem.states is None:  # x is already the Cartesian acceleration

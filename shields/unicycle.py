@@ -59,11 +59,12 @@ class UnicycleQP:
     def reset(self) -> None:
         self.qp.reset()
 
-    def solve(self, rows: BarrierRows, states, u_reference, alpha_values, bounds) -> QPResult:
+    def solve(self, rows: BarrierRows, states, u_reference, alpha_values, bounds, keys=None) -> QPResult:
         """QP2 on ``rows`` for the reference [a, omega] (N, 2); ``alpha_values`` (M,): each row's input-free term
-        besides the drift (the sampled-data term of ``shields.sampled``); ``bounds``: ``input_bounds``."""
+        besides the drift (the sampled-data term of ``shields.sampled``); ``bounds``: ``input_bounds``; ``keys``:
+        the rows' ``qp.row_keys`` when the caller has them."""
         lo, hi = bounds
-        result = self.qp.solve(unicycle_constraints(rows, states, alpha_values), u_reference, lo, hi)
+        result = self.qp.solve(unicycle_constraints(rows, states, alpha_values), u_reference, lo, hi, None, keys)
         if result.x is None:
             return QPResult(braking_input(states, self.config, bounds), "failed", result.max_slack)
         return result

@@ -8,7 +8,7 @@ acceptance test.
 """
 
 from .backends import FEASIBILITY_TOL, LARGE_SOLVER, backend_solve, choose_solver
-from .layer import CBFQP, DENSE_ROWS_BELOW, QPResult, redundant, solve_cbf_qp
+from .layer import CBFQP, DENSE_ROWS_BELOW, REMEMBER_FROM_ROWS, QPResult, redundant, solve_cbf_qp
 from .memory import ActiveSetMemory, row_keys
 from .relaxed import relaxed_newton
 
@@ -17,6 +17,7 @@ __all__ = [
     "DENSE_ROWS_BELOW",
     "FEASIBILITY_TOL",
     "LARGE_SOLVER",
+    "REMEMBER_FROM_ROWS",
     "ActiveSetMemory",
     "QPResult",
     "backend_solve",

@@ -110,11 +110,13 @@ class CBFQP:
         return w
 
     def solve(
-        self, cons: PairConstraints, reference: np.ndarray, lo: np.ndarray, hi: np.ndarray, start=None
+        self, cons: PairConstraints, reference: np.ndarray, lo: np.ndarray, hi: np.ndarray, start=None, keys=None
     ) -> QPResult:
         """The ladder on rows ``cons`` with reference, lo, hi (N, 2) (infinite bounds allowed); see the module.
 
         ``start``: the reference clipped into the box when the caller has it (an unbounded QP1: the reference).
+        ``keys``: ``row_keys`` of the rows when the caller has them (the cascade's two layers share their rows'
+        pairs, so it computes them once); else computed here when the memory needs them.
         """
         n, m = reference.shape[0], cons.c.shape[0]
         if start is None:
@@ -122,8 +124,11 @@ class CBFQP:
         if m == 0 or not any_violated(cons.i, cons.j, cons.a, cons.b, cons.c, start):
             return QPResult(start, "optimal", 0.0)
         memory = self.memory if m >= REMEMBER_FROM_ROWS else None
-        keys = None if memory is None else row_keys(cons.i, cons.j, n)
-        weights = self.weights(n)
+        if memory is not None and keys is None:
+            keys = row_keys(cons.i, cons.j, n)
+        weights = self._weights.get(n)
+        if weights is None:
+            weights = self.weights(n)
         if m < DENSE_ROWS_BELOW or dense_when_warm(memory, m, n):
             return self._dense(cons, weights, reference, lo, hi, memory, keys)
         if self.cull and m >= CULL_FROM_ROWS:  # generation checks every row each round: drop those that cannot bind
@@ -136,7 +141,7 @@ class CBFQP:
     def _dense(self, cons, weights, reference, lo, hi, memory, keys) -> QPResult:
         """Every row at once: the certificate and warm daqp (or the configured dense backend), then relaxed."""
         n, m = reference.shape[0], cons.c.shape[0]
-        solver = choose_solver(self.solver, m, 2 * n)
+        solver = self.solver if self.solver != "auto" else choose_solver("auto", m, 2 * n)
         w, r, lb, ub = weights.ravel(), reference.ravel(), lo.ravel(), hi.ravel()
         if solver == "daqp":
             x = daqp_remembered(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lb, ub, n, memory, keys)
