@@ -341,7 +341,7 @@ def test_filter_unicycle_rejects_bad_reference(config):
 # --- batched swarms --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("mode", ["cascaded", "fl_qp2"])
+@pytest.mark.parametrize("mode", ["cascaded", "fl_qp2", "decentralized"])
 @pytest.mark.parametrize("obstacle_layout", ["none", "shared", "per_swarm"])
 def test_filter_batch_equals_one_filter_per_swarm(rng, mode, obstacle_layout):
     shield = CascadedCBFShield(ShieldConfig(mode=mode))
