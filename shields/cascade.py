@@ -160,7 +160,7 @@ class CascadedCBFShield:
         """
         states, u_nominal, obstacles = self._validate(states, u_nominal, "u_nominal", obstacles)
         t0 = time.perf_counter()
-        rows = shield_rows(states, obstacles, self.config)
+        rows = self._rows(states, obstacles)
         return self._cascade(states, u_nominal, rows, t0)
 
     def filter_batch(self, states, u_nominal, obstacles=None) -> tuple[np.ndarray, dict]:

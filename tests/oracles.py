@@ -8,7 +8,7 @@ import itertools
 
 import numpy as np
 
-from shields.barriers import _EPS_DISTANCE, _FALLBACK_NORMAL, BarrierRows, PairConstraints, _stack_rows
+from shields.barriers import _EPS_DISTANCE, _FALLBACK_NORMAL, BarrierRows, _stack_rows
 
 
 def relative(dp):
@@ -262,9 +262,6 @@ def unicycle_step(states, inputs, dt, disturbance=None):
     move = np.exp(1j * phi) * (v * dt * e1 + a * dt**2 * e2)
     new_phi = (phi + omega * dt + np.pi) % (2 * np.pi) - np.pi
     return np.stack([x + move.real + drift_xy[:, 0], y + move.imag + drift_xy[:, 1], v + a * dt, new_phi], axis=1)
-
-
-__all__ = ["PairConstraints"]
 
 
 def full_qp(weights, reference, cons, lb, ub, solver, relax_penalty=1e6):

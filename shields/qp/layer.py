@@ -126,9 +126,7 @@ class CBFQP:
         memory = self.memory if m >= REMEMBER_FROM_ROWS else None
         if memory is not None and keys is None:
             keys = row_keys(cons.i, cons.j, n)
-        weights = self._weights.get(n)
-        if weights is None:
-            weights = self.weights(n)
+        weights = self.weights(n)
         if m < DENSE_ROWS_BELOW or dense_when_warm(memory, m, n):
             return self._dense(cons, weights, reference, lo, hi, memory, keys)
         if self.cull and m >= CULL_FROM_ROWS:  # generation checks every row each round: drop those that cannot bind
