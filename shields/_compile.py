@@ -14,9 +14,15 @@ from collections.abc import Callable
 import numba
 
 
-def jit(function):
-    """``function`` compiled by numba in nopython mode, cached on disk, releasing the GIL."""
-    return numba.njit(cache=True, nogil=True)(function)
+def jit(function=None, *, fastmath: bool = False):
+    """``function`` compiled by numba in nopython mode, cached on disk, releasing the GIL.
+
+    ``fastmath``: let the compiler reorder floating-point sums (vectorised reductions; the results differ by
+    rounding only), for a kernel whose inner loops are long dot products.
+    """
+    if function is None:
+        return lambda f: jit(f, fastmath=fastmath)
+    return numba.njit(cache=True, nogil=True, fastmath=fastmath)(function)
 
 
 _WARM_UPS: list[Callable[[], None]] = []

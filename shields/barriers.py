@@ -290,6 +290,45 @@ def pair_residual(i, j, a, b, c, u):
 
 
 @jit
+def pair_transpose(i, j, a, b, y, k):
+    """A^T y (K, 2) for one value y (M,) per row, A the rows' matrix over K robots (``PairConstraints.dense``)."""
+    out = np.zeros((k, 2))
+    for r in range(i.shape[0]):
+        p, q = i[r], j[r]
+        out[p, 0] += a[r, 0] * y[r]
+        out[p, 1] += a[r, 1] * y[r]
+        if q >= 0:
+            out[q, 0] += b[r, 0] * y[r]
+            out[q, 1] += b[r, 1] * y[r]
+    return out
+
+
+@jit
+def pair_normal(i, j, a, b, d, diagonal):
+    """diag(diagonal) + A^T diag(d) A, dense (2K, 2K); only the lower triangle is written (Cholesky reads it)."""
+    n = diagonal.shape[0]
+    out = np.zeros((n, n))
+    for k in range(n):
+        out[k, k] = diagonal[k]
+    cols = np.empty(4, dtype=np.int64)
+    vals = np.empty(4)
+    for r in range(i.shape[0]):
+        p, q = i[r], j[r]
+        cols[0], cols[1] = 2 * p, 2 * p + 1
+        vals[0], vals[1] = a[r, 0], a[r, 1]
+        count = 2
+        if q >= 0:
+            cols[2], cols[3] = 2 * q, 2 * q + 1
+            vals[2], vals[3] = b[r, 0], b[r, 1]
+            count = 4
+        for u in range(count):
+            for v in range(count):
+                if cols[u] >= cols[v]:
+                    out[cols[u], cols[v]] += d[r] * vals[u] * vals[v]
+    return out
+
+
+@jit
 def any_violated(i, j, a, b, c, u):
     """Whether some row is negative at u (N, 2), stopping at the first violated one."""
     for r in range(i.shape[0]):
@@ -429,4 +468,6 @@ def _warm_up() -> None:
     u = np.ones((2, 2))
     cons.residual(u)
     any_violated(cons.i, cons.j, cons.a, cons.b, cons.c, u)
+    pair_transpose(cons.i, cons.j, cons.a, cons.b, cons.c, 2)
+    pair_normal(cons.i, cons.j, cons.a, cons.b, cons.c, np.ones(4))
     cons.dense(n_robots=2)

@@ -339,3 +339,43 @@ def test_row_range_is_the_rows_extremes_over_the_box():
                 uq = np.where(cq, hi[q], lo[q]) if q >= 0 else np.zeros(2)
                 values.append(cons.c[r] + cons.a[r] @ up + (cons.b[r] @ uq if q >= 0 else 0.0))
         assert low[r] == pytest.approx(min(values), abs=1e-12) and high[r] == pytest.approx(max(values), abs=1e-12)
+
+
+def test_row_products_and_the_relaxed_rungs_linear_algebra_match_numpy():
+    """The kernels of the relaxed rung's interior-point and Newton solvers against dense numpy:
+    ``pair_transpose`` (A^T y), ``pair_normal`` (diag + A^T D A, lower triangle), the compiled Cholesky and its
+    solve, and the box QP's active-set method against daqp (where it reports convergence)."""
+    import daqp
+
+    from shields.barriers import pair_normal, pair_transpose
+    from shields.qp.interior import cholesky, cholesky_solve
+    from shields.qp.relaxed import _box_active_set
+
+    rng = np.random.default_rng(10)
+    n = 30
+    cons = _random_pair_rows(rng, 300, n)
+    A = cons.dense(n_robots=n)
+    y, d, diagonal = rng.normal(size=300), rng.uniform(0.1, 5.0, 300), rng.uniform(0.5, 2.0, 2 * n)
+    np.testing.assert_allclose(pair_transpose(cons.i, cons.j, cons.a, cons.b, y, n).ravel(), A.T @ y, rtol=1e-12)
+    normal = np.diag(diagonal) + A.T @ (d[:, None] * A)
+    lower = pair_normal(cons.i, cons.j, cons.a, cons.b, d, diagonal)
+    np.testing.assert_allclose(np.tril(lower), np.tril(normal), rtol=1e-12, atol=1e-12)
+    assert not np.triu(lower, 1).any()  # only the lower triangle is written
+    factor = lower.copy()
+    assert cholesky(factor)
+    np.testing.assert_allclose(np.tril(factor), np.linalg.cholesky(normal), rtol=1e-9, atol=1e-12)
+    rhs = rng.normal(size=2 * n)
+    np.testing.assert_allclose(cholesky_solve(factor, rhs), np.linalg.solve(normal, rhs), rtol=1e-8)
+    assert not cholesky(-np.eye(3))  # not positive definite: reported, not a NaN factor
+    converged = 0
+    for _ in range(20):
+        f = rng.normal(0.0, 20.0, 2 * n)
+        lo, hi = -rng.uniform(0.1, 2.0, 2 * n), rng.uniform(0.1, 2.0, 2 * n)
+        x, ok = _box_active_set(lower, f, lo, hi, np.zeros(2 * n), 30)
+        if not ok:
+            continue
+        converged += 1
+        expected, _, flag, _ = daqp.solve(normal, f, np.zeros((0, 2 * n)), hi, lo, np.zeros(2 * n, dtype=np.intc))
+        assert flag > 0
+        np.testing.assert_allclose(x, expected, atol=1e-8)
+    assert converged >= 5  # 7 of these 20 within 30 iterations; the others cycle and go to daqp in the shield

@@ -719,26 +719,29 @@ def test_unsafe_tight_grid_relaxes_instead_of_braking():
 
 
 def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
-    """Both solvers of the generic path's relaxed rung, ``qp.relaxed_newton`` (over the inputs only) and
-    ``relaxed.relaxed_generation`` (constraint generation over the slack QP, sparse backend), give the optimum
-    of the relaxed QP with one slack per row, solved by quadprog (else clarabel), on infeasible QP1s and QP2s."""
+    """The three solvers of the generic path's relaxed rung, ``qp.relaxed_newton`` (over the inputs only),
+    ``relaxed.relaxed_generation`` (constraint generation over the slack QP, sparse backend) and
+    ``interior.relaxed_interior`` (interior point on the inputs), give the optimum of the relaxed QP with one
+    slack per row, solved by quadprog (else clarabel), on infeasible QP1s (boxed and unbounded) and QP2s."""
     import qpsolvers
 
     from shields import qp
     from shields.barriers import unicycle_constraints
     from shields.mass_point import mass_point_problem
     from shields.qp.backends import solve_matrix
+    from shields.qp.interior import relaxed_interior
     from shields.qp.relaxed import relaxed_generation
 
     solver = "quadprog" if "quadprog" in qpsolvers.available_solvers else "clarabel"
-    config = ShieldConfig(qp1_bounds="reachable")  # its QP1s in the heading frame, with the box
-    shield = CascadedCBFShield(config)
-    for k in range(4):
+    boxed = ShieldConfig(qp1_bounds="reachable")  # its QP1s in the heading frame, with the box
+    shield = CascadedCBFShield(boxed)
+    for k in range(6):
         n = 25
         states = np.column_stack([rng.normal(0.0, 0.02, (n, 2)), rng.uniform(-0.3, 0.3, n), rng.uniform(-3, 3, n)])
         u_nominal = rng.uniform(-3.0, 3.0, (n, 2))
         rows = shield._rows(states, None)
-        if k % 2:
+        config = boxed if k < 4 else dataclasses.replace(boxed, qp1_bounds="none")  # k = 4, 5: no box at all
+        if k % 2 or k >= 4:
             problem = mass_point_problem(rows, u_nominal, config, states)
             cons, ref, lo, hi, w = problem.cons, problem.reference, problem.lo, problem.hi, np.ones((n, 2))
         else:
@@ -750,8 +753,8 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
         theirs = solve_matrix(A, cons.c, w.ravel(), ref.ravel(), lo.ravel(), hi.ravel(), solver, config.relax_penalty)
         assert theirs is not None
 
-        def cost(x, w=w, ref=ref, A=A, c=cons.c):
-            return 0.5 * np.sum(w.ravel() * (x - ref.ravel()) ** 2) + 0.5 * config.relax_penalty * np.sum(
+        def cost(x, w=w, ref=ref, A=A, c=cons.c, rho=config.relax_penalty):
+            return 0.5 * np.sum(w.ravel() * (x - ref.ravel()) ** 2) + 0.5 * rho * np.sum(
                 np.minimum(0.0, A @ x + c) ** 2
             )
 
@@ -762,3 +765,7 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
         assert generated is not None
         assert cost(generated.ravel()) <= cost(theirs) * (1 + 1e-7) + 1e-9
         np.testing.assert_allclose(generated.ravel(), theirs, atol=1e-4)
+        interior = relaxed_interior(cons, w, ref, lo, hi, config.relax_penalty)
+        assert interior is not None and (interior >= lo).all() and (interior <= hi).all()
+        assert cost(interior.ravel()) <= cost(theirs) * (1 + 1e-7) + 1e-9
+        np.testing.assert_allclose(interior.ravel(), theirs, atol=1e-4)

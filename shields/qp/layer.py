@@ -15,9 +15,10 @@ never an M x 2N matrix, until a backend needs one. One call walks:
    restricted QP to warm daqp or, when large (or its remembered active set is), to a sparse backend
    (``backends.choose_solver``). A large QP with a row that fails for every input in the box skips it.
 4. ``"relaxed"``: the QP with one non-negative slack per row and the cost ``rho |s|^2`` (dense for a
-   small QP; for a large one constraint generation over the slack QP through the sparse backend, else
-   finite Newton over the robots' inputs, first when a row fails on the whole box (``qp.relaxed``));
-   always feasible when lo <= hi, and the bounds stay hard.
+   small QP; for a large one an interior-point method on the robots' inputs when many rows start violated,
+   constraint generation over the slack QP through the sparse backend, or finite Newton, first when a row
+   fails on the whole box (``qp.relaxed.relaxed_large``)); always feasible when lo <= hi, and the bounds
+   stay hard.
 5. ``"failed"``: both solves failed (a backend raised, returned nothing or non-finite values). The
    result has no x; the stage applies its own last rung (QP1 passes its reference on, QP2 brakes).
 
@@ -37,7 +38,7 @@ from .backends import FEASIBILITY_TOL, choose_solver, solve_matrix
 from .dense import daqp_remembered
 from .generation import generate
 from .memory import ActiveSetMemory, dense_when_warm, row_keys
-from .relaxed import relaxed_generation, relaxed_newton
+from .relaxed import relaxed_large
 
 DENSE_ROWS_BELOW = 64  # fewer rows than this: the QP is one dense problem with every row (no generation)
 # rows from which a layer keeps its active set for the next call: below, daqp needs a few iterations from
@@ -165,26 +166,24 @@ class CBFQP:
         return QPResult(None, "failed", float("inf"))
 
     def _generated(self, cons, weights, reference, lo, hi, start, memory, keys, hopeless=False) -> QPResult:
-        """Constraint generation from the violated rows (warm from the memory), then relaxed: by generation over
-        the slack QP, else by Newton (first, when ``hopeless``: a row fails on the whole box, so the exact rung
-        is skipped and the slacks dwarf the box)."""
+        """Constraint generation from the violated rows (warm from the memory), then the relaxed rung
+        (``relaxed.relaxed_large``; when ``hopeless``, a row fails on the whole box, the exact rung is skipped)."""
         n = reference.shape[0]
         recalled = None
         if memory is not None:
             recalled = memory.recall(keys, n)
             memory.clear()  # refilled below by an exact daqp solve
+        violated = cons.residual(start) < 0.0
         if not hopeless:
             tol = FEASIBILITY_TOL * (1 + np.abs(cons.c))  # per row, as the acceptance test scales it
-            violated = cons.residual(start) < 0.0
-            u, warm = generate(cons, weights, reference, lo, hi, start, violated, self.solver, tol, recalled)
+            u, warm = generate(cons, weights, reference, lo, hi, start, violated.copy(), self.solver, tol, recalled)
             if u is not None:
                 if memory is not None and warm is not None:
                     memory.store(keys, n, warm.rows, warm.bounds)
                 return QPResult(u, "optimal", 0.0)
-            u = relaxed_generation(cons, weights, reference, lo, hi, self.relax_penalty)
-            if u is not None:
-                return QPResult(u, "relaxed", float(max(0.0, -cons.residual(u).min())))
-        u = relaxed_newton(cons, weights, reference, lo, hi, self.relax_penalty)
+        u = relaxed_large(
+            cons, weights, reference, lo, hi, self.relax_penalty, int(np.count_nonzero(violated)), hopeless
+        )
         if u is not None:
             return QPResult(u, "relaxed", float(max(0.0, -cons.residual(u).min())))
         return QPResult(None, "failed", float("inf"))

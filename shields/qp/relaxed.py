@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..barriers import PairConstraints
+from .._compile import jit, registers_warm_up
+from ..barriers import PairConstraints, pair_normal, pair_residual, pair_transpose
 from .backends import (
     DAQP_ACTIVE_LOWER,
     DAQP_ACTIVE_UPPER,
@@ -21,6 +22,12 @@ from .backends import (
     solve_matrix,
 )
 from .generation import MAX_ROUNDS, components
+from .interior import cholesky, cholesky_solve, relaxed_interior
+
+# rows the clipped reference violates, per variable, from which the relaxed rung starts with the interior-point
+# solver rather than generation over the slack QP (unsafe 200-robot 0.4 m grid: QP1 with 2,595 violated rows for
+# 400 variables, generation 297 ms against 100-110 ms; its QP2 with 331, generation 31 ms against 57-83 ms)
+INTERIOR_FROM_VIOLATED = 1.0
 
 # finite Newton steps of the relaxed rung before it gives up: 5-15 suffice on most relaxed QPs, but the 200 robots
 # of an unsafe 0.4 m grid (about 10,000 violated rows) took 73-129, and a cap of 60 sent them to braking
@@ -31,27 +38,100 @@ NEWTON_DENSE_ROBOTS = 256  # robots in violated rows up to which a Newton step i
 # coincident crowd's H (every pair row violated) at 240 variables took daqp 22-79 ms, piqp 16 ms; at 400,
 # 326 against 45 ms; at 120, 0.9-4.8 against 1.1 ms
 BOX_DENSE_LARGE_FROM = 200
+# active-set iterations of a Newton step's box QP before it goes to daqp or piqp (``_box_qp``): the coincident
+# crowd's took 5; on the 0.4 m grid's pieces the method cycles, and each iteration costs a Cholesky
+BOX_ACTIVE_SET_ITERATIONS = 12
 
 
-def _line_minimum(x, d, w, r, g, delta, penalty: float) -> float:
+@jit
+def _line_minimum(x, d, w, r, g, delta, penalty):
     """argmin over t in [0, 1] of f(x + t d), f(x) = 1/2 (x - r)^T W (x - r) + rho/2 sum min(0, g_m)^2 along the
     line (g = A x + c, delta = A d). f' is piecewise linear and nondecreasing: Newton steps on it, each exact on
     the piece it starts from, kept inside a shrinking bracket (bisection when a step leaves it)."""
-    base, curve = float(d @ (w * (x - r))), float(d @ (w * d))
+    base, curve = 0.0, 0.0
+    for k in range(x.shape[0]):
+        base += d[k] * w[k] * (x[k] - r[k])
+        curve += d[k] * w[k] * d[k]
     lo, hi, t = 0.0, 1.0, 1.0
     for _ in range(60):
-        on = (g + t * delta) < 0.0  # rows violated at t
-        gd, dd = g[on] @ delta[on], delta[on] @ delta[on]
-        slope = base + t * curve + penalty * float(gd + t * dd)
+        gd, dd = 0.0, 0.0
+        for m in range(g.shape[0]):
+            if g[m] + t * delta[m] < 0.0:  # rows violated at t
+                gd += g[m] * delta[m]
+                dd += delta[m] * delta[m]
+        slope = base + t * curve + penalty * (gd + t * dd)
         if t == 1.0 and slope <= 0.0:
             return 1.0
-        lo, hi = (t, hi) if slope < 0.0 else (lo, t)
-        second = curve + penalty * float(dd)
+        if slope < 0.0:
+            lo = t
+        else:
+            hi = t
+        second = curve + penalty * dd
         root = t - slope / second if second > 0 else 0.5 * (lo + hi)
         if abs(root - t) <= 1e-15 * (1.0 + t) or hi - lo <= 1e-15:
-            return float(np.clip(root, lo, hi))
+            return min(max(root, lo), hi)
         t = root if lo < root < hi else 0.5 * (lo + hi)
     return lo
+
+
+@jit
+def _box_active_set(lower, f, lo, hi, start, iterations):
+    """min 1/2 x^T H x + f^T x  s.t.  lo <= x <= hi, H positive definite given by its ``lower`` triangle, by the
+    primal-dual active-set method (Hintermueller, Ito and Kunisch 2002): with the bounds held fixed, solve for
+    the free inputs (a Cholesky of their block), then take as active the bounds x - mu crosses, mu = H x + f
+    (the bounds' multiplier). When the sets repeat, x is the exact optimum. ``start``: the bounds it starts
+    holding. Returns (x, converged)."""
+    n = f.shape[0]
+    state = np.zeros(n, dtype=np.int8)  # -1 at lo, +1 at hi, 0 free
+    for k in range(n):
+        if start[k] <= lo[k]:
+            state[k] = -1
+        elif start[k] >= hi[k]:
+            state[k] = 1
+    x = np.empty(n)
+    mu = np.empty(n)
+    for _ in range(iterations):
+        free = np.flatnonzero(state == 0)
+        for k in range(n):
+            if state[k] < 0:
+                x[k] = lo[k]
+            elif state[k] > 0:
+                x[k] = hi[k]
+            else:
+                x[k] = 0.0
+        # the free block's system H_FF x_F = -(f_F + H_FA x_A)
+        rhs = np.empty(free.shape[0])
+        block = np.empty((free.shape[0], free.shape[0]))
+        for u in range(free.shape[0]):
+            p = free[u]
+            v = -f[p]
+            for q in range(n):
+                if state[q] != 0:
+                    v -= (lower[p, q] if p >= q else lower[q, p]) * x[q]
+            rhs[u] = v
+            for t in range(u + 1):
+                block[u, t] = lower[p, free[t]]
+        if free.shape[0]:
+            if not cholesky(block):
+                return x, False
+            y = cholesky_solve(block, rhs)
+            for u in range(free.shape[0]):
+                x[free[u]] = y[u]
+        changed = False
+        for p in range(n):
+            v = f[p]
+            for q in range(n):
+                v += (lower[p, q] if p >= q else lower[q, p]) * x[q]
+            mu[p] = v
+        for p in range(n):
+            y = x[p] - mu[p] if state[p] != 0 else x[p]
+            new = -1 if y < lo[p] else (1 if y > hi[p] else 0)
+            if new != state[p]:
+                state[p] = new
+                changed = True
+        if not changed:
+            return x, True
+    return x, False
 
 
 def _box_qp(H, f, lo, hi, start) -> np.ndarray | None:
@@ -86,11 +166,10 @@ def relaxed_newton(cons: PairConstraints, weights, reference, lb, ub, penalty: f
     Returns u (N, 2), or None when it does not converge or daqp fails.
     """
     n = reference.shape[0]
-    m = cons.c.shape[0]
     w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
     x = np.minimum(np.maximum(r, lo), hi)
-    A = cons.sparse(np.arange(m), np.arange(n), n).tocsr()  # (M, 2N)
-    g = A @ x + cons.c
+    zero = np.zeros(cons.c.shape[0])
+    g = cons.residual(x.reshape(n, 2))
     violated = g < 0.0
     for _ in range(NEWTON_ITERATIONS):
         rows = np.flatnonzero(violated)
@@ -102,33 +181,41 @@ def relaxed_newton(cons: PairConstraints, weights, reference, lb, ub, penalty: f
             groups = [robots] if robots.shape[0] <= NEWTON_DENSE_ROBOTS else [
                 robots[label[robots] == k] for k in np.unique(label[robots])
             ]  # fmt: skip
-            AV = A[rows]
             for group in groups:
-                cols = (2 * group[:, None] + np.arange(2)).ravel()
-                sub = AV[:, cols]
-                keep = np.flatnonzero(sub.getnnz(axis=1))
-                sub = sub[keep]
-                H = (penalty * (sub.T @ sub)).toarray()
-                H[np.diag_indices_from(H)] += w[cols]
-                f = penalty * (sub.T @ cons.c[rows[keep]]) - w[cols] * r[cols]
-                # columns outside the group enter a kept row only through another group's robots: none, as
-                # groups are whole clusters of V's rows (or all of V's robots at once)
-                y = _box_qp(H, f, lo[cols], hi[cols], x[cols])
+                # a group is whole clusters of V's rows (or all of V's robots): its rows are those of its robots
+                mine = rows if len(groups) == 1 else rows[label[i] == label[group[0]]]
+                y = _newton_target(cons.take(mine), group, n, w, r, lo, hi, x, penalty)
                 if y is None:
                     return None
-                target[cols] = y
+                target[(2 * group[:, None] + np.arange(2)).ravel()] = y
         d = target - x
         if np.abs(d).max(initial=0.0) <= NEWTON_STEP_TOL * (1.0 + np.abs(x).max(initial=0.0)):
             return x.reshape(n, 2)  # the piece's minimiser is where we stand (to rounding): f's minimiser
-        delta = A @ d
+        delta = pair_residual(cons.i, cons.j, cons.a, cons.b, zero, d.reshape(n, 2))
         t = _line_minimum(x, d, w, r, g, delta, penalty)
         x = np.minimum(np.maximum(x + t * d, lo), hi)
-        g = A @ x + cons.c
+        g = cons.residual(x.reshape(n, 2))
         now = g < 0.0
         if t == 1.0 and np.array_equal(now, violated):
             return x.reshape(n, 2)
         violated = now
     return None
+
+
+def _newton_target(rows: PairConstraints, group, n, w, r, lo, hi, x, penalty):
+    """The minimiser over the box of f's quadratic piece on the violated ``rows`` for the robots of ``group``:
+    H = W + rho A_V^T A_V, f = rho A_V^T c_V - W r (flat, 2 per robot), or None when the box QP fails."""
+    position = np.full(n, -1)
+    position[group] = np.arange(group.shape[0])
+    i, j = position[rows.i], np.where(rows.j >= 0, position[np.maximum(rows.j, 0)], -1)
+    cols = (2 * group[:, None] + np.arange(2)).ravel()
+    lower = pair_normal(i, j, rows.a, rows.b, np.full(rows.c.shape[0], penalty), w[cols])
+    f = penalty * pair_transpose(i, j, rows.a, rows.b, rows.c, group.shape[0]).ravel() - w[cols] * r[cols]
+    y, converged = _box_active_set(lower, f, lo[cols], hi[cols], x[cols], BOX_ACTIVE_SET_ITERATIONS)
+    if converged and np.isfinite(y).all():
+        return np.minimum(np.maximum(y, lo[cols]), hi[cols])
+    H = lower + np.tril(lower, -1).T  # the backends read the whole matrix
+    return _box_qp(H, f, lo[cols], hi[cols], x[cols])
 
 
 def relaxed_generation(cons: PairConstraints, weights, reference, lb, ub, penalty: float) -> np.ndarray | None:
@@ -157,3 +244,33 @@ def relaxed_generation(cons: PairConstraints, weights, reference, lb, ub, penalt
             return x.reshape(n, 2)
         chosen |= fresh
     return None
+
+
+def relaxed_large(cons: PairConstraints, weights, reference, lb, ub, penalty: float, violated: int, hopeless: bool):
+    """The relaxed rung of a large QP: its optimum u (N, 2) by the first of its solvers that succeeds, or None.
+
+    The order, by measurement (issue 14's unsafe crowds): when a row fails on the whole box (``hopeless``: a
+    coincident crowd, slacks a million times the box) finite Newton (one step there), then the interior-point
+    solver; when the clipped reference violates ``violated`` >= ``INTERIOR_FROM_VIOLATED`` rows per variable, the
+    interior-point solver (every row at once), then generation over the slack QP, then Newton; otherwise
+    generation first, whose slack QPs stay small, then the interior-point solver, then Newton.
+    """
+    many = violated >= INTERIOR_FROM_VIOLATED * 2 * reference.shape[0]
+    if hopeless:
+        order = (relaxed_newton, relaxed_interior)
+    elif many:
+        order = (relaxed_interior, relaxed_generation, relaxed_newton)
+    else:
+        order = (relaxed_generation, relaxed_interior, relaxed_newton)
+    for solver in order:
+        u = solver(cons, weights, reference, lb, ub, penalty)
+        if u is not None:
+            return u
+    return None
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    one = np.ones(2)
+    _line_minimum(one, -one, one, one, one, -one, 1.0)
+    _box_active_set(np.eye(2), one, -one, one, one, BOX_ACTIVE_SET_ITERATIONS)
