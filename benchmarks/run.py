@@ -156,6 +156,10 @@ def summary(found: dict) -> str:
     )
 
 
+# the suites whose figures summary.md collects: it is rewritten only by a run that has them all
+SUMMARY_SUITES = {"robotarium", "scale", "command_scale", "env_throughput", "vmas"}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer states and repeats (a smoke run, noisy numbers)")
@@ -209,8 +213,11 @@ def main(argv: list[str] | None = None) -> None:
     if "vector_api" in only:
         title = "Gymnasium's vector API: vector entry point vs SyncVectorEnv and the SB3 vector_env"
         write("vector_api.md", title, vector_api.table(vector_api.run(quick)), quick)
-    if found:
+    if found and SUMMARY_SUITES <= only:
         write("summary.md", "Targets of issues 5, 7 and 14 and this run's figures", summary(found), quick)
+    elif found:  # a partial run would overwrite the other suites' rows: print its rows, keep the file
+        progress(f"summary.md kept (it needs every suite of {', '.join(sorted(SUMMARY_SUITES))}); this run's rows:")
+        print(summary(found))
     progress(f"done in {time.perf_counter() - start:.0f} s")
 
 

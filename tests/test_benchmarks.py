@@ -75,3 +75,19 @@ def test_env_throughput_finds_mpe2_under_either_name():
     found = _mpe2_spread()
     assert found is not None and found[1].startswith("simple_spread_v")
     assert callable(found[0].parallel_env)
+
+
+def test_a_partial_run_keeps_summary_md(monkeypatch, capsys):
+    """``--only`` with a suite that feeds summary.md prints that suite's rows and leaves summary.md (which holds the
+    other suites' figures) alone."""
+    rows = [
+        {"env": "MPE2 simple_spread", "shield": "-", "rate": 1000.0},
+        {"env": "safe_swarm billiard", "shield": "cascaded", "rate": 3500.0},
+    ]
+    written = []
+    monkeypatch.setattr(run.env_throughput, "run", lambda *args: rows)
+    monkeypatch.setattr(run.env_throughput, "table", lambda found: "table")
+    monkeypatch.setattr(run, "write", lambda name, *args: written.append(name))
+    run.main(["--quick", "--only", "env_throughput"])
+    assert written == ["env_throughput.md"]
+    assert "3.50x (3,500 vs 1,000 steps/s)" in capsys.readouterr().out
