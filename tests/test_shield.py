@@ -700,7 +700,7 @@ def test_coincident_crowd_relaxes_instead_of_braking():
 
 def test_unsafe_tight_grid_relaxes_instead_of_braking():
     """200 robots on a 0.4 m grid at speeds of up to 0.5 m/s, each sent by the unbounded PD to a random goal:
-    QP1 and QP2 are infeasible (QP1's relaxed QP goes to the interior-point solver, 2,595 of its rows violated
+    QP1 and QP2 are infeasible (QP1's relaxed QP goes to the interior-point solver: thousands of its rows violated
     at the clipped reference); the answer is the relaxed QPs', never the braking rung (issue 14's slow scene)."""
     rng = np.random.default_rng(0)
     n = 200
