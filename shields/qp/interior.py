@@ -154,8 +154,8 @@ class _Point(NamedTuple):
 
 def _start(q: _Rows) -> _Point:
     """Inside the box (the clipped reference moved off the bounds), the slack that makes every row hold, the
-    rows' slack variables 0.1 past their value and every multiplier sqrt(rho): of 8 starts measured on the
-    issue-14 crowds, the fewest iterations (24-36)."""
+    rows' slack variables 0.1 past their value and every multiplier sqrt(rho): of a dozen starts measured on
+    the issue-14 crowds, the fewest iterations (24-36)."""
     both = q.has_lo & q.has_hi
     margin = np.where(both, 0.01 * (q.hi - q.lo), 1.0)
     x = np.clip(q.r, np.where(q.has_lo, q.lo + margin, -np.inf), np.where(q.has_hi, q.hi - margin, np.inf))
