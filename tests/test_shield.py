@@ -718,6 +718,55 @@ def test_unsafe_tight_grid_relaxes_instead_of_braking():
     assert np.isfinite(u).all() and (u >= lo - 1e-9).all() and (u <= hi + 1e-9).all()
 
 
+@pytest.mark.parametrize("crowd", ["overlapping", "half coincident"])
+def test_overlapping_crowds_relax_instead_of_braking(crowd):
+    """100 robots dropped at random into a 2.5 m square (some pairs a few micrometres apart, rows of c ~ -1e6 from
+    the drift's 1/|dp|), or half of them on one point, at speeds up to 1 m/s, each sent by the unbounded PD to a
+    random goal. Before the relaxed rung tempered such rows (``qp.layer.tempered``), the half-coincident crowd ended
+    a layer "failed" (finite Newton ran its 400 steps without converging); now both layers end "relaxed"."""
+    rng = np.random.default_rng(1)
+    n = 100
+    if crowd == "overlapping":
+        positions = rng.uniform(-1.25, 1.25, (n, 2))
+    else:
+        positions = np.vstack([np.zeros((n // 2, 2)), rng.uniform(-2.0, 2.0, (n - n // 2, 2))])
+    states = np.column_stack([positions, rng.uniform(-1.0, 1.0, n), rng.uniform(-np.pi, np.pi, n)])
+    velocity = states[:, 2:3] * np.column_stack([np.cos(states[:, 3]), np.sin(states[:, 3])])
+    u_nominal = rng.uniform(-5.0, 5.0, (n, 2)) - states[:, :2] - 1.5 * velocity
+    config = ShieldConfig(warm_start=False)
+    u, info = CascadedCBFShield(config).filter(states, u_nominal)
+    assert info["qp1_status"] == info["qp2_status"] == "relaxed" and not info["braking_fallback"]
+    assert np.isfinite(info["qp2_slack"])
+    lo, hi = input_bounds(states, config)
+    assert np.isfinite(u).all() and (u >= lo - 1e-9).all() and (u <= hi + 1e-9).all()
+
+
+def test_tempered_rows_keep_every_rows_sign():
+    """``tempered`` scales a row by a positive factor only where |c| exceeds TEMPER_ABOVE (1 + its half-range over
+    the box): the sign of every row at every input in the box (so the QP's feasible set) is unchanged."""
+    from shields.barriers import PairConstraints
+    from shields.qp.layer import TEMPER_ABOVE, row_range, tempered
+
+    rng = np.random.default_rng(4)
+    n, m = 20, 300
+    i = rng.integers(0, n, m)
+    j = np.where(rng.random(m) < 0.2, -1, (i + rng.integers(1, n, m)) % n)
+    c = rng.normal(0.0, 1.0, m) * np.where(rng.random(m) < 0.2, 1e6, 1.0)
+    cons = PairConstraints(i, j, rng.normal(size=(m, 2)), rng.normal(size=(m, 2)), c)
+    lo, hi = -rng.uniform(0.5, 2.0, (n, 2)), rng.uniform(0.5, 2.0, (n, 2))
+    rows, count = tempered(cons, lo, hi)
+    low, high = row_range(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
+    large = np.abs(c) > TEMPER_ABOVE * (1.0 + 0.5 * (high - low))
+    assert count == large.sum() > 0
+    np.testing.assert_array_equal(rows.c[~large], c[~large])
+    for _ in range(50):
+        u = rng.uniform(lo, hi)
+        np.testing.assert_array_equal(rows.residual(u) >= 0.0, cons.residual(u) >= 0.0)
+    assert np.all(np.abs(rows.c) <= TEMPER_ABOVE * (1.0 + 0.5 * (high - low)) * (1 + 1e-12))
+    unbounded = tempered(cons, np.full((n, 2), -np.inf), np.full((n, 2), np.inf))
+    assert unbounded[0] is cons and unbounded[1] == 0
+
+
 def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
     """The three solvers of the generic path's relaxed rung, ``qp.relaxed_newton`` (over the inputs only),
     ``relaxed.relaxed_generation`` (constraint generation over the slack QP, sparse backend) and

@@ -28,7 +28,7 @@ from .._compile import jit, registers_warm_up
 from ..barriers import PairConstraints, pair_normal, pair_residual, pair_transpose
 
 MAX_VARIABLES = 800  # 2 x robots in the rows up to which this solver is used (400 robots: ~13 ms per factorization)
-MAX_ITERATIONS = 60
+MAX_ITERATIONS = 100  # the tempered overlapping crowds took up to 58
 TOLERANCE = 1e-9  # relative residuals and gap at which the iteration stops
 _STEP_TO_BOUNDARY = 0.99  # fraction of the way to the boundary of t, z >= 0 each step takes
 

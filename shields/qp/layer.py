@@ -47,6 +47,11 @@ REMEMBER_FROM_ROWS = 64
 # rows from which a QP solved by generation first drops the rows that hold on the whole box (a handful cost less
 # to keep); a dense QP keeps them: daqp never activates them, and the test costs more than it saves there
 CULL_FROM_ROWS = 64
+# a row whose input-free part exceeds this many times (1 + its half-range over the box) enters the relaxed rung
+# scaled down to that size (``tempered``): near-coincident pairs give c ~ -1e6, and with them in their own units the
+# interior-point solver needed over 60 iterations (an overlapping 100-robot crowd: 200) and finite Newton 400 steps
+# without converging; tempered, 19-58 iterations
+TEMPER_ABOVE = 10.0
 
 
 @jit
@@ -64,6 +69,29 @@ def row_range(i, j, a, b, c, lo, hi):
                 low[r] += min(b[r, k] * lo[q, k], b[r, k] * hi[q, k])
                 high[r] += max(b[r, k] * lo[q, k], b[r, k] * hi[q, k])
     return low, high
+
+
+def tempered(cons: PairConstraints, lo, hi, low=None, high=None) -> tuple[PairConstraints, int]:
+    """The rows the relaxed rung penalises, and how many were scaled: a row with |c| > ``TEMPER_ABOVE`` (1 + reach),
+    reach its half-range over the box ((high - low) / 2, ``row_range``), scaled by TEMPER_ABOVE (1 + reach) / |c|.
+
+    A positive factor leaves the row's sign at every input, so the QP's feasible set, unchanged; it changes only
+    the weight of that row's slack in the relaxed cost. Such a row fails (or holds) on the whole box: it still asks
+    for all the separation the box allows, but no longer outweighs the others by a million. An unbounded box
+    (QP1 without bounds) tempers nothing.
+    """
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        return cons, 0
+    if low is None:
+        low, high = row_range(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
+    size = np.abs(cons.c)
+    limit = TEMPER_ABOVE * (1.0 + 0.5 * (high - low))
+    large = size > limit
+    count = int(np.count_nonzero(large))
+    if not count:
+        return cons, 0
+    scale = np.where(large, limit / np.where(large, size, 1.0), 1.0)
+    return PairConstraints(cons.i, cons.j, cons.a * scale[:, None], cons.b * scale[:, None], cons.c * scale), count
 
 
 def redundant(cons: PairConstraints, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -132,7 +160,7 @@ class CBFQP:
         weights = self.weights(n)
         if m < DENSE_ROWS_BELOW or dense_when_warm(memory, m, n):
             return self._dense(cons, weights, reference, lo, hi, memory, keys)
-        hopeless = False  # some row fails on the whole box: the exact rung cannot succeed
+        hopeless, ranges = False, None  # hopeless: some row fails on the whole box, the exact rung cannot succeed
         if self.cull and m >= CULL_FROM_ROWS:  # generation checks every row each round: drop those that cannot bind
             low, high = row_range(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
             # a row whose highest value over the box is below zero (beyond the acceptance test's tolerance)
@@ -140,9 +168,10 @@ class CBFQP:
             hopeless = bool(np.any(high < -FEASIBILITY_TOL * (1.0 + np.abs(cons.c))))
             keep = low < 0.0
             if not keep.all():
-                cons = cons.take(keep)
+                cons, low, high = cons.take(keep), low[keep], high[keep]
                 keys = None if keys is None else keys[keep]
-        return self._generated(cons, weights, reference, lo, hi, start, memory, keys, hopeless)
+            ranges = (low, high)
+        return self._generated(cons, weights, reference, lo, hi, start, memory, keys, hopeless, ranges)
 
     def _dense(self, cons, weights, reference, lo, hi, memory, keys) -> QPResult:
         """Every row at once: the certificate and warm daqp (or the configured dense backend), then relaxed."""
@@ -160,14 +189,16 @@ class CBFQP:
                 memory.clear()
         A = cons.dense(n_robots=n)  # (M, 2N)
         for penalty, status in rungs:
-            x = solve_matrix(A, cons.c, w, r, lb, ub, solver, penalty)
+            rows = cons if penalty is None else tempered(cons, lo, hi)[0]
+            x = solve_matrix(A if rows is cons else rows.dense(n_robots=n), rows.c, w, r, lb, ub, solver, penalty)
             if x is not None:
                 return QPResult(x.reshape(n, 2), status, float(max(0.0, -(A @ x + cons.c).min())))
         return QPResult(None, "failed", float("inf"))
 
-    def _generated(self, cons, weights, reference, lo, hi, start, memory, keys, hopeless=False) -> QPResult:
-        """Constraint generation from the violated rows (warm from the memory), then the relaxed rung
-        (``relaxed.relaxed_large``; when ``hopeless``, a row fails on the whole box, the exact rung is skipped)."""
+    def _generated(self, cons, weights, reference, lo, hi, start, memory, keys, hopeless=False, ranges=None):
+        """Constraint generation from the violated rows (warm from the memory), then the relaxed rung on the
+        ``tempered`` rows (``relaxed.relaxed_large``); when ``hopeless``, a row fails on the whole box, the exact
+        rung is skipped. ``ranges``: the rows' (low, high) over the box when the caller has them."""
         n = reference.shape[0]
         recalled = None
         if memory is not None:
@@ -181,9 +212,10 @@ class CBFQP:
                 if memory is not None and warm is not None:
                     memory.store(keys, n, warm.rows, warm.bounds)
                 return QPResult(u, "optimal", 0.0)
-        u = relaxed_large(
-            cons, weights, reference, lo, hi, self.relax_penalty, int(np.count_nonzero(violated)), hopeless
-        )
+        rows, scaled = tempered(cons, lo, hi, *(ranges or (None, None)))
+        count = int(np.count_nonzero(violated))
+        # finite Newton first when the scaled rows are most of the violated ones (a coincident crowd: one step)
+        u = relaxed_large(rows, weights, reference, lo, hi, self.relax_penalty, count, newton_first=2 * scaled >= count)
         if u is not None:
             return QPResult(u, "relaxed", float(max(0.0, -cons.residual(u).min())))
         return QPResult(None, "failed", float("inf"))

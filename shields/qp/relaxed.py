@@ -29,9 +29,12 @@ from .interior import cholesky, cholesky_solve, relaxed_interior
 # 400 variables, generation 297 ms against 100-110 ms; its QP2 with 331, generation 31 ms against 57-83 ms)
 INTERIOR_FROM_VIOLATED = 1.0
 
-# finite Newton steps of the relaxed rung before it gives up: 5-15 suffice on most relaxed QPs, but the 200 robots
-# of an unsafe 0.4 m grid (about 10,000 violated rows) took 73-129, and a cap of 60 sent them to braking
-NEWTON_ITERATIONS = 400
+# finite Newton steps of the relaxed rung before it gives up, as its last resort: 5-15 suffice on most relaxed QPs,
+# the 200 robots of an unsafe 0.4 m grid (its QP2) took 73-129; each step is a box QP, so the cap bounds the cost of
+# a failure (the interior-point solver and generation come first)
+NEWTON_ITERATIONS = 150
+# steps of finite Newton when it goes first (``relaxed_large``): a coincident crowd's relaxed QP takes one
+NEWTON_FIRST_STEPS = 5
 NEWTON_STEP_TOL = 1e-9  # a Newton step shorter than this (relative to 1 + |u|) ends the relaxed rung: converged
 NEWTON_DENSE_ROBOTS = 256  # robots in violated rows up to which a Newton step is one dense box QP, else per cluster
 # variables from which a Newton step's dense box QP goes to piqp (its dense interface) rather than daqp: the
@@ -153,7 +156,9 @@ def _box_qp(H, f, lo, hi, start) -> np.ndarray | None:
     return x if exitflag > 0 and isinstance(x, np.ndarray) and np.isfinite(x).all() else None
 
 
-def relaxed_newton(cons: PairConstraints, weights, reference, lb, ub, penalty: float) -> np.ndarray | None:
+def relaxed_newton(
+    cons: PairConstraints, weights, reference, lb, ub, penalty: float, iterations: int = NEWTON_ITERATIONS
+) -> np.ndarray | None:
     """The relaxed rung, min 1/2 sum_k (u_k - r_k)^T W_k (u_k - r_k) + rho/2 |s|^2 s.t. rows + s >= 0, lb <= u <= ub,
     by the finite Newton method on its slack-free form (the optimal slack is s_m = max(0, -row_m(u))):
     f(u) = 1/2 (u - r)^T W (u - r) + rho/2 sum_m min(0, row_m(u))^2, strongly convex and piecewise quadratic.
@@ -171,7 +176,7 @@ def relaxed_newton(cons: PairConstraints, weights, reference, lb, ub, penalty: f
     zero = np.zeros(cons.c.shape[0])
     g = cons.residual(x.reshape(n, 2))
     violated = g < 0.0
-    for _ in range(NEWTON_ITERATIONS):
+    for _ in range(iterations):
         rows = np.flatnonzero(violated)
         target = np.minimum(np.maximum(r, lo), hi)  # a robot in no violated row: its own optimum
         if rows.shape[0]:
@@ -246,23 +251,20 @@ def relaxed_generation(cons: PairConstraints, weights, reference, lb, ub, penalt
     return None
 
 
-def relaxed_large(cons: PairConstraints, weights, reference, lb, ub, penalty: float, violated: int, hopeless: bool):
+def relaxed_large(cons: PairConstraints, weights, reference, lb, ub, penalty: float, violated: int, newton_first: bool):
     """The relaxed rung of a large QP: its optimum u (N, 2) by the first of its solvers that succeeds, or None.
 
-    The order, by measurement (issue 14's unsafe crowds): when a row fails on the whole box (``hopeless``: a
-    coincident crowd, slacks a million times the box) finite Newton (one step there), then the interior-point
-    solver; when the clipped reference violates ``violated`` >= ``INTERIOR_FROM_VIOLATED`` rows per variable, the
-    interior-point solver (every row at once), then generation over the slack QP, then Newton; otherwise
-    generation first, whose slack QPs stay small, then the interior-point solver, then Newton.
+    The order, by measurement (issue 14's unsafe crowds): with ``newton_first`` (a coincident crowd, whose rows fail
+    on the whole box) a few steps of finite Newton (one suffices there), then the interior-point solver; when the
+    clipped reference violates ``violated`` >= ``INTERIOR_FROM_VIOLATED`` rows per variable, the interior-point
+    solver (every row at once), then generation over the slack QP; otherwise generation first, whose slack QPs stay
+    small, then the interior-point solver. Finite Newton with its full step budget is the last resort.
     """
     many = violated >= INTERIOR_FROM_VIOLATED * 2 * reference.shape[0]
-    if hopeless:
-        order = (relaxed_newton, relaxed_interior)
-    elif many:
-        order = (relaxed_interior, relaxed_generation, relaxed_newton)
-    else:
-        order = (relaxed_generation, relaxed_interior, relaxed_newton)
-    for solver in order:
+    order = [relaxed_interior, relaxed_generation] if many or newton_first else [relaxed_generation, relaxed_interior]
+    if newton_first:
+        order.insert(0, lambda *args: relaxed_newton(*args, iterations=NEWTON_FIRST_STEPS))
+    for solver in (*order, relaxed_newton):
         u = solver(cons, weights, reference, lb, ub, penalty)
         if u is not None:
             return u
