@@ -223,9 +223,16 @@ def slow_scenes(n: int = 200, seed: int = 0) -> dict[str, tuple]:
     one = np.array([[0.0, 0.0, 0.5, 0.3]])
     crowd, crowd_goals = crossing_scene(40, seed)
     field_obstacles = np.column_stack([rng.uniform(-30.0, 30.0, (2000, 2)), np.full(2000, 0.1)])
+    # overlapping crowds (some pairs micrometres apart: rows of c ~ -1e6), speeds up to v_max
+    square = 0.25 * np.sqrt(n)
+    dropped = np.column_stack([rng.uniform(-square / 2, square / 2, (n, 2)), rng.uniform(-1.0, 1.0, n), heading])
+    half = np.vstack([np.zeros((n // 2, 2)), rng.uniform(-2.0, 2.0, (n - n // 2, 2))])
+    half = np.column_stack([half, rng.uniform(-0.5, 0.5, n), heading])
     return {
         f"{n} coincident robots": (coincident, pd(coincident, goals), None, "cascaded"),
         f"{n} robots on a 0.4 m grid": (tight, pd(tight, goals), None, "cascaded"),
+        f"{n} robots dropped at random into a {square:.1f} m square": (dropped, pd(dropped, goals), None, "cascaded"),
+        f"{n} robots, half of them on one point": (half, pd(half, goals), None, "cascaded"),
         "one robot inside a ring of 1,000 point obstacles": (one, np.array([[20.0, 0.0]]), ring, "cascaded"),
         "decentralized, 40 robots and 2,000 obstacles": (
             crowd,

@@ -33,8 +33,9 @@ INTERIOR_FROM_VIOLATED = 1.0
 # the 200 robots of an unsafe 0.4 m grid (its QP2) took 73-129; each step is a box QP, so the cap bounds the cost of
 # a failure (the interior-point solver and generation come first)
 NEWTON_ITERATIONS = 150
-# steps of finite Newton when it goes first (``relaxed_large``): a coincident crowd's relaxed QP takes one
-NEWTON_FIRST_STEPS = 5
+# steps of finite Newton when it goes first (``relaxed_large``): a coincident crowd's relaxed QP takes one (a
+# 200-robot crowd half on one point failed 5 steps in 120 ms before the interior-point solver took it)
+NEWTON_FIRST_STEPS = 2
 NEWTON_STEP_TOL = 1e-9  # a Newton step shorter than this (relative to 1 + |u|) ends the relaxed rung: converged
 NEWTON_DENSE_ROBOTS = 256  # robots in violated rows up to which a Newton step is one dense box QP, else per cluster
 # variables from which a Newton step's dense box QP goes to piqp (its dense interface) rather than daqp: the
