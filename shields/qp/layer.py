@@ -48,10 +48,9 @@ REMEMBER_FROM_ROWS = 64
 # to keep); a dense QP keeps them: daqp never activates them, and the test costs more than it saves there
 CULL_FROM_ROWS = 64
 # a row whose input-free part exceeds this many times (1 + its half-range over the box) enters the relaxed rung
-# scaled down to that size (``tempered``); at 1, only rows whose sign no input in the box can change. Near-coincident
-# pairs give c ~ -1e6, and with them in their own units the interior-point solver needed over 60 iterations (an
-# overlapping 100-robot crowd: 200) and finite Newton 400 steps without converging; tempered at 10, 44-74
-# iterations on the overlapping 100- and 200-robot crowds, at 1, 34-57 (at 3, 39-65)
+# scaled down to that size (``tempered``). Near-coincident pairs give c ~ -1e6, and with them in their own units the
+# interior-point solver needed over 60 iterations (an overlapping 100-robot crowd: 200) and finite Newton 400 steps
+# without converging; tempered at 10, 44-74 iterations on the overlapping 100- and 200-robot crowds, at 1, 34-57
 TEMPER_ABOVE = 1.0
 
 
@@ -77,9 +76,10 @@ def tempered(cons: PairConstraints, lo, hi, low=None, high=None) -> tuple[PairCo
     reach its half-range over the box ((high - low) / 2, ``row_range``), scaled by TEMPER_ABOVE (1 + reach) / |c|.
 
     A positive factor leaves the row's sign at every input, so the QP's feasible set, unchanged; it changes only
-    the weight of that row's slack in the relaxed cost. Such a row fails (or holds) on the whole box, |c| being
-    larger than its reach: it still asks for all the separation the box allows, but no longer outweighs the others
-    by a million. An unbounded box (QP1 without bounds) tempers nothing.
+    the weight of that row's slack in the relaxed cost. On a box symmetric about zero (QP1's; QP2's but where the
+    speed limit cuts its acceleration bound) such a row fails or holds on the whole box, |c| being larger than its
+    reach: it still asks for all the separation the box allows, but no longer outweighs the others by a million.
+    An unbounded box (QP1 without bounds) tempers nothing.
     """
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
         return cons, 0
