@@ -23,16 +23,21 @@ around obstacles overrides, ``agents.prior.ObstacleAwareORCA``);
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from shields._compile import jit, registers_warm_up
-from shields.config import real_number
+from shields.config import ShieldConfig, real_number
 from shields.decentralized import solve_planar_qps
 
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
+# Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"; tuned on seeds 1-3 of the
+# 50-200 robot swaps and crossings): the shield's class-K gain c of alpha(h) = c h and the planner's options.
+CROWD_ALPHA = 20.0  # [1/s]
+CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
+CROWD_RIGHT_BIAS = 0.25  # [rad] half the default: enough to unwind the swaps, less detour on the crossings
 SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
 _POLYGON_NORMALS = np.column_stack(
     (
@@ -294,6 +299,14 @@ class ORCAPlanner:
         }
         return cls(goals, **(limits | options))
 
+    @classmethod
+    def for_crowd(cls, goals, config, **options) -> ORCAPlanner:
+        """The crowd settings for a shield's ``ShieldConfig`` (use it with ``crowd_config(config)``): RVO2's radius
+        D_s / 2 and horizon ``CROWD_TIME_HORIZON``, bias ``CROWD_RIGHT_BIAS``, the shield's limits (``for_shield``).
+        The radius has no margin: under the larger class-K gain the barrier, not the planner, keeps pairs apart."""
+        crowd = {"radius": config.safe_distance / 2, "time_horizon": CROWD_TIME_HORIZON, "right_bias": CROWD_RIGHT_BIAS}
+        return cls.for_shield(goals, config, **(crowd | options))
+
     def preferred_velocity(self, positions: np.ndarray) -> np.ndarray:
         """Towards the goal at min(max_speed, goal_gain * distance), (N, 2) [m/s] (no bias: no neighbours)."""
         positions = np.ascontiguousarray(positions, dtype=float)
@@ -339,3 +352,13 @@ class ORCAPlanner:
         """Cartesian accelerations (N, 2) [m/s^2]: k_v (v_orca - v), norm-limited to max_accel."""
         planned, velocities = self._plan(states)
         return _command(velocities, planned, float(self.velocity_gain), float(self.max_accel))
+
+
+def crowd_config(config: ShieldConfig) -> ShieldConfig:
+    """``config`` in mode "decentralized" with the class-K gain ``CROWD_ALPHA``, for ``ORCAPlanner.for_crowd``.
+
+    The barrier (14), its sampled-data rows and the guarantee are unchanged: any extended class-K function keeps
+    h >= 0 forward invariant. A larger gain only lets h fall towards 0 faster, so a robot may close on a neighbour
+    at up to (d - D_s) / (tau + 1 / c) instead of (d - D_s) / (tau + 1 s) at the default c = 1 (README).
+    """
+    return replace(config, mode="decentralized", alpha=CROWD_ALPHA)

@@ -1,8 +1,10 @@
 """Decentralized shield and deadlock resolution at scale (issues 7, 15): antipodal swaps and dense crossings.
 
 For N robots, the variants: centralized cascaded, decentralized, decentralized + right-hand
-detours (all with the PD nominal), decentralized + ORCA nominal (``agents.orca``), and RVO2's ORCA
-itself without shield or unicycle (``rvo2``; needs the bench extra, pyrvo2-danieldugas). Writes
+detours (all with the PD nominal), decentralized + ORCA nominal (``agents.orca``), the same with the
+crowd settings (``orca_crowd``: ``ORCAPlanner.for_crowd`` under ``crowd_config``, class-K gain
+``CROWD_ALPHA``), and RVO2's ORCA itself without shield or unicycle (``rvo2``; needs the bench
+extra, pyrvo2-danieldugas). Writes
 outputs/decentralized.md and outputs/decentralized.json (``--out docs``: the committed copies).
 
 Missing rows can be added without rerunning everything: ``--variants`` picks variants, ``--merge``
@@ -23,7 +25,7 @@ import numpy as np
 
 import shields
 from agents import scenario_policy
-from agents.orca import ORCAPlanner
+from agents.orca import ORCAPlanner, crowd_config
 from evaluation.paper import write_json
 from evaluation.rollout import closed_loop, measure, scene_shield
 from safe_swarm_env.scenarios import make_scenario
@@ -34,6 +36,7 @@ VARIANTS = {  # key: (label, shield mode, resolve deadlocks, nominal policy)
     "decentralized": ("decentralized", "decentralized", False, "pd"),
     "detours": ("decentralized + detours", "decentralized", True, "pd"),
     "orca_nominal": ("decentralized + ORCA nominal", "decentralized", False, "orca"),
+    "orca_crowd": ("decentralized + ORCA nominal, crowd settings", "decentralized", False, "orca_crowd"),
     "rvo2": ("ORCA (RVO2, no shield)", None, False, None),
 }
 LABELS = [label for label, _, _, _ in VARIANTS.values()]
@@ -121,6 +124,8 @@ def rvo2_reference(scenario, config: ShieldConfig):
 def nominal_policy(name, scenario, config: ShieldConfig):
     if name == "pd":
         return scenario_policy(scenario)
+    if name == "orca_crowd":
+        return ORCAPlanner.for_crowd(scenario.goals, config)
     return ORCAPlanner.for_shield(scenario.goals, config)
 
 
@@ -133,7 +138,8 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
     """
     _, mode, resolve, nominal = VARIANTS[variant]
     scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
-    config, filt = scene_shield(scenario, ShieldConfig(), mode or "cascaded", resolve)
+    base = crowd_config(ShieldConfig()) if nominal == "orca_crowd" else ShieldConfig()  # class-K gain CROWD_ALPHA
+    config, filt = scene_shield(scenario, base, mode or "cascaded", resolve)
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
     steps = int(seconds / config.dt)
     planning = [0.0]  # the nominal policy's time of the last step
@@ -159,7 +165,7 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
 
         def periods():
             for states, _, _, info in closed_loop(scenario, timed, filt, config.dt, steps):
-                times.append(info["solve_time"]["total"] + (planning[0] if nominal == "orca" else 0.0))
+                times.append(info["solve_time"]["total"] + (planning[0] if nominal != "pd" else 0.0))
                 nominal_times.append(planning[0])
                 yield states
 

@@ -1,9 +1,11 @@
 """The ORCA nominal planner (agents.orca): RVO2's half-planes, and swarms that get home under the shield."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from agents.orca import ORCAPlanner, orca_half_planes
+from agents.orca import CROWD_ALPHA, ORCAPlanner, crowd_config, orca_half_planes
 from evaluation.rollout import rollout
 from safe_swarm_env.scenarios import make_scenario
 from shields import DISTANCE_TOLERANCE, ShieldConfig
@@ -41,10 +43,11 @@ def test_half_planes_keep_a_head_on_pair_apart():
     assert G[0] @ [0.0, 0.0] + c[0] >= 0 and G[1] @ [0.0, 0.0] + c[1] >= 0  # both stopping is allowed
 
 
-def _home_run(scene, n, seconds, seed=0, **planner):
+def _home_run(scene, n, seconds, seed=0, crowd=False, **planner):
     scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
-    config = ShieldConfig()
-    policy = ORCAPlanner.for_shield(scenario.goals, config, **planner)
+    config = crowd_config(ShieldConfig()) if crowd else ShieldConfig()
+    factory = ORCAPlanner.for_crowd if crowd else ORCAPlanner.for_shield
+    policy = factory(scenario.goals, config, **planner)
     traj = rollout(scenario, policy, config, "decentralized", steps=int(seconds / config.dt))
     final = traj.states[-1]
     home = (np.linalg.norm(final[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(final[:, 2]) < 0.05)
@@ -68,6 +71,22 @@ def test_crossing_of_20_gets_every_robot_home_safely():
     home, dmin, config = _home_run("crossing", 20, seconds=25.0)
     assert home.all(), f"{(~home).sum()} of 20 robots not home"
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
+
+
+@pytest.mark.parametrize(("scene", "n", "seconds"), [("antipodal", 8, 15.0), ("crossing", 20, 25.0)])
+def test_crowd_settings_get_every_robot_home_safely(scene, n, seconds):
+    home, dmin, config = _home_run(scene, n, seconds=seconds, crowd=True)
+    assert config.alpha == CROWD_ALPHA and config.mode == "decentralized"
+    assert home.all(), f"{(~home).sum()} of {n} robots not home"
+    assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
+
+
+def test_crowd_config_changes_only_the_class_k_gain_and_the_mode():
+    base = ShieldConfig(safe_distance=0.4, headway=0.6)
+    crowd = crowd_config(base)
+    assert crowd == replace(base, alpha=CROWD_ALPHA, mode="decentralized")
+    planner = ORCAPlanner.for_crowd(np.zeros((2, 2)), crowd)
+    assert planner.radius == crowd.safe_distance / 2 and planner.right_bias > 0  # the swaps need the bias
 
 
 @pytest.mark.parametrize(
