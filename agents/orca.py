@@ -38,6 +38,8 @@ RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's
 CROWD_ALPHA = 20.0  # [1/s]
 CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
 CROWD_RIGHT_BIAS = 0.25  # [rad] half the default: enough to unwind the swaps, less detour on the crossings
+CROWD_BLOCKED_TURN = math.pi / 2  # [rad] a robot ORCA blocks re-plans sideways (the narrower bias alone left jams)
+BLOCKED_FRACTION = 0.1  # ORCA velocity under this share of the preferred speed: the robot is blocked (blocked_turn)
 SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
 _POLYGON_NORMALS = np.column_stack(
     (
@@ -268,6 +270,10 @@ class ORCAPlanner:
     from its goal: every robot yielding to the same side turns a symmetric jam into a roundabout."""
     bias_distance: float = 1.0
     """Within this distance of its goal [m] a robot heads straight for it."""
+    blocked_turn: float = 0.0
+    """Further clockwise turn [rad] for a robot that ORCA blocks: farther than ``bias_distance`` from its goal, its
+    ORCA velocity under ``BLOCKED_FRACTION`` of its preferred speed. It re-plans once with its preferred velocity
+    turned by this much more (0: off), so a jam whose half-planes admit only standing still unwinds sideways."""
 
     def __post_init__(self) -> None:
         goals = np.asarray(self.goals, dtype=float)
@@ -282,6 +288,9 @@ class ORCAPlanner:
         bias = real_number(self.right_bias)
         if bias is None or not 0 <= bias < np.pi / 2:
             raise ValueError(f"ORCAPlanner.right_bias must be in [0, pi/2) rad, got {self.right_bias!r:.80}")
+        turn = real_number(self.blocked_turn)
+        if turn is None or not 0 <= turn <= np.pi:
+            raise ValueError(f"ORCAPlanner.blocked_turn must be in [0, pi] rad, got {self.blocked_turn!r:.80}")
         if real_number(self.bias_distance) is None or not 0 <= self.bias_distance < np.inf:
             raise ValueError(f"ORCAPlanner.bias_distance must be a finite number >= 0, got {self.bias_distance!r}")
         count = self.max_neighbors
@@ -302,9 +311,15 @@ class ORCAPlanner:
     @classmethod
     def for_crowd(cls, goals, config, **options) -> ORCAPlanner:
         """The crowd settings for a shield's ``ShieldConfig`` (use it with ``crowd_config(config)``): RVO2's radius
-        D_s / 2 and horizon ``CROWD_TIME_HORIZON``, bias ``CROWD_RIGHT_BIAS``, the shield's limits (``for_shield``).
-        The radius has no margin: under the larger class-K gain the barrier, not the planner, keeps pairs apart."""
-        crowd = {"radius": config.safe_distance / 2, "time_horizon": CROWD_TIME_HORIZON, "right_bias": CROWD_RIGHT_BIAS}
+        D_s / 2 and horizon ``CROWD_TIME_HORIZON``, bias ``CROWD_RIGHT_BIAS``, blocked turn ``CROWD_BLOCKED_TURN``,
+        the shield's limits (``for_shield``). The radius has no margin: under the larger class-K gain the barrier,
+        not the planner, keeps pairs apart."""
+        crowd = {
+            "radius": config.safe_distance / 2,
+            "time_horizon": CROWD_TIME_HORIZON,
+            "right_bias": CROWD_RIGHT_BIAS,
+            "blocked_turn": CROWD_BLOCKED_TURN,
+        }
         return cls.for_shield(goals, config, **(crowd | options))
 
     def preferred_velocity(self, positions: np.ndarray) -> np.ndarray:
@@ -337,7 +352,17 @@ class ORCAPlanner:
         if k and self.right_bias:
             bias = (float(self.right_bias), float(self.bias_distance))
             preferred = _biased(positions, preferred, self.goals, index, count, *bias)
-        return solve_planar_qps(preferred, G, c, mask)[0], velocities
+        planned = solve_planar_qps(preferred, G, c, mask)[0]
+        if k and self.blocked_turn:
+            wanted = np.hypot(preferred[:, 0], preferred[:, 1])
+            far = np.hypot(*(self.goals - positions).T) > self.bias_distance
+            blocked = np.flatnonzero(far & (np.hypot(planned[:, 0], planned[:, 1]) < BLOCKED_FRACTION * wanted))
+            if blocked.size:
+                cos, sin = math.cos(self.blocked_turn), math.sin(self.blocked_turn)
+                px, py = preferred[blocked, 0], preferred[blocked, 1]
+                turned = np.column_stack((px * cos + py * sin, py * cos - px * sin))
+                planned[blocked] = solve_planar_qps(turned, G[blocked], c[blocked], mask[blocked])[0]
+        return planned, velocities
 
     def neighbors(self, positions: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest other robots within ``neighbor_distance``, nearest first: index (N, k), count (N,)."""

@@ -293,8 +293,9 @@ def full_qp(weights, reference, cons, lb, ub, solver, relax_penalty=1e6):
 def orca_command(planner, states):
     """``agents.orca.ORCAPlanner(states)`` written out in numpy: the preferred velocity towards the goal, turned
     clockwise by ``right_bias`` when a neighbour is ahead, RVO2's half-planes (``orca_half_planes``) and the
-    speed polygon, the planar QPs, then k_v (v_orca - v) norm-limited to max_accel. Returns (command, v_orca)."""
-    from agents.orca import _POLYGON_NORMALS, orca_half_planes
+    speed polygon, the planar QPs (again, turned by ``blocked_turn``, for a blocked robot), then k_v (v_orca - v)
+    norm-limited to max_accel. Returns (command, v_orca)."""
+    from agents.orca import _POLYGON_NORMALS, BLOCKED_FRACTION, orca_half_planes
     from shields.decentralized import solve_planar_qps as planar
 
     n = states.shape[0]
@@ -321,7 +322,14 @@ def orca_command(planner, states):
     blocked &= (distance > planner.bias_distance) & (planner.right_bias != 0)
     cos, sin = np.cos(planner.right_bias), np.sin(planner.right_bias)
     turned = preferred @ np.array([[cos, -sin], [sin, cos]])  # row-vector form of R(-bias)
-    v_orca = planar(np.where(blocked[:, None], turned, preferred), G, c, mask)[0]
+    preferred = np.where(blocked[:, None], turned, preferred)
+    v_orca = planar(preferred, G, c, mask)[0]
+    if k and planner.blocked_turn:  # a robot ORCA blocks far from its goal re-plans turned by blocked_turn
+        wanted, got = np.hypot(preferred[:, 0], preferred[:, 1]), np.hypot(v_orca[:, 0], v_orca[:, 1])
+        stuck = (distance > planner.bias_distance) & (got < BLOCKED_FRACTION * wanted)
+        cos, sin = np.cos(planner.blocked_turn), np.sin(planner.blocked_turn)
+        again = planar(preferred @ np.array([[cos, -sin], [sin, cos]]), G, c, mask)[0]
+        v_orca = np.where(stuck[:, None], again, v_orca)
     u = planner.velocity_gain * (v_orca - velocities)
     norm = np.hypot(u[:, 0], u[:, 1])
     return u * np.minimum(1.0, planner.max_accel / np.maximum(norm, 1e-12))[:, None], v_orca

@@ -81,6 +81,20 @@ def test_crowd_settings_get_every_robot_home_safely(scene, n, seconds):
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
 
 
+def test_blocked_turn_moves_a_robot_that_orca_holds_still():
+    """Three robots at home in an arc between robot 0 and its goal leave it only a backward cone: ORCA's closest
+    velocity to the (biased) preferred one is standing still, and the blocked turn re-plans it sideways-back."""
+    arc = 0.305 * np.array([[np.cos(a), np.sin(a)] for a in np.radians([-60.0, 0.0, 60.0])])
+    positions = np.vstack(([0.0, 0.0], arc))
+    goals = np.vstack(([5.0, 0.0], arc))
+    states = np.column_stack((positions, np.zeros(4), np.zeros(4)))
+    options = {"radius": 0.15, "time_horizon": 2.0, "right_bias": 0.25}
+    held = ORCAPlanner(goals, **options).velocities(states)[0]
+    turned = ORCAPlanner(goals, blocked_turn=np.pi / 2, **options).velocities(states)[0]
+    assert np.hypot(*held) < 0.05
+    assert np.hypot(*turned) > 0.3 and turned[0] < 0  # away from the arc, not into it
+
+
 def test_crowd_config_changes_only_the_class_k_gain_and_the_mode():
     base = ShieldConfig(safe_distance=0.4, headway=0.6)
     crowd = crowd_config(base)
@@ -96,6 +110,7 @@ def test_crowd_config_changes_only_the_class_k_gain_and_the_mode():
         ({"time_horizon": np.inf}, "time_horizon"),
         ({"max_neighbors": 0}, "max_neighbors"),
         ({"right_bias": -0.1}, "right_bias"),
+        ({"blocked_turn": 4.0}, "blocked_turn"),
         ({"velocity_gain": "fast"}, "velocity_gain"),
         ({"max_neighbors": 2.5}, "max_neighbors"),
         ({"goals": np.zeros((3, 3))}, "goals"),
@@ -144,7 +159,10 @@ def test_compiled_rows_and_neighbours_match_the_numpy_reference(rng):
 
 
 @pytest.mark.parametrize("n", [1, 2, 12, 60, 600])  # 600: the k-d tree neighbours (BRUTE_FORCE_ROBOTS)
-@pytest.mark.parametrize("options", [{}, {"right_bias": 0.0}, {"right_bias": 0.3, "max_neighbors": 3}])
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"right_bias": 0.0}, {"right_bias": 0.3, "max_neighbors": 3}, {"right_bias": 0.25, "blocked_turn": 1.5}],
+)
 def test_compiled_planner_matches_the_numpy_reference(rng, n, options):
     """The fused kernels (preferred velocity, bias, command) against ``oracles.orca_command``."""
     from tests import oracles
