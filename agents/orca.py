@@ -39,6 +39,7 @@ CROWD_ALPHA = 20.0  # [1/s]
 CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
 CROWD_RIGHT_BIAS = 0.25  # [rad] half the default: enough to unwind the swaps, less detour on the crossings
 CROWD_BLOCKED_TURN = math.pi / 2  # [rad] a robot ORCA blocks re-plans sideways (the narrower bias alone left jams)
+CROWD_BIAS_DISTANCE = 2.0  # [m] bias and blocked turn only farther from the goal: fewer laps round parked robots
 BLOCKED_FRACTION = 0.1  # ORCA velocity under this share of the preferred speed: the robot is blocked (blocked_turn)
 SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
 _POLYGON_NORMALS = np.column_stack(
@@ -311,14 +312,15 @@ class ORCAPlanner:
     @classmethod
     def for_crowd(cls, goals, config, **options) -> ORCAPlanner:
         """The crowd settings for a shield's ``ShieldConfig`` (use it with ``crowd_config(config)``): RVO2's radius
-        D_s / 2 and horizon ``CROWD_TIME_HORIZON``, bias ``CROWD_RIGHT_BIAS``, blocked turn ``CROWD_BLOCKED_TURN``,
-        the shield's limits (``for_shield``). The radius has no margin: under the larger class-K gain the barrier,
-        not the planner, keeps pairs apart."""
+        D_s / 2 and horizon ``CROWD_TIME_HORIZON``, bias ``CROWD_RIGHT_BIAS`` and blocked turn ``CROWD_BLOCKED_TURN``
+        beyond ``CROWD_BIAS_DISTANCE`` of the goal, the shield's limits (``for_shield``). The radius has no margin:
+        under the larger class-K gain the barrier, not the planner, keeps pairs apart."""
         crowd = {
             "radius": config.safe_distance / 2,
             "time_horizon": CROWD_TIME_HORIZON,
             "right_bias": CROWD_RIGHT_BIAS,
             "blocked_turn": CROWD_BLOCKED_TURN,
+            "bias_distance": CROWD_BIAS_DISTANCE,
         }
         return cls.for_shield(goals, config, **(crowd | options))
 
