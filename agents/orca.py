@@ -33,7 +33,7 @@ from shields.config import ShieldConfig, real_number
 from shields.decentralized import solve_planar_qps
 
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
-# Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"; tuned on seeds 1-3 of the
+# Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"; tuned on seeds 1-6 of the
 # 50-200 robot swaps and crossings): the shield's class-K gain c of alpha(h) = c h and the planner's options.
 CROWD_ALPHA = 20.0  # [1/s]
 CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
@@ -242,7 +242,8 @@ class ORCAPlanner:
     The neighbourhood is RVO2's of the issue-15 comparison (10 neighbours within 1.5 m); ``radius``
     is D_s / 2 plus a margin, so ORCA keeps pairs clear of the shield's barrier most of the time;
     the horizon, gains and bias are those measured best on the swaps and crossings of
-    ``examples/decentralized_scaling.py``. ``for_shield`` takes the limits from a ``ShieldConfig``.
+    ``examples/decentralized_scaling.py``. ``for_shield`` takes the limits from a ``ShieldConfig``;
+    ``for_crowd`` adds the crowd settings, for a shield under ``crowd_config``.
     """
 
     goals: np.ndarray
@@ -270,7 +271,7 @@ class ORCAPlanner:
     ``neighbor_distance``, in the half-plane towards its goal) that is farther than ``bias_distance``
     from its goal: every robot yielding to the same side turns a symmetric jam into a roundabout."""
     bias_distance: float = 1.0
-    """Within this distance of its goal [m] a robot heads straight for it."""
+    """Within this distance of its goal [m] a robot heads straight for it (no bias, no blocked turn)."""
     blocked_turn: float = 0.0
     """Further clockwise turn [rad] for a robot that ORCA blocks: farther than ``bias_distance`` from its goal, its
     ORCA velocity under ``BLOCKED_FRACTION`` of its preferred speed. It re-plans once with its preferred velocity
