@@ -35,7 +35,7 @@ from shields.decentralized import solve_planar_qps
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
 # Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"; tuned on seeds 1-6 of the
 # 50-200 robot swaps and crossings): the shield's class-K gain c of alpha(h) = c h and the planner's options.
-CROWD_ALPHA = 20.0  # [1/s]
+CROWD_ALPHA = 15.0  # [1/s] (seeds 1-6: crossings 1.46x RVO2 on average, against 1.53x at 10 and 1.54x at 20)
 CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
 CROWD_RIGHT_BIAS = 0.25  # [rad] half the default: enough to unwind the swaps, less detour on the crossings
 CROWD_BLOCKED_TURN = math.pi / 2  # [rad] a robot ORCA blocks re-plans sideways (the narrower bias alone left jams)
