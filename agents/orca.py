@@ -23,16 +23,24 @@ around obstacles overrides, ``agents.prior.ObstacleAwareORCA``);
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from shields._compile import jit, registers_warm_up
-from shields.config import real_number
+from shields.config import ShieldConfig, real_number
 from shields.decentralized import solve_planar_qps
 
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
+# Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"; tuned on seeds 1-6 of the
+# 50-200 robot swaps and crossings): the shield's class-K gain c of alpha(h) = c h and the planner's options.
+CROWD_ALPHA = 15.0  # [1/s] (seeds 1-6: crossings 1.46x RVO2 on average, against 1.53x at 10 and 1.54x at 20)
+CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
+CROWD_RIGHT_BIAS = 0.25  # [rad] half the default: enough to unwind the swaps, less detour on the crossings
+CROWD_BLOCKED_TURN = math.pi / 2  # [rad] a robot ORCA blocks re-plans sideways (the narrower bias alone left jams)
+CROWD_BIAS_DISTANCE = 2.0  # [m] bias and blocked turn only farther from the goal: fewer laps round parked robots
+BLOCKED_FRACTION = 0.1  # ORCA velocity under this share of the preferred speed: the robot is blocked (blocked_turn)
 SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
 _POLYGON_NORMALS = np.column_stack(
     (
@@ -234,7 +242,8 @@ class ORCAPlanner:
     The neighbourhood is RVO2's of the issue-15 comparison (10 neighbours within 1.5 m); ``radius``
     is D_s / 2 plus a margin, so ORCA keeps pairs clear of the shield's barrier most of the time;
     the horizon, gains and bias are those measured best on the swaps and crossings of
-    ``examples/decentralized_scaling.py``. ``for_shield`` takes the limits from a ``ShieldConfig``.
+    ``examples/decentralized_scaling.py``. ``for_shield`` takes the limits from a ``ShieldConfig``;
+    ``for_crowd`` adds the crowd settings, for a shield under ``crowd_config``.
     """
 
     goals: np.ndarray
@@ -262,7 +271,11 @@ class ORCAPlanner:
     ``neighbor_distance``, in the half-plane towards its goal) that is farther than ``bias_distance``
     from its goal: every robot yielding to the same side turns a symmetric jam into a roundabout."""
     bias_distance: float = 1.0
-    """Within this distance of its goal [m] a robot heads straight for it."""
+    """Within this distance of its goal [m] a robot heads straight for it (no bias, no blocked turn)."""
+    blocked_turn: float = 0.0
+    """Further clockwise turn [rad] for a robot that ORCA blocks: farther than ``bias_distance`` from its goal, its
+    ORCA velocity under ``BLOCKED_FRACTION`` of its preferred speed. It re-plans once with its preferred velocity
+    turned by this much more (0: off), so a jam whose half-planes admit only standing still unwinds sideways."""
 
     def __post_init__(self) -> None:
         goals = np.asarray(self.goals, dtype=float)
@@ -277,6 +290,9 @@ class ORCAPlanner:
         bias = real_number(self.right_bias)
         if bias is None or not 0 <= bias < np.pi / 2:
             raise ValueError(f"ORCAPlanner.right_bias must be in [0, pi/2) rad, got {self.right_bias!r:.80}")
+        turn = real_number(self.blocked_turn)
+        if turn is None or not 0 <= turn <= np.pi:
+            raise ValueError(f"ORCAPlanner.blocked_turn must be in [0, pi] rad, got {self.blocked_turn!r:.80}")
         if real_number(self.bias_distance) is None or not 0 <= self.bias_distance < np.inf:
             raise ValueError(f"ORCAPlanner.bias_distance must be a finite number >= 0, got {self.bias_distance!r}")
         count = self.max_neighbors
@@ -293,6 +309,21 @@ class ORCAPlanner:
             "dt": config.dt,
         }
         return cls(goals, **(limits | options))
+
+    @classmethod
+    def for_crowd(cls, goals, config, **options) -> ORCAPlanner:
+        """The crowd settings for a shield's ``ShieldConfig`` (use it with ``crowd_config(config)``): RVO2's radius
+        D_s / 2 and horizon ``CROWD_TIME_HORIZON``, bias ``CROWD_RIGHT_BIAS`` and blocked turn ``CROWD_BLOCKED_TURN``
+        beyond ``CROWD_BIAS_DISTANCE`` of the goal, the shield's limits (``for_shield``). The radius has no margin:
+        under the larger class-K gain the barrier, not the planner, keeps pairs apart."""
+        crowd = {
+            "radius": config.safe_distance / 2,
+            "time_horizon": CROWD_TIME_HORIZON,
+            "right_bias": CROWD_RIGHT_BIAS,
+            "blocked_turn": CROWD_BLOCKED_TURN,
+            "bias_distance": CROWD_BIAS_DISTANCE,
+        }
+        return cls.for_shield(goals, config, **(crowd | options))
 
     def preferred_velocity(self, positions: np.ndarray) -> np.ndarray:
         """Towards the goal at min(max_speed, goal_gain * distance), (N, 2) [m/s] (no bias: no neighbours)."""
@@ -324,7 +355,17 @@ class ORCAPlanner:
         if k and self.right_bias:
             bias = (float(self.right_bias), float(self.bias_distance))
             preferred = _biased(positions, preferred, self.goals, index, count, *bias)
-        return solve_planar_qps(preferred, G, c, mask)[0], velocities
+        planned = solve_planar_qps(preferred, G, c, mask)[0]
+        if k and self.blocked_turn:
+            wanted = np.hypot(preferred[:, 0], preferred[:, 1])
+            far = np.hypot(*(self.goals - positions).T) > self.bias_distance
+            blocked = np.flatnonzero(far & (np.hypot(planned[:, 0], planned[:, 1]) < BLOCKED_FRACTION * wanted))
+            if blocked.size:
+                cos, sin = math.cos(self.blocked_turn), math.sin(self.blocked_turn)
+                px, py = preferred[blocked, 0], preferred[blocked, 1]
+                turned = np.column_stack((px * cos + py * sin, py * cos - px * sin))
+                planned[blocked] = solve_planar_qps(turned, G[blocked], c[blocked], mask[blocked])[0]
+        return planned, velocities
 
     def neighbors(self, positions: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest other robots within ``neighbor_distance``, nearest first: index (N, k), count (N,)."""
@@ -339,3 +380,13 @@ class ORCAPlanner:
         """Cartesian accelerations (N, 2) [m/s^2]: k_v (v_orca - v), norm-limited to max_accel."""
         planned, velocities = self._plan(states)
         return _command(velocities, planned, float(self.velocity_gain), float(self.max_accel))
+
+
+def crowd_config(config: ShieldConfig) -> ShieldConfig:
+    """``config`` in mode "decentralized" with the class-K gain ``CROWD_ALPHA``, for ``ORCAPlanner.for_crowd``.
+
+    The barrier (14), its sampled-data rows and the guarantee are unchanged: any extended class-K function keeps
+    h >= 0 forward invariant. A larger gain only lets h fall towards 0 faster, so a robot may close on a neighbour
+    at up to (d - D_s) / (tau + 1 / c) instead of (d - D_s) / (tau + 1 s) at the default c = 1 (README).
+    """
+    return replace(config, mode="decentralized", alpha=CROWD_ALPHA)

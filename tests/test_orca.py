@@ -1,9 +1,11 @@
 """The ORCA nominal planner (agents.orca): RVO2's half-planes, and swarms that get home under the shield."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from agents.orca import ORCAPlanner, orca_half_planes
+from agents.orca import CROWD_ALPHA, ORCAPlanner, crowd_config, orca_half_planes
 from evaluation.rollout import rollout
 from safe_swarm_env.scenarios import make_scenario
 from shields import DISTANCE_TOLERANCE, ShieldConfig
@@ -41,10 +43,11 @@ def test_half_planes_keep_a_head_on_pair_apart():
     assert G[0] @ [0.0, 0.0] + c[0] >= 0 and G[1] @ [0.0, 0.0] + c[1] >= 0  # both stopping is allowed
 
 
-def _home_run(scene, n, seconds, seed=0, **planner):
+def _home_run(scene, n, seconds, seed=0, crowd=False, **planner):
     scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
-    config = ShieldConfig()
-    policy = ORCAPlanner.for_shield(scenario.goals, config, **planner)
+    config = crowd_config(ShieldConfig()) if crowd else ShieldConfig()
+    factory = ORCAPlanner.for_crowd if crowd else ORCAPlanner.for_shield
+    policy = factory(scenario.goals, config, **planner)
     traj = rollout(scenario, policy, config, "decentralized", steps=int(seconds / config.dt))
     final = traj.states[-1]
     home = (np.linalg.norm(final[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(final[:, 2]) < 0.05)
@@ -70,6 +73,36 @@ def test_crossing_of_20_gets_every_robot_home_safely():
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
 
 
+@pytest.mark.parametrize(("scene", "n", "seconds"), [("antipodal", 8, 15.0), ("crossing", 20, 25.0)])
+def test_crowd_settings_get_every_robot_home_safely(scene, n, seconds):
+    home, dmin, config = _home_run(scene, n, seconds=seconds, crowd=True)
+    assert config.alpha == CROWD_ALPHA and config.mode == "decentralized"
+    assert home.all(), f"{(~home).sum()} of {n} robots not home"
+    assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
+
+
+def test_blocked_turn_moves_a_robot_that_orca_holds_still():
+    """Three robots at home in an arc between robot 0 and its goal leave it only a backward cone: ORCA's closest
+    velocity to the (biased) preferred one is standing still, and the blocked turn re-plans it sideways-back."""
+    arc = 0.305 * np.array([[np.cos(a), np.sin(a)] for a in np.radians([-60.0, 0.0, 60.0])])
+    positions = np.vstack(([0.0, 0.0], arc))
+    goals = np.vstack(([5.0, 0.0], arc))
+    states = np.column_stack((positions, np.zeros(4), np.zeros(4)))
+    options = {"radius": 0.15, "time_horizon": 2.0, "right_bias": 0.25}
+    held = ORCAPlanner(goals, **options).velocities(states)[0]
+    turned = ORCAPlanner(goals, blocked_turn=np.pi / 2, **options).velocities(states)[0]
+    assert np.hypot(*held) < 0.05
+    assert np.hypot(*turned) > 0.3 and turned[0] < 0  # away from the arc, not into it
+
+
+def test_crowd_config_changes_only_the_class_k_gain_and_the_mode():
+    base = ShieldConfig(safe_distance=0.4, headway=0.6)
+    crowd = crowd_config(base)
+    assert crowd == replace(base, alpha=CROWD_ALPHA, mode="decentralized")
+    planner = ORCAPlanner.for_crowd(np.zeros((2, 2)), crowd)
+    assert planner.radius == crowd.safe_distance / 2 and planner.right_bias > 0  # the swaps need the bias
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
@@ -77,6 +110,7 @@ def test_crossing_of_20_gets_every_robot_home_safely():
         ({"time_horizon": np.inf}, "time_horizon"),
         ({"max_neighbors": 0}, "max_neighbors"),
         ({"right_bias": -0.1}, "right_bias"),
+        ({"blocked_turn": 4.0}, "blocked_turn"),
         ({"velocity_gain": "fast"}, "velocity_gain"),
         ({"max_neighbors": 2.5}, "max_neighbors"),
         ({"goals": np.zeros((3, 3))}, "goals"),
@@ -125,7 +159,10 @@ def test_compiled_rows_and_neighbours_match_the_numpy_reference(rng):
 
 
 @pytest.mark.parametrize("n", [1, 2, 12, 60, 600])  # 600: the k-d tree neighbours (BRUTE_FORCE_ROBOTS)
-@pytest.mark.parametrize("options", [{}, {"right_bias": 0.0}, {"right_bias": 0.3, "max_neighbors": 3}])
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"right_bias": 0.0}, {"right_bias": 0.3, "max_neighbors": 3}, {"right_bias": 0.25, "blocked_turn": 1.5}],
+)
 def test_compiled_planner_matches_the_numpy_reference(rng, n, options):
     """The fused kernels (preferred velocity, bias, command) against ``oracles.orca_command``."""
     from tests import oracles
