@@ -25,9 +25,10 @@ from .generation import MAX_ROUNDS, components
 from .interior import cholesky, cholesky_solve, relaxed_interior
 
 # rows the clipped reference violates, per variable, from which the relaxed rung starts with the interior-point
-# solver rather than generation over the slack QP (unsafe 200-robot 0.4 m grid: QP1 with 2,595 violated rows for
-# 400 variables, generation 297 ms against 100-110 ms; its QP2 with 331, generation 31 ms against 57-83 ms)
-INTERIOR_FROM_VIOLATED = 1.0
+# solver rather than generation over the slack QP. Unsafe 200-robot crowds (400 variables), interior point against
+# generation: QP1s with 2,595-5,666 violated rows 180-217 against 447-985 ms; QP2s with 1,038-1,052, 118-182
+# against 87-115 ms; with 349, 82 against 37 ms
+INTERIOR_FROM_VIOLATED = 3.0
 
 # finite Newton steps of the relaxed rung before it gives up, as its last resort: 5-15 suffice on most relaxed QPs,
 # the 200 robots of an unsafe 0.4 m grid (its QP2) took 73-129; each step is a box QP, so the cap bounds the cost of
@@ -256,13 +257,13 @@ def relaxed_large(cons: PairConstraints, weights, reference, lb, ub, penalty: fl
     """The relaxed rung of a large QP: its optimum u (N, 2) by the first of its solvers that succeeds, or None.
 
     The order, by measurement (issue 14's unsafe crowds): with ``newton_first`` (a coincident crowd, whose rows fail
-    on the whole box) a few steps of finite Newton (one suffices there), then the interior-point solver; when the
-    clipped reference violates ``violated`` >= ``INTERIOR_FROM_VIOLATED`` rows per variable, the interior-point
-    solver (every row at once), then generation over the slack QP; otherwise generation first, whose slack QPs stay
-    small, then the interior-point solver. Finite Newton with its full step budget is the last resort.
+    on the whole box) a few steps of finite Newton (one suffices there); then, when the clipped reference violates
+    ``violated`` >= ``INTERIOR_FROM_VIOLATED`` rows per variable, the interior-point solver (every row at once) before
+    generation over the slack QP, otherwise generation first, whose slack QPs stay small. Finite Newton with its full
+    step budget is the last resort.
     """
     many = violated >= INTERIOR_FROM_VIOLATED * 2 * reference.shape[0]
-    order = [relaxed_interior, relaxed_generation] if many or newton_first else [relaxed_generation, relaxed_interior]
+    order = [relaxed_interior, relaxed_generation] if many else [relaxed_generation, relaxed_interior]
     if newton_first:
         order.insert(0, lambda *args: relaxed_newton(*args, iterations=NEWTON_FIRST_STEPS))
     for solver in (*order, relaxed_newton):
