@@ -6,7 +6,7 @@ multipliers are eliminated from each Newton system, which leaves the 2N x 2N mat
 W + A^T D A + D_box (D diagonal, positive): it is formed row by row (four non-zeros per row) and factored
 densely by a compiled Cholesky. One call costs 25-40 such factorizations whatever the number of rows, so every
 row enters at once, without constraint-generation rounds: the layer takes it when the clipped reference violates
-more rows than the QP has variables (``relaxed.INTERIOR_FROM_VIOLATED``), where generation's slack QPs grow large.
+3 rows per variable or more (``relaxed.INTERIOR_FROM_VIOLATED``), where generation's slack QPs grow large.
 
 Measured on the unsafe 200-robot 0.4 m grid of issue 14 (400 variables, 10,479 rows, 2,595 violated at the
 clipped reference): generation over the slack QP through piqp took 5 rounds and 297 ms, this solver 36
