@@ -4,7 +4,7 @@ The relaxed QP (``relaxed``): min 1/2 (x - r)^T W (x - r) + rho/2 |s|^2  s.t.  A
 with one slack per pair row. A generic sparse backend sees 2N + M variables; here the slacks and the rows'
 multipliers are eliminated from each Newton system, which leaves the 2N x 2N matrix
 W + A^T D A + D_box (D diagonal, positive): it is formed row by row (four non-zeros per row) and factored
-densely by a compiled Cholesky. One call costs 25-40 such factorizations whatever the number of rows, so every
+densely by a compiled Cholesky. One call costs 20-75 such factorizations whatever the number of rows, so every
 row enters at once, without constraint-generation rounds: the layer takes it when the clipped reference violates
 3 rows per variable or more (``relaxed.INTERIOR_FROM_VIOLATED``), where generation's slack QPs grow large.
 
