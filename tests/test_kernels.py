@@ -266,7 +266,8 @@ def test_warm_start_and_cluster_kernels_match_numpy():
 def test_no_control_loop_call_compiles_after_the_first_shield():
     """Building the first shield loads every kernel with the layouts the shield passes, so no call of a control
     loop pays for numba (about 7 ms per kernel from the disk cache, seconds on a new machine): a fresh process
-    runs crossings of a small and a large (k-d tree) swarm, cascaded and decentralized, without one compile."""
+    runs crossings of a small and a large (k-d tree) swarm, cascaded and decentralized, and two unsafe crowds
+    (the relaxed rung's solvers), without one compile."""
     import subprocess
     import sys
 
@@ -292,6 +293,12 @@ for n in (6, 150):
         for _ in range(20):
             u, _ = shield.filter(states, -states[:, :2] - 1.5 * states[:, 2:3], obstacles)
             states = dynamics.step(states, u, 0.02)
+n = 100  # unsafe crowds: the relaxed rung's solvers (interior point, finite Newton, tempered rows)
+crowds = [rng.uniform(-1.25, 1.25, (n, 2)), np.vstack([np.zeros((n // 2, 2)), rng.uniform(-2.0, 2.0, (n // 2, 2))])]
+for positions in crowds:
+    states = np.column_stack([positions, rng.uniform(-1.0, 1.0, n), rng.uniform(-np.pi, np.pi, n)])
+    _, info = shields["cascaded"].filter(states, rng.uniform(-5.0, 5.0, (n, 2)) - states[:, :2])
+    assert info["qp2_status"] == "relaxed", info["qp2_status"]
 print("COMPILED", sorted(set(compiled)))
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=300)
