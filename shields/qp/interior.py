@@ -28,7 +28,7 @@ from .._compile import jit, registers_warm_up
 from ..barriers import PairConstraints, pair_normal, pair_residual, pair_transpose
 
 MAX_VARIABLES = 800  # 2 x robots in the rows up to which this solver is used (400 robots: ~13 ms per factorization)
-MAX_ITERATIONS = 100  # the tempered overlapping crowds took up to 58
+MAX_ITERATIONS = 100  # the tempered overlapping 200-robot crowds took up to 75
 TOLERANCE = 1e-9  # relative residuals and gap at which the iteration stops
 _STEP_TO_BOUNDARY = 0.99  # fraction of the way to the boundary of t, z >= 0 each step takes
 
@@ -115,9 +115,10 @@ class _Rows(NamedTuple):
     has_lo: np.ndarray
     has_hi: np.ndarray
     penalty: float
+    zero: np.ndarray  # (M,) zeros: the rows' c when a step, not a point, is evaluated
 
     def rows_at(self, x: np.ndarray, c: np.ndarray | None = None) -> np.ndarray:
-        """A x + c (M,) at flat x (2k,) (c = 0 when given zeros)."""
+        """A x + c (M,) at flat x (2k,); ``c``: another input-free part (``zero`` for A x)."""
         return pair_residual(self.i, self.j, self.a, self.b, self.c if c is None else c, x.reshape(self.k, 2))
 
     def transpose(self, y: np.ndarray) -> np.ndarray:
@@ -189,7 +190,7 @@ def _direction(q: _Rows, p: _Point, residuals, factor, weights, rc, rc_lo, rc_hi
     rhs[q.has_lo] += d_lo * b_lo
     rhs[q.has_hi] -= d_hi * b_hi
     dx = cholesky_solve(factor, rhs)
-    dz = d * (b_r - q.rows_at(dx, np.zeros(q.c.shape[0])))
+    dz = d * (b_r - q.rows_at(dx, q.zero))
     dz_lo, dz_hi = d_lo * (b_lo - dx[q.has_lo]), d_hi * (b_hi + dx[q.has_hi])
     dt, dt_lo, dt_hi = -(rc + p.t * dz) / p.z, -(rc_lo + p.t_lo * dz_lo) / p.z_lo, -(rc_hi + p.t_hi * dz_hi) / p.z_hi
     return _Point(dx, (dz - rs) / q.penalty, dt, dz, dt_lo, dz_lo, dt_hi, dz_hi)
@@ -211,7 +212,7 @@ def relaxed_interior(cons: PairConstraints, weights, reference, lb, ub, penalty:
     if np.any(hi[both] - lo[both] <= 1e-12 * (1.0 + np.abs(lo[both]))):
         return None  # a box of no width has no interior to start from
     w, r = weights[robots].ravel(), reference[robots].ravel()
-    q = _Rows(i, j, cons.a, cons.b, cons.c, k, w, r, lo, hi, has_lo, has_hi, penalty)
+    q = _Rows(i, j, cons.a, cons.b, cons.c, k, w, r, lo, hi, has_lo, has_hi, penalty, np.zeros(cons.c.shape[0]))
     p = _start(q)
     count = cons.c.shape[0] + p.t_lo.shape[0] + p.t_hi.shape[0]
     scale_primal = 1.0 + max(np.abs(cons.c).max(initial=0.0), np.abs(lo[has_lo]).max(initial=0.0))

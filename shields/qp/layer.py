@@ -18,7 +18,8 @@ never an M x 2N matrix, until a backend needs one. One call walks:
    small QP; for a large one an interior-point method on the robots' inputs when many rows start violated,
    constraint generation over the slack QP through the sparse backend, or finite Newton, first when a row
    fails on the whole box (``qp.relaxed.relaxed_large``)); always feasible when lo <= hi, and the bounds
-   stay hard.
+   stay hard. Rows whose sign no input in the box can change enter it scaled down to their reach
+   (``tempered``): the feasible set is the same, their slacks weigh less.
 5. ``"failed"``: both solves failed (a backend raised, returned nothing or non-finite values). The
    result has no x; the stage applies its own last rung (QP1 passes its reference on, QP2 brakes).
 

@@ -1,9 +1,9 @@
 """The relaxed rung of a large CBF-QP: rows softened by a quadratic penalty.
 
-Two solvers of the same QP: constraint generation over the slack QP through the sparse backend
-(``relaxed_generation``), and finite Newton steps over the robots' inputs only (``relaxed_newton``). The layer
-asks generation first unless some row cannot hold anywhere in the box (a coincident crowd: slacks a million
-times the box, where the interior-point backend loses its way), and Newton when generation fails.
+Three solvers of the same QP: constraint generation over the slack QP through the sparse backend
+(``relaxed_generation``), an interior-point method on the robots' inputs (``interior.relaxed_interior``) and finite
+Newton steps over the inputs (``relaxed_newton``). ``relaxed_large`` orders them by what the QP looks like; the
+layer hands it the ``tempered`` rows (``qp.layer``).
 """
 
 from __future__ import annotations
@@ -166,11 +166,12 @@ def relaxed_newton(
     f(u) = 1/2 (u - r)^T W (u - r) + rho/2 sum_m min(0, row_m(u))^2, strongly convex and piecewise quadratic.
 
     Each step fixes the set V of rows violated at u, minimises f's quadratic on that piece over the box
-    (H = W + rho A_V^T A_V over the robots in V's rows: one daqp box QP, or one per cluster of robots linked by
-    V's rows), and line-searches f exactly from u towards it. It stops when a full step keeps V: the piece's
+    (H = W + rho A_V^T A_V over the robots in V's rows: one box QP, or one per cluster of robots linked by V's
+    rows, by the active-set method ``_box_active_set``, else daqp or piqp), and line-searches f exactly from u
+    towards it. It stops when a full step keeps V: the piece's
     box-constrained minimiser is then f's. Variables are the N robots' inputs only, never one slack per row
     (the generic backends failed on 19,315 rows + 19,715 variables: the coincident 200-robot crowd).
-    Returns u (N, 2), or None when it does not converge or daqp fails.
+    Returns u (N, 2), or None when it does not converge within ``iterations`` steps or a box QP fails.
     """
     n = reference.shape[0]
     w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
@@ -188,9 +189,10 @@ def relaxed_newton(
             groups = [robots] if robots.shape[0] <= NEWTON_DENSE_ROBOTS else [
                 robots[label[robots] == k] for k in np.unique(label[robots])
             ]  # fmt: skip
+            row_label = label[i]
             for group in groups:
                 # a group is whole clusters of V's rows (or all of V's robots): its rows are those of its robots
-                mine = rows if len(groups) == 1 else rows[label[i] == label[group[0]]]
+                mine = rows if len(groups) == 1 else rows[row_label == label[group[0]]]
                 y = _newton_target(cons.take(mine), group, n, w, r, lo, hi, x, penalty)
                 if y is None:
                     return None
