@@ -12,6 +12,9 @@ Four tables, each timed on this shared 2-core machine (medians and tails, conten
   point obstacles, decentralized among 2,000 obstacles).
 - ``orca``: one decentralized call against one RVO2 ``doStep`` on the same crossing states
   (``pyrvo2-danieldugas``, the bench extra; the table says so when it is missing).
+- ``seeds``: the targets' scenes on other seeds, and the random scene at 1 robot / m^2, so that no target
+  is read off one scene: the N = 1000 crossing (seeds 1, 2, from rest and once the robots meet) and cold
+  calls on the random dense scene (seeds 1, 2, 0.6 and 1.0 robots / m^2, the PD at 1 and 100 a_max).
 
 Every table runs under a wall budget per row, so a slow configuration reports the calls it managed.
 """
@@ -274,6 +277,41 @@ def run_slow(quick: bool = False, config: ShieldConfig | None = None) -> list[di
     return out
 
 
+SEEDS = (1, 2)  # the other seeds of the robustness table (the main tables use seed 0)
+DENSITIES = (0.6, 1.0)  # [1/m^2] of the random dense scene in the robustness table
+
+
+def run_seeds(quick: bool = False, config: ShieldConfig | None = None) -> list[dict]:
+    """The robustness table: the crossing (N = 1000, from rest and from t = 4 s) and cold calls on the random
+    dense scene (``DENSITIES``, the PD at 1 and 100 a_max) on the seeds ``SEEDS``, default QP1 only."""
+    config = config or ShieldConfig()
+    n, steps, skip, repeats, budget = (100, 4, 20, 1, 4.0) if quick else (1000, 40, 200, 3, 20.0)
+    out = []
+    for seed in SEEDS:
+        for start in (0, skip):
+            progress(f"other seeds: crossing N={n}, seed {seed}, from t = {start * config.dt:g} s")
+            r = closed_loop(n, config, None, steps, budget, seed=seed, skip=start)
+            out.append({"kind": "crossing", "seed": seed, "n": n, "detail": f"from t = {start * config.dt:g} s",
+                        "stats": r.stats, "calls": r.calls, "status": ", ".join(sorted(r.statuses)),
+                        "meeting": start > 0})  # fmt: skip
+    cold = CascadedCBFShield(replace(config, warm_start=False))
+    for seed in SEEDS:
+        for density in DENSITIES:
+            states, goals = random_dense_scene(64 if quick else 1000, seed, density)
+            for k in (1.0, 100.0):
+                progress(f"other seeds: random dense, seed {seed}, {density:g} robots/m^2, {k:g} a_max")
+                u = pd(states, goals, k * config.a_max)
+                times, info = [], None
+                for _ in range(repeats):
+                    (_, info), elapsed = _timed(lambda x=states, c=u: cold.filter(x, c))
+                    times.append(elapsed)
+                out.append({"kind": "random dense", "seed": seed, "n": states.shape[0],
+                            "detail": f"{density:g} robots/m^2, {k:g} a_max, cold", "stats": _stats(times),
+                            "calls": len(times), "status": f"{info['qp1_status']}/{info['qp2_status']}",
+                            "meeting": False})  # fmt: skip
+    return out
+
+
 def scattered_obstacles(states: np.ndarray, m: int, rng: np.random.Generator, radius: float = 0.05) -> np.ndarray:
     """m discs (m, 3) [x, y, r] uniformly over the swarm's square, none within 0.3 m of a robot's centre."""
     from scipy.spatial import cKDTree
@@ -352,7 +390,7 @@ def _met(ok: bool) -> str:
     return "yes" if ok else "**no**"
 
 
-def tables(crossing, sweep, slow, orca) -> str:
+def tables(crossing, sweep, slow, orca, seeds=()) -> str:
     lines = ["## Grid crossing in a closed loop (cascaded, warm starts, both QP1 variants)", ""]
     body = [
         [r.n, r.label, f"{r.skip * 0.02:g}", r.calls,
@@ -441,6 +479,16 @@ def tables(crossing, sweep, slow, orca) -> str:
             body,
         )
     )  # fmt: skip
+    if seeds:
+        lines += ["", "## The targets' scenes on other seeds, and a denser random scene (QP1 reachable)", ""]
+        body = [
+            [r["kind"], r["seed"], r["n"], r["detail"], r["calls"], _ms(r["stats"]["median"]), _ms(r["stats"]["p99"]),
+             _ms(r["stats"]["max"]), r["status"], _seed_target(r)]
+            for r in seeds
+        ]  # fmt: skip
+        header = ["scene", "seed", "N", "start / scene", "calls", "median [ms]", "p99 [ms]", "max [ms]", "statuses",
+                  "target"]  # fmt: skip
+        lines.append(markdown_table(header, body))
     lines += [
         "",
         "Crossing: jittered 0.8 m grid, robots at rest, goal = point reflection through the centre, "
@@ -452,13 +500,24 @@ def tables(crossing, sweep, slow, orca) -> str:
 
 
 def run(quick: bool = False, config: ShieldConfig | None = None) -> dict:
-    """Every table's results: {"crossing", "sweep", "slow", "orca"} (``tables`` renders them)."""
+    """Every table's results: {"crossing", "sweep", "slow", "orca", "seeds"} (``tables`` renders them)."""
     return {
         "crossing": run_crossing(quick, config),
         "sweep": run_sweep(quick, config),
         "slow": run_slow(quick, config),
         "orca": run_orca(quick, config),
+        "seeds": run_seeds(quick, config),
     }
+
+
+def _seed_target(r: dict) -> str:
+    """The robustness row's target and whether it holds: the crossing's median (20 ms) and p99 (60 ms), a cold
+    call's median (60 ms)."""
+    med, p99 = r["stats"]["median"], r["stats"]["p99"]
+    if r["kind"] == "crossing":
+        ok = med <= TARGETS["median_1000"] and p99 <= TARGETS["p99_1000"]
+        return f"median <= 20, p99 <= 60 ms: {_met(ok)}"
+    return f"median <= 60 ms: {_met(med <= TARGETS['cold_1000'])}"
 
 
 def summary_rows(found: dict) -> list[list[str]]:
@@ -476,6 +535,20 @@ def summary_rows(found: dict) -> list[list[str]]:
             label = f"crossing, unbounded PD, N = {n}, {key} call (from rest), QP1 {TARGET_VARIANT}"
             limit = f"<= {TARGETS[target] * 1e3:.0f} ms"
             rows.append([label, limit, f"{_ms(value)} ms", _met(value <= TARGETS[target])])
+    meeting = [r for r in found["crossing"] if r.label == "unbounded PD" + default and r.skip > 0 and r.n == 1000]
+    for r in meeting:
+        value = r.stats["median"]
+        label = f"crossing, unbounded PD, N = 1000, median call once the robots meet (from t = {r.skip * 0.02:g} s)"
+        rows.append([label, "<= 20 ms", f"{_ms(value)} ms", _met(value <= TARGETS["median_1000"])])
+    for kind, meets, what in (("crossing", False, "from rest"), ("crossing", True, "once the robots meet"),
+                              ("random dense", False, "cold calls")):  # fmt: skip
+        rows_of = [r for r in found.get("seeds", ()) if r["kind"] == kind and r["meeting"] == meets and r["n"] >= 1000]
+        if rows_of:
+            worst = max(rows_of, key=lambda r: r["stats"]["median"])
+            limit = TARGETS["median_1000"] if kind == "crossing" else TARGETS["cold_1000"]
+            label = f"{kind}, N = 1000, {what}, seeds {', '.join(map(str, SEEDS))} (worst median: {worst['detail']})"
+            rows.append([label, f"<= {limit * 1e3:.0f} ms", f"{_ms(worst['stats']['median'])} ms",
+                         _met(worst["stats"]["median"] <= limit)])  # fmt: skip
     if 100 in start and 1000 in start:
         growth = start[1000].stats["median"] / start[100].stats["median"]
         label = f"crossing, unbounded PD, t(1000) / t(100), QP1 {TARGET_VARIANT}"

@@ -61,9 +61,17 @@ def test_issue_14_tables_render_a_small_run():
     assert all(r.min_distance > config.safe_distance - 0.01 for r in crossing)
     sweep = command_scale.run_sweep(True, config, n=64)
     assert [s["k"] for s in sweep] == list(command_scale.SWEEP) * len(command_scale.QP1_VARIANTS)
-    found = {"crossing": crossing, "sweep": sweep, "slow": [], "orca": []}
+    seeds = command_scale.run_seeds(True, config)
+    # per seed: the crossing from rest and from its later start, then the random scene's densities x 2 commands
+    per_seed = 2 + 2 * len(command_scale.DENSITIES)
+    assert len(seeds) == len(command_scale.SEEDS) * per_seed
+    assert sorted(r["seed"] for r in seeds) == sorted(s for s in command_scale.SEEDS for _ in range(per_seed))
+    assert all(np.isfinite(r["stats"]["median"]) and r["calls"] >= 1 for r in seeds)
+    assert sum(r["meeting"] for r in seeds) == len(command_scale.SEEDS)
+    found = {"crossing": crossing, "sweep": sweep, "slow": [], "orca": [], "seeds": seeds}
     text = command_scale.tables(**found)
     assert "Grid crossing" in text and "Command magnitude" in text and "t(1000) / t(100)" in text
+    assert "other seeds" in text and "robots/m^2" in text
     assert "random dense N = 1000" in run.summary({"command_scale": found})
 
 
