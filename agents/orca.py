@@ -33,9 +33,13 @@ from shields.config import ShieldConfig, real_number
 from shields.decentralized import solve_planar_qps
 
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
-# Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"; tuned on seeds 1-6 of the
-# 50-200 robot swaps and crossings): the shield's class-K gain c of alpha(h) = c h and the planner's options.
-CROWD_ALPHA = 15.0  # [1/s] (seeds 1-6: crossings 1.46x RVO2 on average, against 1.53x at 10 and 1.54x at 20)
+# Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"): the shield's class-K gain c of
+# alpha(h) = c h and its headway (``crowd_config``, chosen on seeds 0-9 of the 100 and 200 robot crossings, checked
+# on seeds 10-19), and the planner's options (tuned on seeds 1-6 of the 50-200 robot swaps and crossings).
+# With the headway at (13)'s minimum, crossings of 100 / 200 robots within 1.5x RVO2: c = 8 and 10 on 39 of 40
+# (seeds 0-19), 8 with QP2 exact at every step (10: 4 relaxed steps in one run); 12 and 15 on 18 of 20 (seeds 0-9).
+# The earlier crowd settings (headway 0.8 s, c = 15) met it on 25 of 40.
+CROWD_ALPHA = 8.0  # [1/s]
 CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
 CROWD_RIGHT_BIAS = 0.25  # [rad] half the default: enough to unwind the swaps, less detour on the crossings
 CROWD_BLOCKED_TURN = math.pi / 2  # [rad] a robot ORCA blocks re-plans sideways (the narrower bias alone left jams)
@@ -383,10 +387,15 @@ class ORCAPlanner:
 
 
 def crowd_config(config: ShieldConfig) -> ShieldConfig:
-    """``config`` in mode "decentralized" with the class-K gain ``CROWD_ALPHA``, for ``ORCAPlanner.for_crowd``.
+    """``config`` in mode "decentralized", the class-K gain ``CROWD_ALPHA`` and the headway at condition (13)'s minimum.
 
-    The barrier (14), its sampled-data rows and the guarantee are unchanged: any extended class-K function keeps
-    h >= 0 forward invariant. A larger gain only lets h fall towards 0 faster, so a robot may close on a neighbour
-    at up to (d - D_s) / (tau + 1 / c) instead of (d - D_s) / (tau + 1 s) at the default c = 1 (README).
+    The headway becomes ``config.min_headway`` = v_max / (2 a_max) (0.5 s at the paper's limits, against its 0.8 s):
+    (13) holds with equality, so Proposition 1 (h^II >= 0 implies room to brake) still holds, and the barrier (14)
+    and its sampled-data rows (derived for any headway, tested from (13) up) keep h >= 0 forward invariant, so
+    |dp| >= D_s. A shorter headway narrows the barrier: two robots meeting head-on at 1 m/s each keep h >= 0 on a
+    straight pass from 0.73 m apart (centre to centre) instead of 1.02 m at 0.8 s. The larger gain only lets h fall
+    towards 0 faster, so a robot may close on a neighbour at up to (d - D_s) / (tau + 1 / c) instead of
+    (d - D_s) / (tau + 1 s) at the default c = 1 (README). A smaller headway also lowers
+    ``min_communication_radius``, so a radius valid for ``config`` stays valid.
     """
-    return replace(config, mode="decentralized", alpha=CROWD_ALPHA)
+    return replace(config, mode="decentralized", alpha=CROWD_ALPHA, headway=config.min_headway)

@@ -1,5 +1,6 @@
 """The ORCA nominal planner (agents.orca): RVO2's half-planes, and swarms that get home under the shield."""
 
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -7,8 +8,9 @@ import pytest
 
 from agents.orca import CROWD_ALPHA, ORCAPlanner, crowd_config, orca_half_planes
 from evaluation.rollout import rollout
+from safe_swarm_env.dynamics import step
 from safe_swarm_env.scenarios import make_scenario
-from shields import DISTANCE_TOLERANCE, ShieldConfig
+from shields import BARRIER_TOLERANCE, DISTANCE_TOLERANCE, CascadedCBFShield, ShieldConfig
 
 
 def test_half_planes_are_rvo2s_orca_lines(rng):
@@ -51,34 +53,62 @@ def _home_run(scene, n, seconds, seed=0, crowd=False, **planner):
     traj = rollout(scenario, policy, config, "decentralized", steps=int(seconds / config.dt))
     final = traj.states[-1]
     home = (np.linalg.norm(final[:, :2] - scenario.goals, axis=1) < 0.1) & (np.abs(final[:, 2]) < 0.05)
-    return home, traj.min_distance.min(), config
+    return home, traj.min_distance.min(), config, traj
 
 
 def test_antipodal_swap_of_8_gets_every_robot_home_safely():
-    home, dmin, config = _home_run("antipodal", 8, seconds=15.0)
+    home, dmin, config, _ = _home_run("antipodal", 8, seconds=15.0)
     assert home.all(), f"{(~home).sum()} of 8 robots not home"
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
 
 
 def test_without_the_right_hand_bias_the_8_swap_stalls():
     """ORCA's own symmetry breaking is not enough once the robots lag its velocities (unicycle, a_max)."""
-    home, dmin, config = _home_run("antipodal", 8, seconds=15.0, right_bias=0.0)
+    home, dmin, config, _ = _home_run("antipodal", 8, seconds=15.0, right_bias=0.0)
     assert not home.any()
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
 
 
 def test_crossing_of_20_gets_every_robot_home_safely():
-    home, dmin, config = _home_run("crossing", 20, seconds=25.0)
+    home, dmin, config, _ = _home_run("crossing", 20, seconds=25.0)
     assert home.all(), f"{(~home).sum()} of 20 robots not home"
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
 
 
 @pytest.mark.parametrize(("scene", "n", "seconds"), [("antipodal", 8, 15.0), ("crossing", 20, 25.0)])
 def test_crowd_settings_get_every_robot_home_safely(scene, n, seconds):
-    home, dmin, config = _home_run(scene, n, seconds=seconds, crowd=True)
-    assert config.alpha == CROWD_ALPHA and config.mode == "decentralized"
+    home, dmin, config, traj = _home_run(scene, n, seconds=seconds, crowd=True)
+    assert config.alpha == CROWD_ALPHA and config.mode == "decentralized" and config.headway == config.min_headway
     assert home.all(), f"{(~home).sum()} of {n} robots not home"
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
+    assert set(traj.qp2_status) == {"optimal"}  # QP2 exact at every step: the sampled-data guarantee holds throughout
+    assert traj.barriers.min() >= -BARRIER_TOLERANCE
+
+
+def _head_on_pass(config, offset, seconds=3.0):
+    """Two robots at 1 m/s meeting head-on ``offset`` m apart sideways, both commanded to keep their velocity.
+
+    Returns the largest |[a, omega]| the decentralized shield applied and the closest distance at the samples.
+    """
+    shield = CascadedCBFShield(config)
+    states = np.array([[-2.0, offset / 2, 1.0, 0.0], [2.0, -offset / 2, 1.0, np.pi]])
+    largest, closest = 0.0, np.inf
+    for _ in range(int(seconds / config.dt)):
+        u, _ = shield.filter(states, np.zeros((2, 2)))
+        largest = max(largest, float(np.abs(u).max()))
+        states = step(states, u, config.dt)  # the exact unicycle of the env
+        closest = min(closest, float(np.hypot(*(states[0, :2] - states[1, :2]))))
+    return largest, closest
+
+
+def test_crowd_headway_lets_a_head_on_pair_pass_closer_at_full_speed():
+    """The crowd settings' headway, (13)'s minimum 0.5 s: h >= 0 all along a straight pass 0.85 m apart, so the
+    shield leaves both robots at full speed; at the paper's 0.8 s (same gain) the pass needs 1.02 m: the shield acts."""
+    crowd = crowd_config(ShieldConfig())
+    largest, closest = _head_on_pass(crowd, 0.85)
+    assert largest < 1e-6 and closest < 0.86  # untouched: they passed at full speed, 0.85 m apart
+    largest, _ = _head_on_pass(replace(crowd, headway=0.8), 0.85)
+    assert largest > 0.1
 
 
 def test_blocked_turn_moves_a_robot_that_orca_holds_still():
@@ -95,10 +125,14 @@ def test_blocked_turn_moves_a_robot_that_orca_holds_still():
     assert np.hypot(*turned) > 0.3 and turned[0] < 0  # away from the arc, not into it
 
 
-def test_crowd_config_changes_only_the_class_k_gain_and_the_mode():
-    base = ShieldConfig(safe_distance=0.4, headway=0.6)
-    crowd = crowd_config(base)
-    assert crowd == replace(base, alpha=CROWD_ALPHA, mode="decentralized")
+def test_crowd_config_changes_only_the_class_k_gain_the_headway_and_the_mode():
+    base = ShieldConfig(safe_distance=0.4, headway=0.9, v_max=1.5, a_max=1.2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # condition (13) holds with equality: no warning
+        crowd = crowd_config(base)
+    assert crowd == replace(base, alpha=CROWD_ALPHA, mode="decentralized", headway=base.v_max / (2 * base.a_max))
+    assert crowd.headway == crowd.min_headway
+    assert crowd.min_communication_radius < base.min_communication_radius <= crowd.communication_radius
     planner = ORCAPlanner.for_crowd(np.zeros((2, 2)), crowd)
     assert planner.radius == crowd.safe_distance / 2 and planner.right_bias > 0  # the swaps need the bias
 
