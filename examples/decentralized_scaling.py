@@ -3,8 +3,8 @@
 For N robots, the variants: centralized cascaded, decentralized, decentralized + right-hand
 detours (all with the PD nominal), decentralized + ORCA nominal (``agents.orca``), the same with the
 crowd settings (``orca_crowd``: ``ORCAPlanner.for_crowd`` under ``crowd_config``, class-K gain
-``CROWD_ALPHA``), and RVO2's ORCA itself without shield or unicycle (``rvo2``; needs the bench
-extra, pyrvo2-danieldugas). Writes
+``CROWD_ALPHA`` and headway v_max / (2 a_max)), and RVO2's ORCA itself without shield or unicycle
+(``rvo2``; needs the bench extra, pyrvo2-danieldugas). Writes
 outputs/decentralized.md and outputs/decentralized.json (``--out docs``: the committed copies).
 
 Missing rows can be added without rerunning everything: ``--variants`` picks variants, ``--merge``
@@ -138,7 +138,7 @@ def run(scene, n, variant, seconds, seed, max_wall=None, progress=200, tag=""):
     """
     _, mode, resolve, nominal = VARIANTS[variant]
     scenario = make_scenario(scene, np.random.default_rng(seed), n_agents=n)
-    base = crowd_config(ShieldConfig()) if nominal == "orca_crowd" else ShieldConfig()  # class-K gain CROWD_ALPHA
+    base = crowd_config(ShieldConfig()) if nominal == "orca_crowd" else ShieldConfig()  # CROWD_ALPHA, headway (13)
     config, filt = scene_shield(scenario, base, mode or "cascaded", resolve)
     obstacles = scenario.obstacles if scenario.obstacles.shape[0] else None
     steps = int(seconds / config.dt)

@@ -1,6 +1,5 @@
 """The ORCA nominal planner (agents.orca): RVO2's half-planes, and swarms that get home under the shield."""
 
-import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -125,11 +124,10 @@ def test_blocked_turn_moves_a_robot_that_orca_holds_still():
     assert np.hypot(*turned) > 0.3 and turned[0] < 0  # away from the arc, not into it
 
 
-def test_crowd_config_changes_only_the_class_k_gain_the_headway_and_the_mode():
+def test_crowd_config_changes_only_the_class_k_gain_the_headway_and_the_mode(recwarn):
     base = ShieldConfig(safe_distance=0.4, headway=0.9, v_max=1.5, a_max=1.2)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # condition (13) holds with equality: no warning
-        crowd = crowd_config(base)
+    crowd = crowd_config(base)
+    assert not [w for w in recwarn if "(13)" in str(w.message)]  # condition (13) holds with equality
     assert crowd == replace(base, alpha=CROWD_ALPHA, mode="decentralized", headway=base.v_max / (2 * base.a_max))
     assert crowd.headway == crowd.min_headway
     assert crowd.min_communication_radius < base.min_communication_radius <= crowd.communication_radius
