@@ -35,10 +35,10 @@ from shields.decentralized import solve_planar_qps
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
 # Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"): the shield's class-K gain c of
 # alpha(h) = c h and its headway (``crowd_config``, chosen on seeds 0-9 of the 100 and 200 robot crossings, checked
-# on seeds 10-19), and the planner's options (tuned on seeds 1-6 of the 50-200 robot swaps and crossings).
-# With the headway at (13)'s minimum, crossings of 100 / 200 robots within 1.5x RVO2: c = 8 and 10 on 39 of 40
-# (seeds 0-19), 8 with QP2 exact at every step (10: 4 relaxed steps in one run); 12 and 15 on 18 of 20 (seeds 0-9).
-# The earlier crowd settings (headway 0.8 s, c = 15) met it on 25 of 40.
+# on seeds 10-29), and the planner's options (tuned on seeds 1-6 of the 50-200 robot swaps and crossings).
+# With the headway at (13)'s minimum, crossings of 100 / 200 robots within 1.5x RVO2: c = 8 on 55 of 60 (seeds
+# 0-29) with QP2 exact at every step, c = 10 on 54 (5 relaxed steps); 12 and 15 on 18 of 20 (seeds 0-9). The
+# earlier crowd settings (headway 0.8 s, c = 15) met it on 37 of 60.
 CROWD_ALPHA = 8.0  # [1/s]
 CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
 CROWD_RIGHT_BIAS = 0.25  # [rad] half the default: enough to unwind the swaps, less detour on the crossings
