@@ -35,13 +35,14 @@ from shields.decentralized import solve_planar_qps
 RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's lag before the barrier binds
 # Crowd settings (issue 15, README "Decentralized shield and deadlock resolution"): the shield's class-K gain c of
 # alpha(h) = c h and its headway (``crowd_config``, chosen on seeds 0-9 of the 100 and 200 robot crossings, checked
-# on seeds 10-29), and the planner's options (tuned on seeds 1-6 of the 50-200 robot swaps and crossings).
-# With the headway at (13)'s minimum, crossings of 100 / 200 robots within 1.5x RVO2: c = 8 on 55 of 60 (seeds
-# 0-29) with QP2 exact at every step, c = 10 on 54 (5 relaxed steps); 12 and 15 on 18 of 20 (seeds 0-9). The
-# earlier crowd settings (headway 0.8 s, c = 15) met it on 37 of 60.
+# on seeds 10-29), and the planner's options (tuned on seeds 1-6 of the 50-200 robot swaps and crossings; the bias
+# re-chosen on seeds 0-29 under the new headway and gain, checked on seeds 30-39). With the headway at (13)'s
+# minimum, crossings of 100 / 200 robots within 1.5x RVO2: c = 8 on 59 of 60 (seeds 0-29; bias 0.25 rad: 55), c = 10
+# on 54 (bias 0.25, 5 relaxed steps); 12 and 15 on 18 of 20 (seeds 0-9). The earlier crowd settings (headway 0.8 s,
+# c = 15, bias 0.25 rad) met it on 37 of 60.
 CROWD_ALPHA = 8.0  # [1/s]
 CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
-CROWD_RIGHT_BIAS = 0.25  # [rad] half the default: enough to unwind the swaps, less detour on the crossings
+CROWD_RIGHT_BIAS = 0.15  # [rad] enough to unwind the swaps, less detour on the crossings (0.25 until session 5)
 CROWD_BLOCKED_TURN = math.pi / 2  # [rad] a robot ORCA blocks re-plans sideways (the narrower bias alone left jams)
 CROWD_BIAS_DISTANCE = 2.0  # [m] bias and blocked turn only farther from the goal: fewer laps round parked robots
 BLOCKED_FRACTION = 0.1  # ORCA velocity under this share of the preferred speed: the robot is blocked (blocked_turn)
