@@ -44,7 +44,7 @@ CROWD_ALPHA = 8.0  # [1/s]
 CROWD_TIME_HORIZON = 2.0  # [s] RVO2's
 CROWD_RIGHT_BIAS = 0.15  # [rad] enough to unwind the swaps, less detour on the crossings (0.25 until session 5)
 CROWD_BLOCKED_TURN = math.pi / 2  # [rad] a robot ORCA blocks re-plans sideways (the narrower bias alone left jams)
-CROWD_BIAS_DISTANCE = 2.0  # [m] bias and blocked turn only farther from the goal: fewer laps round parked robots
+CROWD_BIAS_DISTANCE = 1.0  # [m] bias only farther from the goal (2 m until session 9; the blocked turn: from D_s)
 BLOCKED_FRACTION = 0.1  # ORCA velocity under this share of the preferred speed: the robot is blocked (blocked_turn)
 SPEED_POLYGON_SIDES = 12  # the speed disc |v| <= max_speed as a circumscribed polygon (at most 3.5% over)
 _POLYGON_NORMALS = np.column_stack(
@@ -198,20 +198,25 @@ def _towards(positions, goals, max_speed, goal_gain):
 
 
 @jit
-def _biased(positions, preferred, goals, index, count, bias, bias_distance):
+def _biased(positions, preferred, goals, index, count, bias, bias_distance, reach):
     """The preferred velocities (N, 2) turned clockwise by ``bias`` [rad] where a neighbour index[i, :count[i]]
-    lies ahead (in the half-plane of the unturned velocity) and the goal is farther than bias_distance
-    (``ORCAPlanner.right_bias``)."""
+    lies ahead and in the way (its distance along the unturned velocity in (0, distance to goal + reach), reach =
+    the pair's combined radius) and the goal is farther than bias_distance (``ORCAPlanner.right_bias``)."""
     n = positions.shape[0]
     out = preferred.copy()
     cos, sin = math.cos(bias), math.sin(bias)
     for i in range(n):
-        if math.hypot(goals[i, 0] - positions[i, 0], goals[i, 1] - positions[i, 1]) <= bias_distance:
+        to_goal = math.hypot(goals[i, 0] - positions[i, 0], goals[i, 1] - positions[i, 1])
+        if to_goal <= bias_distance:
             continue
         px, py = preferred[i, 0], preferred[i, 1]
+        speed = math.hypot(px, py)
+        if speed == 0.0:
+            continue
         for s in range(count[i]):
             j = index[i, s]
-            if (positions[j, 0] - positions[i, 0]) * px + (positions[j, 1] - positions[i, 1]) * py > 0:
+            ahead = ((positions[j, 0] - positions[i, 0]) * px + (positions[j, 1] - positions[i, 1]) * py) / speed
+            if 0 < ahead < to_goal + reach:
                 out[i, 0], out[i, 1] = px * cos + py * sin, py * cos - px * sin
                 break
     return out
@@ -236,7 +241,7 @@ def _warm_up() -> None:
     index, count = _nearest(positions, 2, 1.5)
     G, c, mask = np.zeros((3, 2, 2)), np.zeros((3, 2)), np.zeros((3, 2), dtype=bool)
     _orca_rows(positions, velocities, index, count, 0.25, 1.0, 0.02, G, c, mask)
-    _biased(positions, _towards(positions, velocities, 1.0, 1.5), velocities, index, count, 0.5, 1.0)
+    _biased(positions, _towards(positions, velocities, 1.0, 1.5), velocities, index, count, 0.5, 1.0, 0.5)
     _command(*_cartesian(np.zeros((3, 4))), 4.0, 1.0)
 
 
@@ -272,15 +277,18 @@ class ORCAPlanner:
     max_accel: float = 1.0
     """Each command's norm is scaled down to this [m/s^2]."""
     right_bias: float = 0.5
-    """Clockwise turn [rad] of the preferred velocity of a robot with a neighbour ahead (within
-    ``neighbor_distance``, in the half-plane towards its goal) that is farther than ``bias_distance``
+    """Clockwise turn [rad] of the preferred velocity of a robot with a neighbour in the way (within
+    ``neighbor_distance``, ahead towards its goal and not beyond it) that is farther than ``bias_distance``
     from its goal: every robot yielding to the same side turns a symmetric jam into a roundabout."""
     bias_distance: float = 1.0
-    """Within this distance of its goal [m] a robot heads straight for it (no bias, no blocked turn)."""
+    """Within this distance of its goal [m] a robot heads straight for it (no bias)."""
     blocked_turn: float = 0.0
-    """Further clockwise turn [rad] for a robot that ORCA blocks: farther than ``bias_distance`` from its goal, its
+    """Further clockwise turn [rad] for a robot that ORCA blocks: farther than ``blocked_distance`` from its goal, its
     ORCA velocity under ``BLOCKED_FRACTION`` of its preferred speed. It re-plans once with its preferred velocity
     turned by this much more (0: off), so a jam whose half-planes admit only standing still unwinds sideways."""
+    blocked_distance: float = 1.0
+    """The blocked turn acts only farther than this from the goal [m] (``for_crowd``: D_s): a jam at the centre of
+    a swarm crossing through it is within a metre or two of most of its robots' goals."""
 
     def __post_init__(self) -> None:
         goals = np.asarray(self.goals, dtype=float)
@@ -298,8 +306,10 @@ class ORCAPlanner:
         turn = real_number(self.blocked_turn)
         if turn is None or not 0 <= turn <= np.pi:
             raise ValueError(f"ORCAPlanner.blocked_turn must be in [0, pi] rad, got {self.blocked_turn!r:.80}")
-        if real_number(self.bias_distance) is None or not 0 <= self.bias_distance < np.inf:
-            raise ValueError(f"ORCAPlanner.bias_distance must be a finite number >= 0, got {self.bias_distance!r}")
+        for name in ("bias_distance", "blocked_distance"):
+            number = real_number(getattr(self, name))
+            if number is None or not 0 <= number < np.inf:
+                raise ValueError(f"ORCAPlanner.{name} must be a finite number >= 0, got {getattr(self, name)!r:.80}")
         count = self.max_neighbors
         if isinstance(count, bool) or real_number(count) is None or int(count) != count or count < 1:
             raise ValueError(f"ORCAPlanner.max_neighbors must be an integer >= 1, got {self.max_neighbors!r}")
@@ -327,6 +337,7 @@ class ORCAPlanner:
             "right_bias": CROWD_RIGHT_BIAS,
             "blocked_turn": CROWD_BLOCKED_TURN,
             "bias_distance": CROWD_BIAS_DISTANCE,
+            "blocked_distance": config.safe_distance,
         }
         return cls.for_shield(goals, config, **(crowd | options))
 
@@ -358,12 +369,12 @@ class ORCAPlanner:
             _orca_rows(positions, velocities, index, count, self.radius, self.time_horizon, self.dt, G, c, mask)
         preferred = self.preferred_velocity(positions)  # a subclass may plan around obstacles (agents.prior)
         if k and self.right_bias:
-            bias = (float(self.right_bias), float(self.bias_distance))
+            bias = (float(self.right_bias), float(self.bias_distance), 2.0 * float(self.radius))
             preferred = _biased(positions, preferred, self.goals, index, count, *bias)
         planned = solve_planar_qps(preferred, G, c, mask)[0]
         if k and self.blocked_turn:
             wanted = np.hypot(preferred[:, 0], preferred[:, 1])
-            far = np.hypot(*(self.goals - positions).T) > self.bias_distance
+            far = np.hypot(*(self.goals - positions).T) > self.blocked_distance
             blocked = np.flatnonzero(far & (np.hypot(planned[:, 0], planned[:, 1]) < BLOCKED_FRACTION * wanted))
             if blocked.size:
                 cos, sin = math.cos(self.blocked_turn), math.sin(self.blocked_turn)

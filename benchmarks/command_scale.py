@@ -28,13 +28,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from safe_swarm_env import dynamics
+from safe_swarm_env.scenarios import reflection_grid
 from shields import CascadedCBFShield, ShieldConfig
 from shields.barriers import cartesian
 
 from .common import markdown_table, progress
 
-PITCH = 0.8  # [m] grid pitch of the crossing
-JITTER = 0.1  # [m] uniform per coordinate
 DAMPING = 1.5  # [s^-1] the crossing PD's velocity gain
 TARGETS = {
     "median_1000": 0.020,  # [s] cascaded control loop, N = 1000
@@ -47,13 +46,9 @@ TARGETS = {
 
 
 def crossing_scene(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """States (N, 4) at rest on a jittered grid centred on the origin, and goals (N, 2) = -positions."""
-    rng = np.random.default_rng(seed)
-    side = int(np.ceil(np.sqrt(n)))
-    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:n] * PITCH
-    positions = cells - cells.mean(axis=0) + rng.uniform(-JITTER, JITTER, (n, 2))
-    states = np.column_stack([positions, np.zeros(n), rng.uniform(-np.pi, np.pi, n)])
-    return states, -positions
+    """States (N, 4) at rest on a jittered grid centred on the origin, and goals (N, 2) = -positions
+    (the "reflection" scenario's ``scenarios.reflection_grid``)."""
+    return reflection_grid(np.random.default_rng(seed), n)
 
 
 def pd(states: np.ndarray, goals: np.ndarray, limit: float | None = None) -> np.ndarray:

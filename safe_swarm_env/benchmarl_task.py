@@ -89,6 +89,7 @@ class SafeSwarmTask(Task):
     LINE = None
     CIRCLE = None
     CROSSING = None
+    REFLECTION = None
 
     @staticmethod
     def associated_class():

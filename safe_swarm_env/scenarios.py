@@ -11,7 +11,9 @@ import numpy as np
 
 from .formation import FormationGraph
 
-SCENARIOS = ("billiard", "two_robots", "antipodal", "random", "line", "circle", "crossing")
+SCENARIOS = ("billiard", "two_robots", "antipodal", "random", "line", "circle", "crossing", "reflection")
+REFLECTION_PITCH = 0.8  # [m] grid pitch of the "reflection" crossing (issue 14's grid crossing)
+REFLECTION_JITTER = 0.1  # [m] uniform per coordinate
 
 
 @dataclass(frozen=True)
@@ -156,6 +158,23 @@ def crossing(rng: np.random.Generator, n_agents: int = 20) -> Scenario:
     return Scenario("crossing", _rest(starts, rng.uniform(-np.pi, np.pi, n_agents)), graph, goals, anchors)
 
 
+def reflection_grid(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """States (N, 4) at rest on a jittered ``REFLECTION_PITCH`` grid centred on the origin (random headings) and
+    goals (N, 2) = -positions: every robot's path runs through the centre."""
+    side = int(np.ceil(np.sqrt(n)))
+    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:n] * REFLECTION_PITCH
+    positions = cells - cells.mean(axis=0) + rng.uniform(-REFLECTION_JITTER, REFLECTION_JITTER, (n, 2))
+    return np.column_stack([positions, np.zeros(n), rng.uniform(-np.pi, np.pi, n)]), -positions
+
+
+def reflection(rng: np.random.Generator, n_agents: int = 25) -> Scenario:
+    """Grid crossing through the centre: robots on a jittered 0.8 m grid (1.6 robots / m^2), each anchored to its
+    point reflection through the centre, so the whole swarm meets there (``reflection_grid``)."""
+    states, goals = reflection_grid(rng, n_agents)
+    graph = FormationGraph.from_positions(goals, np.zeros((0, 2), dtype=int))
+    return Scenario("reflection", states, graph, goals, {k: goals[k] for k in range(n_agents)})
+
+
 def make_scenario(name: str, rng: np.random.Generator, n_agents: int | None = None) -> Scenario:
     """Build the named scenario; ``n_agents`` only where the scenario takes it."""
     if name not in SCENARIOS:
@@ -164,5 +183,12 @@ def make_scenario(name: str, rng: np.random.Generator, n_agents: int | None = No
         if n_agents is not None and n_agents != (6 if name == "billiard" else 2):
             raise ValueError(f"scenario {name!r} has a fixed number of robots; do not pass n_agents={n_agents}")
         return billiard(rng) if name == "billiard" else two_robots(rng)
-    builders = {"antipodal": antipodal, "random": random_scene, "line": line, "circle": circle, "crossing": crossing}
+    builders = {
+        "antipodal": antipodal,
+        "random": random_scene,
+        "line": line,
+        "circle": circle,
+        "crossing": crossing,
+        "reflection": reflection,
+    }
     return builders[name](rng) if n_agents is None else builders[name](rng, n_agents=n_agents)

@@ -292,9 +292,9 @@ def full_qp(weights, reference, cons, lb, ub, solver, relax_penalty=1e6):
 
 def orca_command(planner, states):
     """``agents.orca.ORCAPlanner(states)`` written out in numpy: the preferred velocity towards the goal, turned
-    clockwise by ``right_bias`` when a neighbour is ahead, RVO2's half-planes (``orca_half_planes``) and the
-    speed polygon, the planar QPs (again, turned by ``blocked_turn``, for a blocked robot), then k_v (v_orca - v)
-    norm-limited to max_accel. Returns (command, v_orca)."""
+    clockwise by ``right_bias`` when a neighbour is ahead and not beyond the goal, RVO2's half-planes
+    (``orca_half_planes``) and the speed polygon, the planar QPs (again, turned by ``blocked_turn``, for a blocked
+    robot), then k_v (v_orca - v) norm-limited to max_accel. Returns (command, v_orca)."""
     from agents.orca import _POLYGON_NORMALS, BLOCKED_FRACTION, orca_half_planes
     from shields.decentralized import solve_planar_qps as planar
 
@@ -316,7 +316,9 @@ def orca_command(planner, states):
         positions, velocities, rows, index[rows, slots], planner.radius, planner.time_horizon, planner.dt
     )
     mask[rows, slots] = True
-    ahead = np.einsum("md,md->m", positions[index[rows, slots]] - positions[rows], preferred[rows]) > 0
+    unit = preferred / np.maximum(np.hypot(preferred[:, 0], preferred[:, 1]), 1e-300)[:, None]
+    along = np.einsum("md,md->m", positions[index[rows, slots]] - positions[rows], unit[rows])
+    ahead = (along > 0) & (along < distance[rows] + 2 * planner.radius)  # in the way: not beyond the goal
     blocked = np.zeros(n, dtype=bool)
     blocked[rows[ahead]] = True
     blocked &= (distance > planner.bias_distance) & (planner.right_bias != 0)
@@ -326,7 +328,7 @@ def orca_command(planner, states):
     v_orca = planar(preferred, G, c, mask)[0]
     if k and planner.blocked_turn:  # a robot ORCA blocks far from its goal re-plans turned by blocked_turn
         wanted, got = np.hypot(preferred[:, 0], preferred[:, 1]), np.hypot(v_orca[:, 0], v_orca[:, 1])
-        stuck = (distance > planner.bias_distance) & (got < BLOCKED_FRACTION * wanted)
+        stuck = (distance > planner.blocked_distance) & (got < BLOCKED_FRACTION * wanted)
         cos, sin = np.cos(planner.blocked_turn), np.sin(planner.blocked_turn)
         again = planar(preferred @ np.array([[cos, -sin], [sin, cos]]), G, c, mask)[0]
         v_orca = np.where(stuck[:, None], again, v_orca)

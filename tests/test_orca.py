@@ -74,9 +74,19 @@ def test_crossing_of_20_gets_every_robot_home_safely():
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
 
 
-@pytest.mark.parametrize(("scene", "n", "seconds"), [("antipodal", 8, 15.0), ("crossing", 20, 25.0)])
-def test_crowd_settings_get_every_robot_home_safely(scene, n, seconds):
-    home, dmin, config, traj = _home_run(scene, n, seconds=seconds, crowd=True)
+@pytest.mark.parametrize(
+    ("scene", "n", "seconds", "seed"),
+    [
+        ("antipodal", 8, 15.0, 0),
+        ("crossing", 20, 25.0, 0),
+        # the whole swarm meets at the centre, within 2 m of most goals: with the bias and the blocked turn cut off
+        # 2 m from the goal (until session 9) 8 and 11 of the 36 stood there for good; now home by 19 and 23 s
+        ("reflection", 36, 30.0, 0),
+        ("reflection", 36, 30.0, 1),
+    ],
+)
+def test_crowd_settings_get_every_robot_home_safely(scene, n, seconds, seed):
+    home, dmin, config, traj = _home_run(scene, n, seconds=seconds, seed=seed, crowd=True)
     assert config.alpha == CROWD_ALPHA and config.mode == "decentralized" and config.headway == config.min_headway
     assert home.all(), f"{(~home).sum()} of {n} robots not home"
     assert dmin >= config.safe_distance - DISTANCE_TOLERANCE
@@ -124,6 +134,21 @@ def test_blocked_turn_moves_a_robot_that_orca_holds_still():
     assert np.hypot(*turned) > 0.3 and turned[0] < 0  # away from the arc, not into it
 
 
+def test_right_hand_bias_turns_only_for_a_neighbour_in_the_way():
+    """Robot 0 heads for (1, 0): a neighbour at (0.6, 0.2) is in its way and turns its preferred velocity clockwise;
+    one at (1.5, 0.2), beyond the goal by more than the pair's radius, cannot block it and leaves it straight."""
+    from agents.orca import _biased
+
+    goals = np.array([[1.0, 0.0], [9.0, 9.0]])
+    preferred = np.array([[1.0, 0.0], [0.0, 0.0]])
+    index, count = np.array([[1], [0]]), np.array([1, 0])
+    for neighbour, turned in (([0.6, 0.2], True), ([1.5, 0.2], False)):
+        positions = np.array([[0.0, 0.0], neighbour])
+        out = _biased(positions, preferred, goals, index, count, 0.2, 0.5, 0.3)
+        expected = [np.cos(0.2), -np.sin(0.2)] if turned else [1.0, 0.0]
+        np.testing.assert_allclose(out[0], expected, atol=1e-12)
+
+
 def test_crowd_config_changes_only_the_class_k_gain_the_headway_and_the_mode(recwarn):
     base = ShieldConfig(safe_distance=0.4, headway=0.9, v_max=1.5, a_max=1.2)
     crowd = crowd_config(base)
@@ -133,6 +158,7 @@ def test_crowd_config_changes_only_the_class_k_gain_the_headway_and_the_mode(rec
     assert crowd.min_communication_radius < base.min_communication_radius <= crowd.communication_radius
     planner = ORCAPlanner.for_crowd(np.zeros((2, 2)), crowd)
     assert planner.radius == crowd.safe_distance / 2 and planner.right_bias > 0  # the swaps need the bias
+    assert planner.blocked_distance == crowd.safe_distance
 
 
 @pytest.mark.parametrize(
@@ -143,6 +169,8 @@ def test_crowd_config_changes_only_the_class_k_gain_the_headway_and_the_mode(rec
         ({"max_neighbors": 0}, "max_neighbors"),
         ({"right_bias": -0.1}, "right_bias"),
         ({"blocked_turn": 4.0}, "blocked_turn"),
+        ({"blocked_distance": -1.0}, "blocked_distance"),
+        ({"bias_distance": np.inf}, "bias_distance"),
         ({"velocity_gain": "fast"}, "velocity_gain"),
         ({"max_neighbors": 2.5}, "max_neighbors"),
         ({"goals": np.zeros((3, 3))}, "goals"),
