@@ -80,7 +80,7 @@ def test_crossing_of_20_gets_every_robot_home_safely():
         ("antipodal", 8, 15.0, 0),
         ("crossing", 20, 25.0, 0),
         # the whole swarm meets at the centre, within 2 m of most goals: with the bias and the blocked turn cut off
-        # 2 m from the goal (until session 9) 8 and 11 of the 36 stood there for good; now home by 19 and 23 s
+        # 2 m from the goal (until session 9) 8 and 11 of the 36 stood there for good; now all home by 13 and 16 s
         ("reflection", 36, 30.0, 0),
         ("reflection", 36, 30.0, 1),
     ],
