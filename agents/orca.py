@@ -41,7 +41,7 @@ RADIUS_MARGIN = 0.1  # [m] ORCA's radius beyond D_s / 2: room for the unicycle's
 # on 54 (bias 0.25, 5 relaxed steps); 12 and 15 on 18 of 20 (seeds 0-9). The earlier crowd settings (headway 0.8 s,
 # c = 15, bias 0.25 rad) met it on 37 of 60.
 CROWD_ALPHA = 8.0  # [1/s]
-CROWD_TIME_HORIZON = 1.0  # [s] ORCA's tau; RVO2's 2 s until session 9 (1 s: crossings 40 of 40, reflections 21 of 21)
+CROWD_TIME_HORIZON = 1.0  # [s] ORCA's tau; RVO2's 2 s until session 9 (1 s: crossings 40 of 40, reflections 20 of 20)
 CROWD_RIGHT_BIAS = 0.15  # [rad] enough to unwind the swaps, less detour on the crossings (0.25 until session 5)
 CROWD_BLOCKED_TURN = math.pi / 2  # [rad] a robot ORCA blocks re-plans sideways (the narrower bias alone left jams)
 CROWD_BIAS_DISTANCE = 1.0  # [m] bias only farther from the goal (2 m until session 9; the blocked turn: from D_s)
