@@ -328,9 +328,9 @@ class ORCAPlanner:
     @classmethod
     def for_crowd(cls, goals, config, **options) -> ORCAPlanner:
         """The crowd settings for a shield's ``ShieldConfig`` (use it with ``crowd_config(config)``): RVO2's radius
-        D_s / 2, the horizon ``CROWD_TIME_HORIZON``, bias ``CROWD_RIGHT_BIAS`` and blocked turn ``CROWD_BLOCKED_TURN``
-        beyond ``CROWD_BIAS_DISTANCE`` of the goal, the shield's limits (``for_shield``). The radius has no margin:
-        under the larger class-K gain the barrier, not the planner, keeps pairs apart."""
+        D_s / 2, the horizon ``CROWD_TIME_HORIZON``, bias ``CROWD_RIGHT_BIAS`` beyond ``CROWD_BIAS_DISTANCE`` of the
+        goal and blocked turn ``CROWD_BLOCKED_TURN`` beyond D_s of it, the shield's limits (``for_shield``). The
+        radius has no margin: under the larger class-K gain the barrier, not the planner, keeps pairs apart."""
         crowd = {
             "radius": config.safe_distance / 2,
             "time_horizon": CROWD_TIME_HORIZON,

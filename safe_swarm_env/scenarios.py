@@ -148,14 +148,18 @@ def circle(rng: np.random.Generator, n_agents: int = 6) -> Scenario:
     return Scenario("circle", _rest(starts, rng.uniform(-np.pi, np.pi, n_agents)), graph, goals, {0: goals[0]})
 
 
+def _anchored(name: str, states: np.ndarray, goals: np.ndarray) -> Scenario:
+    """A scene where every robot is anchored to its own goal, with no formation edges."""
+    graph = FormationGraph.from_positions(goals, np.zeros((0, 2), dtype=int))
+    return Scenario(name, states, graph, goals, {k: goals[k] for k in range(goals.shape[0])})
+
+
 def crossing(rng: np.random.Generator, n_agents: int = 20) -> Scenario:
     """Dense crossing: random starts in one square, each robot anchored to a random goal in the same square."""
     side = 1.2 * np.sqrt(n_agents) + 2
     starts = _spread(rng, n_agents, side, np.zeros((0, 3)), center=(0.0, 0.0))
     goals = _spread(rng, n_agents, side, np.zeros((0, 3)), center=(0.0, 0.0))
-    graph = FormationGraph.from_positions(goals, np.zeros((0, 2), dtype=int))
-    anchors = {k: goals[k] for k in range(n_agents)}
-    return Scenario("crossing", _rest(starts, rng.uniform(-np.pi, np.pi, n_agents)), graph, goals, anchors)
+    return _anchored("crossing", _rest(starts, rng.uniform(-np.pi, np.pi, n_agents)), goals)
 
 
 def reflection_grid(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -168,11 +172,9 @@ def reflection_grid(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.nd
 
 
 def reflection(rng: np.random.Generator, n_agents: int = 25) -> Scenario:
-    """Grid crossing through the centre: robots on a jittered 0.8 m grid (1.6 robots / m^2), each anchored to its
+    """Grid crossing through the centre: robots on a jittered ``REFLECTION_PITCH`` grid, each anchored to its
     point reflection through the centre, so the whole swarm meets there (``reflection_grid``)."""
-    states, goals = reflection_grid(rng, n_agents)
-    graph = FormationGraph.from_positions(goals, np.zeros((0, 2), dtype=int))
-    return Scenario("reflection", states, graph, goals, {k: goals[k] for k in range(n_agents)})
+    return _anchored("reflection", *reflection_grid(rng, n_agents))
 
 
 def make_scenario(name: str, rng: np.random.Generator, n_agents: int | None = None) -> Scenario:

@@ -221,7 +221,13 @@ def test_compiled_rows_and_neighbours_match_the_numpy_reference(rng):
 @pytest.mark.parametrize("n", [1, 2, 12, 60, 600])  # 600: the k-d tree neighbours (BRUTE_FORCE_ROBOTS)
 @pytest.mark.parametrize(
     "options",
-    [{}, {"right_bias": 0.0}, {"right_bias": 0.3, "max_neighbors": 3}, {"right_bias": 0.25, "blocked_turn": 1.5}],
+    [
+        {},
+        {"right_bias": 0.0},
+        {"right_bias": 0.3, "max_neighbors": 3},
+        {"right_bias": 0.25, "blocked_turn": 1.5},
+        {"right_bias": 0.25, "blocked_turn": 1.5, "bias_distance": 2.0, "blocked_distance": 0.3},  # separate gates
+    ],
 )
 def test_compiled_planner_matches_the_numpy_reference(rng, n, options):
     """The fused kernels (preferred velocity, bias, command) against ``oracles.orca_command``."""
