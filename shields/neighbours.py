@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from ._compile import jit, registers_warm_up
 from .barriers import BarrierRows, barrier_rows, candidate_pairs, cartesian, headway_rows_of_states
 from .config import ShieldConfig
 from .mass_point import reachable_half_widths
@@ -19,6 +20,9 @@ from .sampled import far_margin
 # robot x obstacle rows from which only the obstacles within each robot's reach get rows (a k-d tree); below,
 # every robot is paired with every obstacle (a cached layout, cheaper than the tree for a few obstacles)
 OBSTACLE_TREE_FROM = 2_000
+# cells per robot of ``reach_pairs``'s grid beyond which it takes the k-d tree instead (a swarm spread far wider
+# than its reach: the grid would be mostly empty)
+CELLS_PER_ROBOT = 4
 
 
 def interaction_reach(states: np.ndarray, cfg: ShieldConfig) -> np.ndarray | None:
@@ -75,6 +79,84 @@ def interaction_reach(states: np.ndarray, cfg: ShieldConfig) -> np.ndarray | Non
     return rho
 
 
+@jit
+def _reach_pairs(positions, reach, cap, n, max_cells):
+    """Pairs i < j within each block of n robots with |p_i - p_j| <= min(reach_i + reach_j, cap): (ok, i, j).
+
+    Each block's robots are binned (a counting sort) into square cells of side min(2 max reach, cap), so a pair
+    within reach lies in adjacent cells, and each robot is tested against the robots of its 3 x 3 cells; counted,
+    then written. ok is False, with no pairs, when a block needs more than ``max_cells`` cells."""
+    total = positions.shape[0]
+    out_i, out_j = np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+    for fill in range(2):  # pass 0 counts, pass 1 writes
+        count = 0
+        for start in range(0, total, n):
+            side, x0, y0 = 0.0, positions[start, 0], positions[start, 1]
+            x1, y1 = x0, y0
+            for k in range(start, start + n):
+                side = max(side, 2.0 * reach[k])
+                x0, x1 = min(x0, positions[k, 0]), max(x1, positions[k, 0])
+                y0, y1 = min(y0, positions[k, 1]), max(y1, positions[k, 1])
+            side = min(side, cap)
+            if (x1 - x0) / side + 1 > max_cells or (y1 - y0) / side + 1 > max_cells:
+                return False, out_i, out_j
+            nx, ny = int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1
+            if nx * ny > max_cells:
+                return False, out_i, out_j
+            cell = np.empty(n, dtype=np.int64)
+            first = np.zeros(nx * ny + 1, dtype=np.int64)
+            for k in range(n):
+                cx = min(int((positions[start + k, 0] - x0) / side), nx - 1)
+                cy = min(int((positions[start + k, 1] - y0) / side), ny - 1)
+                cell[k] = cx * ny + cy
+                first[cell[k] + 1] += 1
+            for c in range(nx * ny):
+                first[c + 1] += first[c]
+            order, put = np.empty(n, dtype=np.int64), first[:-1].copy()
+            for k in range(n):
+                order[put[cell[k]]] = k
+                put[cell[k]] += 1
+            for a in range(n):
+                pa = start + a
+                cx, cy = cell[a] // ny, cell[a] % ny
+                for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
+                    for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
+                        c = gx * ny + gy
+                        for q in range(first[c], first[c + 1]):
+                            b = order[q]
+                            if b <= a:
+                                continue
+                            pb = start + b
+                            ex, ey = positions[pa, 0] - positions[pb, 0], positions[pa, 1] - positions[pb, 1]
+                            limit = min(reach[pa] + reach[pb], cap)
+                            if ex * ex + ey * ey <= limit * limit:
+                                if fill:
+                                    out_i[count], out_j[count] = pa, pb
+                                count += 1
+        if not fill:
+            out_i, out_j = np.empty(count, dtype=np.int64), np.empty(count, dtype=np.int64)
+    return True, out_i, out_j
+
+
+def reach_pairs(positions: np.ndarray, reach: np.ndarray, cap: float = np.inf, n_swarms: int = 1):
+    """Robot pairs i < j within each other's reach, |p_i - p_j| <= rho_i + rho_j (``interaction_reach``), and
+    within ``cap`` [m] (decentralized mode's communication radius), never across the ``n_swarms`` stacked swarms:
+    (i, j) index arrays (M,). A compiled grid of cells (``_reach_pairs``); a swarm spread over more than
+    ``CELLS_PER_ROBOT`` cells per robot takes the k-d tree over the largest pair distance, then each pair's own."""
+    positions = np.ascontiguousarray(positions, dtype=float)
+    reach = np.ascontiguousarray(reach, dtype=float)
+    n = positions.shape[0] // n_swarms
+    if n < 2:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    ok, i, j = _reach_pairs(positions, reach, float(cap), n, CELLS_PER_ROBOT * n + 16)
+    if ok:
+        return i.astype(np.intp, copy=False), j.astype(np.intp, copy=False)
+    i, j = candidate_pairs(positions, min(2 * float(reach.max()), cap), 0, n_swarms)
+    d = positions[i] - positions[j]
+    keep = d[:, 0] ** 2 + d[:, 1] ** 2 <= np.minimum(reach[i] + reach[j], cap) ** 2
+    return i[keep], j[keep]
+
+
 def near_obstacles(states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray):
     """(robot, obstacle) index pairs (robot-major, as the full layout) within rho_i + r of each other.
 
@@ -102,15 +184,11 @@ def shield_rows(states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacl
     many_obstacles = obstacles is not None and states.shape[0] * obstacles.shape[0] >= OBSTACLE_TREE_FROM
     if obstacle_pairs is None and many_obstacles and cfg.barrier == "headway":
         obstacle_pairs = near_obstacles(states, obstacles, interaction_reach(states, cfg))
-    radius = None if reach is None else 2 * float(reach.max(initial=0.0))
-    if radius is not None and cfg.mode == "decentralized":
-        radius = min(radius, cfg.communication_radius)
-    i, j = candidate_pairs(states[:, :2], radius, cfg.dense_below, n_swarms)
-    if reach is not None and i.shape[0]:  # each pair's own reach (the k-d tree searched the largest)
-        d = states[i, :2] - states[j, :2]
-        keep = d[:, 0] ** 2 + d[:, 1] ** 2 <= (reach[i] + reach[j]) ** 2
-        if not keep.all():
-            i, j = i[keep], j[keep]
+    if reach is None:
+        i, j = candidate_pairs(states[:, :2], None, cfg.dense_below, n_swarms)
+    else:
+        cap = cfg.communication_radius if cfg.mode == "decentralized" else np.inf
+        i, j = reach_pairs(states[:, :2], reach, cap, n_swarms)
     if cfg.barrier == "headway":
         return headway_rows_of_states(states, i, j, obstacles, cfg.safe_distance, cfg.headway, obstacle_pairs)
     positions, velocities = cartesian(states)
@@ -126,3 +204,8 @@ def shield_rows(states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacl
         cfg.a_max,
         obstacle_pairs,
     )
+
+
+@registers_warm_up
+def _warm_up() -> None:
+    reach_pairs(np.array([[0.0, 0.0], [0.5, 0.0], [9.0, 9.0]]), np.array([0.3, 0.3, 0.3]))

@@ -640,6 +640,37 @@ def test_pairs_beyond_their_reach_hold_for_every_admissible_input(rng):
     assert dropped > 1000
 
 
+def test_reach_pairs_are_exactly_the_pairs_within_each_others_reach(rng):
+    """``neighbours.reach_pairs`` (a compiled grid of cells) returns every pair i < j with |p_i - p_j| <= min(rho_i +
+    rho_j, cap) and no other, never across stacked swarms, on clustered, spread-out (the k-d tree fallback) and
+    coincident robots, each pair once; checked by brute force."""
+    from shields.neighbours import reach_pairs
+
+    def brute(positions, reach, cap, n_swarms):
+        n = positions.shape[0] // n_swarms
+        i, j = np.triu_indices(n, k=1)
+        i, j = (np.concatenate([x + s * n for s in range(n_swarms)]) for x in (i, j))
+        d = np.hypot(*(positions[i] - positions[j]).T)
+        keep = d <= np.minimum(reach[i] + reach[j], cap)
+        return set(zip(i[keep].tolist(), j[keep].tolist(), strict=True))
+
+    scenes = []
+    for _ in range(3):
+        scenes.append(rng.uniform(-6.0, 6.0, (150, 2)))  # clustered: many pairs
+    scenes.append(np.vstack([rng.uniform(-1.0, 1.0, (60, 2)), rng.uniform(-1.0, 1.0, (60, 2)) + 1e7]))  # spread out
+    scenes.append(np.zeros((40, 2)))  # coincident
+    scenes.append(np.repeat(rng.uniform(-2.0, 2.0, (30, 2)), 3, axis=0))  # coincident triples
+    for positions in scenes:
+        reach = rng.uniform(0.15, 3.0, positions.shape[0])
+        for cap in (np.inf, 2.0):
+            for n_swarms in (1, 2) if positions.shape[0] % 2 == 0 else (1,):
+                i, j = reach_pairs(positions, reach, cap, n_swarms)
+                found = list(zip(i.tolist(), j.tolist(), strict=True))
+                assert len(found) == len(set(found)) and all(a < b for a, b in found)
+                assert set(found) == brute(positions, reach, cap, n_swarms)
+    assert reach_pairs(np.zeros((1, 2)), np.ones(1))[0].shape == (0,)
+
+
 def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monkeypatch):
     """With many obstacles only those within rho_i + r of robot i get rows (a k-d tree); every (robot, obstacle)
     row left out holds for every input in QP2's box and QP1's rectangle, and the filter's answer is that of the
