@@ -348,6 +348,35 @@ def test_row_range_is_the_rows_extremes_over_the_box():
         assert low[r] == pytest.approx(min(values), abs=1e-12) and high[r] == pytest.approx(max(values), abs=1e-12)
 
 
+def test_cull_keeps_exactly_the_rows_that_may_bind_and_flags_a_row_failing_on_the_whole_box():
+    """``qp.layer.cull`` (one compiled pass) against ``row_range`` and numpy masks: the kept rows are those whose
+    lowest value over the box is below zero, in their order, with their ranges; the flag is set exactly when some
+    row's highest value is below the acceptance tolerance; all rows kept returns the rows themselves."""
+    from shields.qp.backends import FEASIBILITY_TOL
+    from shields.qp.layer import cull, row_range
+
+    rng = np.random.default_rng(11)
+    n, every = 30, 0
+    for shift in (0.0, 3.0, -3.0, -100.0, 50.0):  # some may bind; fewer; some fail on the whole box; all; none
+        cons = _random_pair_rows(rng, 300, n)
+        cons = cons._replace(c=cons.c + shift)
+        lo, hi = -rng.uniform(0.0, 2.0, (n, 2)), rng.uniform(0.0, 2.0, (n, 2))
+        low, high = row_range(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
+        keep = low < 0.0
+        rows, kept_low, kept_high, kept, hopeless = cull(cons, lo, hi)
+        assert hopeless == bool(np.any(high < -FEASIBILITY_TOL * (1.0 + np.abs(cons.c))))
+        if keep.all():
+            assert kept is None and rows is cons
+            every += 1
+            continue
+        np.testing.assert_array_equal(kept, np.flatnonzero(keep))
+        for got, full in zip(rows, cons, strict=True):
+            np.testing.assert_array_equal(got, full[keep])
+        np.testing.assert_array_equal(kept_low, low[keep])
+        np.testing.assert_array_equal(kept_high, high[keep])
+    assert every >= 1  # the all-kept path is exercised
+
+
 def test_row_products_and_the_relaxed_rungs_linear_algebra_match_numpy():
     """The kernels of the relaxed rung's interior-point and Newton solvers against dense numpy:
     ``pair_transpose`` (A^T y), ``pair_normal`` (diag + A^T D A, lower triangle), the compiled Cholesky and its

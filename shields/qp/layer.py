@@ -72,6 +72,50 @@ def row_range(i, j, a, b, c, lo, hi):
     return low, high
 
 
+@jit
+def _cull(i, j, a, b, c, lo, hi, tol):
+    """``cull``'s pass: each row's range over the box (as ``row_range``), whether some row fails on the whole box
+    (its highest value below -tol (1 + |c|)), and the rows that may bind (lowest value < 0), written compacted."""
+    m = i.shape[0]
+    low, high = np.empty(m), np.empty(m)
+    count, hopeless = 0, False
+    for r in range(m):
+        p, q = i[r], j[r]
+        lower = upper = c[r]
+        for k in range(2):
+            x, y = a[r, k] * lo[p, k], a[r, k] * hi[p, k]
+            lower += min(x, y)
+            upper += max(x, y)
+            if q >= 0:
+                x, y = b[r, k] * lo[q, k], b[r, k] * hi[q, k]
+                lower += min(x, y)
+                upper += max(x, y)
+        low[r], high[r] = lower, upper
+        hopeless = hopeless or upper < -tol * (1.0 + abs(c[r]))
+        count += lower < 0.0
+    kept = np.empty(count, dtype=np.int64)
+    ki, kj, kc = np.empty(count, dtype=i.dtype), np.empty(count, dtype=j.dtype), np.empty(count)
+    ka, kb, klow, khigh = np.empty((count, 2)), np.empty((count, 2)), np.empty(count), np.empty(count)
+    n = 0
+    for r in range(m):
+        if low[r] < 0.0:
+            kept[n], ki[n], kj[n], kc[n], klow[n], khigh[n] = r, i[r], j[r], c[r], low[r], high[r]
+            ka[n, 0], ka[n, 1], kb[n, 0], kb[n, 1] = a[r, 0], a[r, 1], b[r, 0], b[r, 1]
+            n += 1
+    return kept, ki, kj, ka, kb, kc, klow, khigh, hopeless
+
+
+def cull(cons: PairConstraints, lo, hi):
+    """The rows that may bind over the box lo <= u <= hi (the others hold for every input there: dropping them
+    changes neither the feasible set nor the optimum, ``redundant``), their (low, high) over the box, the kept
+    rows' indices (None: all kept) and whether some row fails on the whole box (the QP is infeasible without a
+    solve: a coincident pair; beyond the acceptance test's tolerance)."""
+    kept, i, j, a, b, c, low, high, hopeless = _cull(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi, FEASIBILITY_TOL)
+    if kept.shape[0] == cons.c.shape[0]:
+        return cons, low, high, None, hopeless
+    return PairConstraints(i, j, a, b, c), low, high, kept, hopeless
+
+
 def tempered(cons: PairConstraints, lo, hi, low=None, high=None) -> tuple[PairConstraints, int]:
     """The rows the relaxed rung penalises, and how many were scaled: a row with |c| > ``TEMPER_ABOVE`` (1 + reach),
     reach its half-range over the box ((high - low) / 2, ``row_range``), scaled by TEMPER_ABOVE (1 + reach) / |c|.
@@ -164,14 +208,9 @@ class CBFQP:
             return self._dense(cons, weights, reference, lo, hi, memory, keys)
         hopeless, ranges = False, None  # hopeless: some row fails on the whole box, the exact rung cannot succeed
         if self.cull and m >= CULL_FROM_ROWS:  # generation checks every row each round: drop those that cannot bind
-            low, high = row_range(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
-            # a row whose highest value over the box is below zero (beyond the acceptance test's tolerance)
-            # fails for every input: the QP is infeasible without a solve (a coincident pair)
-            hopeless = bool(np.any(high < -FEASIBILITY_TOL * (1.0 + np.abs(cons.c))))
-            keep = low < 0.0
-            if not keep.all():
-                cons, low, high = cons.take(keep), low[keep], high[keep]
-                keys = None if keys is None else keys[keep]
+            cons, low, high, kept, hopeless = cull(cons, lo, hi)
+            if kept is not None and keys is not None:
+                keys = keys[kept]
             ranges = (low, high)
         return self._generated(cons, weights, reference, lo, hi, start, memory, keys, hopeless, ranges)
 
@@ -235,3 +274,4 @@ def solve_cbf_qp(weights, reference, cons: PairConstraints, lb, ub, solver: str,
 def _warm_up() -> None:
     i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
     row_range(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), -np.ones((2, 2)), np.ones((2, 2)))
+    _cull(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), -np.ones((2, 2)), np.ones((2, 2)), FEASIBILITY_TOL)
