@@ -20,31 +20,15 @@ non-finite or non-positive-definite system: the caller then takes its other rela
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 
 from .._compile import jit, registers_warm_up
-from ..barriers import PairConstraints, pair_normal, pair_residual, pair_transpose
+from ..barriers import PairConstraints, pair_normal
 
 MAX_VARIABLES = 800  # 2 x robots in the rows up to which this solver is used (400 robots: ~13 ms per factorization)
 MAX_ITERATIONS = 100  # the tempered overlapping 200-robot crowds took up to 75
 TOLERANCE = 1e-9  # relative residuals and gap at which the iteration stops
 _STEP_TO_BOUNDARY = 0.99  # fraction of the way to the boundary of t, z >= 0 each step takes
-
-
-@jit
-def _gap(t, z, t_lo, z_lo, t_hi, z_hi, step, dt, dz, dt_lo, dz_lo, dt_hi, dz_hi):
-    """sum (t + step dt)(z + step dz) over rows and bounds: the complementarity gap after a step (compiled: a
-    BLAS dot product of 10,000 entries is threaded, and slow on a loaded machine)."""
-    total = 0.0
-    for k in range(t.shape[0]):
-        total += (t[k] + step * dt[k]) * (z[k] + step * dz[k])
-    for k in range(t_lo.shape[0]):
-        total += (t_lo[k] + step * dt_lo[k]) * (z_lo[k] + step * dz_lo[k])
-    for k in range(t_hi.shape[0]):
-        total += (t_hi[k] + step * dt_hi[k]) * (z_hi[k] + step * dz_hi[k])
-    return total
 
 
 @jit(fastmath=True)
@@ -88,112 +72,171 @@ def cholesky_solve(factor, rhs):
 
 
 @jit
-def _largest_step(t, dt, z, dz, t_lo, dt_lo, z_lo, dz_lo, t_hi, dt_hi, z_hi, dz_hi):
-    """The largest step in (0, 1] that keeps every pair (t, z) of rows and bounds non-negative."""
+def _rows_at(i, j, a, b, c, x, out):
+    """out = A x + c over the rows (flat x, two entries per robot); c may be zeros (A x alone)."""
+    for r in range(i.shape[0]):
+        p, q = 2 * i[r], 2 * j[r]
+        value = c[r] + a[r, 0] * x[p] + a[r, 1] * x[p + 1]
+        if q >= 0:
+            value += b[r, 0] * x[q] + b[r, 1] * x[q + 1]
+        out[r] = value
+
+
+@jit
+def _transpose_add(i, j, a, b, y, sign, out):
+    """out += sign A^T y (flat)."""
+    for r in range(i.shape[0]):
+        p, q = 2 * i[r], 2 * j[r]
+        out[p] += sign * a[r, 0] * y[r]
+        out[p + 1] += sign * a[r, 1] * y[r]
+        if q >= 0:
+            out[q] += sign * b[r, 0] * y[r]
+            out[q + 1] += sign * b[r, 1] * y[r]
+
+
+@jit
+def _direction(i, j, a, b, w, sign, var, live, penalty, t, z, d, factor, rp, rd, rs, rc, dx, dz, dt, ds, work):
+    """The Newton step on the KKT system with complementarity residuals rc (t z - target) into dx, dz, dt, ds: the
+    slacks and multipliers eliminated, (W + A^T D A + D_bounds) dx = rhs solved with the Cholesky ``factor``."""
+    m = ds.shape[0]
+    for e in range(t.shape[0]):  # b = -rp (+ rs / rho for a row) - rc / z, kept in dt until dt is written
+        dt[e] = -rp[e] - rc[e] / z[e] if live[e] else 0.0
+        if e < m:
+            dt[e] += rs[e] / penalty
+        work[e] = d[e] * dt[e]
+    rhs = -rd
+    _transpose_add(i, j, a, b, work[:m], 1.0, rhs)
+    for e in range(m, t.shape[0]):
+        rhs[var[e]] += sign[e] * work[e]
+    dx[:] = cholesky_solve(factor, rhs)
+    _rows_at(i, j, a, b, np.zeros(m), dx, work[:m])
+    for e in range(t.shape[0]):
+        if e >= m:
+            work[e] = sign[e] * dx[var[e]]
+        dz[e] = d[e] * (dt[e] - work[e]) if live[e] else 0.0
+        dt[e] = -(rc[e] + t[e] * dz[e]) / z[e] if live[e] else 0.0
+    for r in range(m):
+        ds[r] = (dz[r] - rs[r]) / penalty
+
+
+@jit
+def _largest_step(t, dt, z, dz, live):
+    """The largest step in (0, 1] that keeps every live pair (t, z) non-negative."""
     step = 1.0
-    for value, change in ((t, dt), (z, dz), (t_lo, dt_lo), (z_lo, dz_lo), (t_hi, dt_hi), (z_hi, dz_hi)):
-        for k in range(value.shape[0]):
-            if change[k] < 0.0:
-                step = min(step, -value[k] / change[k])
+    for e in range(t.shape[0]):
+        if live[e]:
+            if dt[e] < 0.0:
+                step = min(step, -t[e] / dt[e])
+            if dz[e] < 0.0:
+                step = min(step, -z[e] / dz[e])
     return step
 
 
-class _Rows(NamedTuple):
-    """The relaxed QP in local indices: rows (i, j, a, b, c) over k robots, W's diagonal w, reference r, the box
-    (finite sides ``has_lo``, ``has_hi``) and rho."""
-
-    i: np.ndarray
-    j: np.ndarray
-    a: np.ndarray
-    b: np.ndarray
-    c: np.ndarray
-    k: int
-    w: np.ndarray
-    r: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
-    has_lo: np.ndarray
-    has_hi: np.ndarray
-    penalty: float
-    zero: np.ndarray  # (M,) zeros: the rows' c when a step, not a point, is evaluated
-
-    def rows_at(self, x: np.ndarray, c: np.ndarray | None = None) -> np.ndarray:
-        """A x + c (M,) at flat x (2k,); ``c``: another input-free part (``zero`` for A x)."""
-        return pair_residual(self.i, self.j, self.a, self.b, self.c if c is None else c, x.reshape(self.k, 2))
-
-    def transpose(self, y: np.ndarray) -> np.ndarray:
-        """A^T y, flat (2k,)."""
-        return pair_transpose(self.i, self.j, self.a, self.b, y, self.k).ravel()
+@jit
+def _gap(t, z, live, step, dt, dz):
+    """sum (t + step dt)(z + step dz) over the live pairs: the complementarity gap after a step."""
+    total = 0.0
+    for e in range(t.shape[0]):
+        if live[e]:
+            total += (t[e] + step * dt[e]) * (z[e] + step * dz[e])
+    return total
 
 
-class _Point(NamedTuple):
-    """An iterate (or a step): inputs x, row slacks s, the rows' slack variables t and multipliers z, and the
-    bounds' (t_lo, z_lo on finite lower bounds, t_hi, z_hi on finite upper ones)."""
+@jit
+def _mehrotra(i, j, a, b, c, w, r, lo, hi, penalty, tolerance, iterations):
+    """Mehrotra's predictor-corrector on the relaxed QP in local indices (flat inputs x, two per robot, box lo <= x
+    <= hi with infinite sides): (x, True) on convergence, else (x, False) after ``iterations``, on a system that is
+    not positive definite or on a non-finite iterate.
 
-    x: np.ndarray
-    s: np.ndarray
-    t: np.ndarray
-    z: np.ndarray
-    t_lo: np.ndarray
-    z_lo: np.ndarray
-    t_hi: np.ndarray
-    z_hi: np.ndarray
-
-    def moved(self, step: float, by: _Point) -> _Point:
-        return _Point(*(v + step * dv for v, dv in zip(self, by, strict=True)))
-
-    def largest_step(self, by: _Point) -> float:
-        return _largest_step(self.t, by.t, self.z, by.z, self.t_lo, by.t_lo, self.z_lo, by.z_lo, self.t_hi,
-                             by.t_hi, self.z_hi, by.z_hi)  # fmt: skip
-
-    def gap(self, step: float = 0.0, by: _Point | None = None) -> float:
-        """sum t z over rows and bounds at self + step by."""
-        by = self if by is None else by
-        return _gap(self.t, self.z, self.t_lo, self.z_lo, self.t_hi, self.z_hi, step, by.t, by.z, by.t_lo, by.z_lo,
-                    by.t_hi, by.z_hi)  # fmt: skip
-
-
-def _start(q: _Rows) -> _Point:
-    """Inside the box (the clipped reference moved off the bounds), the slack that makes every row hold, the
-    rows' slack variables 0.1 past their value and every multiplier sqrt(rho): of a dozen starts measured on
-    the issue-14 crowds, the fewest iterations (24-36)."""
-    both = q.has_lo & q.has_hi
-    margin = np.where(both, 0.01 * (q.hi - q.lo), 1.0)
-    x = np.clip(q.r, np.where(q.has_lo, q.lo + margin, -np.inf), np.where(q.has_hi, q.hi - margin, np.inf))
-    g = q.rows_at(x)
-    t_lo, t_hi = (x - q.lo)[q.has_lo], (q.hi - x)[q.has_hi]
-    root = np.sqrt(q.penalty)
-    return _Point(x, np.maximum(-g, 0.0), np.maximum(g, 0.0) + 0.1, np.full(g.shape[0], root), t_lo,
-                  np.full(t_lo.shape[0], root), t_hi, np.full(t_hi.shape[0], root))  # fmt: skip
-
-
-def _residuals(q: _Rows, p: _Point):
-    """The KKT residuals at p: rows' primal (A x + c + s - t), the bounds' (x - lo - t_lo, hi - x - t_hi), the
-    inputs' dual (W (x - r) - A^T z - z_lo + z_hi) and the slacks' (rho s - z)."""
-    rp = q.rows_at(p.x) + p.s - p.t
-    rp_lo, rp_hi = (p.x - q.lo)[q.has_lo] - p.t_lo, (q.hi - p.x)[q.has_hi] - p.t_hi
-    rd = q.w * (p.x - q.r) - q.transpose(p.z)
-    rd[q.has_lo] -= p.z_lo
-    rd[q.has_hi] += p.z_hi
-    return rp, rp_lo, rp_hi, rd, q.penalty * p.s - p.z
-
-
-def _direction(q: _Rows, p: _Point, residuals, factor, weights, rc, rc_lo, rc_hi) -> _Point:
-    """The Newton step on the KKT system with complementarity residuals rc (t z - target, rows and bounds): the
-    slacks and multipliers eliminated, (W + A^T D A + D_lo + D_hi) dx = rhs solved with the ``factor`` of it;
-    ``weights`` = (D, D_lo, D_hi)."""
-    rp, rp_lo, rp_hi, rd, rs = residuals
-    d, d_lo, d_hi = weights
-    b_r = -rp + rs / q.penalty - rc / p.z
-    b_lo, b_hi = -rp_lo - rc_lo / p.z_lo, -rp_hi - rc_hi / p.z_hi
-    rhs = -rd + q.transpose(d * b_r)
-    rhs[q.has_lo] += d_lo * b_lo
-    rhs[q.has_hi] -= d_hi * b_hi
-    dx = cholesky_solve(factor, rhs)
-    dz = d * (b_r - q.rows_at(dx, q.zero))
-    dz_lo, dz_hi = d_lo * (b_lo - dx[q.has_lo]), d_hi * (b_hi + dx[q.has_hi])
-    dt, dt_lo, dt_hi = -(rc + p.t * dz) / p.z, -(rc_lo + p.t_lo * dz_lo) / p.z_lo, -(rc_hi + p.t_hi * dz_hi) / p.z_hi
-    return _Point(dx, (dz - rs) / q.penalty, dt, dz, dt_lo, dz_lo, dt_hi, dz_hi)
+    The complementarity pairs (t, z) are the M rows' (A x + c + s = t), then each variable's lower bound
+    (x - lo = t), then its upper one (hi - x = t), ``live`` where the bound is finite; ``sign`` and ``var`` map a
+    bound pair to its variable."""
+    m, nv = c.shape[0], w.shape[0]
+    pairs = m + 2 * nv
+    sign, var, live = np.zeros(pairs), np.zeros(pairs, dtype=np.int64), np.ones(pairs, dtype=np.bool_)
+    bound = np.empty(pairs)  # lo, then hi, for the bound pairs
+    for v in range(nv):
+        sign[m + v], var[m + v], live[m + v], bound[m + v] = 1.0, v, np.isfinite(lo[v]), lo[v]
+        sign[m + nv + v], var[m + nv + v], live[m + nv + v], bound[m + nv + v] = -1.0, v, np.isfinite(hi[v]), hi[v]
+    root = np.sqrt(penalty)
+    # the start: inside the box (the clipped reference moved off the bounds), the slack that makes every row hold,
+    # the rows' slack variables 0.1 past their value and every multiplier sqrt(rho): of a dozen starts measured on
+    # the issue-14 crowds, the fewest iterations (24-36)
+    x = r.copy()
+    for v in range(nv):
+        margin = 0.01 * (hi[v] - lo[v]) if live[m + v] and live[m + nv + v] else 1.0
+        if live[m + v]:
+            x[v] = max(x[v], lo[v] + margin)
+        if live[m + nv + v]:
+            x[v] = min(x[v], hi[v] - margin)
+    t, z, s = np.ones(pairs), np.where(live, root, 0.0), np.empty(m)
+    _rows_at(i, j, a, b, c, x, t[:m])
+    for e in range(pairs):
+        if e < m:
+            s[e] = max(-t[e], 0.0)
+            t[e] = max(t[e], 0.0) + 0.1
+        elif live[e]:
+            t[e] = sign[e] * (x[var[e]] - bound[e])
+    count = np.count_nonzero(live)
+    scale_primal = 1.0 + max(np.abs(c).max() if m else 0.0, np.abs(np.where(live[m : m + nv], lo, 0.0)).max())
+    scale_primal += np.abs(np.where(live[m + nv :], hi, 0.0)).max()
+    scale_dual = 1.0 + np.abs(w * r).max()
+    rp, rs, rd, rc, d, work = (
+        np.zeros(pairs),
+        np.empty(m),
+        np.empty(nv),
+        np.empty(pairs),
+        np.ones(pairs),
+        np.empty(pairs),
+    )
+    dx, dz, dt, ds = np.empty(nv), np.empty(pairs), np.empty(pairs), np.empty(m)  # the predictor step
+    cx, cz, ct, cs = np.empty(nv), np.empty(pairs), np.empty(pairs), np.empty(m)  # the corrected step
+    diagonal = np.empty(nv)
+    for _ in range(iterations):
+        # the KKT residuals: the pairs' primal (A x + c + s - t; x - lo - t; hi - x - t), the inputs' dual
+        # (W (x - r) - A^T z - z_lo + z_hi) and the slacks' (rho s - z)
+        _rows_at(i, j, a, b, c, x, rp[:m])
+        primal, dual = 0.0, 0.0
+        for v in range(nv):
+            rd[v] = w[v] * (x[v] - r[v])
+        _transpose_add(i, j, a, b, z[:m], -1.0, rd)
+        for e in range(pairs):
+            if e < m:
+                rp[e] += s[e] - t[e]
+                rs[e] = penalty * s[e] - z[e]
+                dual = max(dual, abs(rs[e]) / (1.0 + penalty))
+            elif live[e]:
+                rp[e] = sign[e] * (x[var[e]] - bound[e]) - t[e]
+                rd[var[e]] -= sign[e] * z[e]
+            primal = max(primal, abs(rp[e]))
+        dual = max(dual, np.abs(rd).max())
+        mu = _gap(t, z, live, 0.0, t, z) / count
+        if primal <= tolerance * scale_primal and dual <= tolerance * scale_dual and mu <= tolerance * scale_dual:
+            return x, True
+        diagonal[:] = w
+        for e in range(pairs):
+            if e < m:
+                d[e] = 1.0 / (1.0 / penalty + t[e] / z[e])
+            elif live[e]:
+                d[e] = z[e] / t[e]
+                diagonal[var[e]] += d[e]
+        factor = pair_normal(i, j, a, b, d[:m], diagonal)
+        if not cholesky(factor):
+            return x, False
+        rc[:] = t * z
+        _direction(i, j, a, b, w, sign, var, live, penalty, t, z, d, factor, rp, rd, rs, rc, dx, dz, dt, ds, work)
+        step = _largest_step(t, dt, z, dz, live)
+        sigma = (_gap(t, z, live, step, dt, dz) / count / mu) ** 3 if mu > 0 else 0.0  # Mehrotra's centring
+        rc[:] = t * z + dt * dz - sigma * mu
+        _direction(i, j, a, b, w, sign, var, live, penalty, t, z, d, factor, rp, rd, rs, rc, cx, cz, ct, cs, work)
+        step = _STEP_TO_BOUNDARY * _largest_step(t, ct, z, cz, live)
+        x += step * cx
+        s += step * cs
+        t += step * ct
+        z += step * cz
+        if not (np.isfinite(x).all() and np.isfinite(z).all()):
+            return x, False
+    return x, False
 
 
 def relaxed_interior(cons: PairConstraints, weights, reference, lb, ub, penalty: float) -> np.ndarray | None:
@@ -212,41 +255,13 @@ def relaxed_interior(cons: PairConstraints, weights, reference, lb, ub, penalty:
     if np.any(hi[both] - lo[both] <= 1e-12 * (1.0 + np.abs(lo[both]))):
         return None  # a box of no width has no interior to start from
     w, r = weights[robots].ravel(), reference[robots].ravel()
-    q = _Rows(i, j, cons.a, cons.b, cons.c, k, w, r, lo, hi, has_lo, has_hi, penalty, np.zeros(cons.c.shape[0]))
-    p = _start(q)
-    count = cons.c.shape[0] + p.t_lo.shape[0] + p.t_hi.shape[0]
-    scale_primal = 1.0 + max(np.abs(cons.c).max(initial=0.0), np.abs(lo[has_lo]).max(initial=0.0))
-    scale_primal += np.abs(hi[has_hi]).max(initial=0.0)
-    scale_dual = 1.0 + np.abs(w * r).max(initial=0.0)
-    for _ in range(MAX_ITERATIONS):
-        residuals = _residuals(q, p)
-        rp, rp_lo, rp_hi, rd, rs = residuals
-        mu = p.gap() / count
-        primal = max(np.abs(rp).max(initial=0.0), np.abs(rp_lo).max(initial=0.0), np.abs(rp_hi).max(initial=0.0))
-        dual = max(np.abs(rd).max(initial=0.0), np.abs(rs).max(initial=0.0) / (1.0 + penalty))
-        if primal <= TOLERANCE * scale_primal and dual <= TOLERANCE * scale_dual and mu <= TOLERANCE * scale_dual:
-            u = np.minimum(np.maximum(reference, lb), ub)
-            u[robots] = np.clip(p.x, lo, hi).reshape(k, 2)
-            return u
-        d = 1.0 / (1.0 / penalty + p.t / p.z)
-        d_lo, d_hi = p.z_lo / p.t_lo, p.z_hi / p.t_hi
-        diagonal = w.copy()
-        diagonal[has_lo] += d_lo
-        diagonal[has_hi] += d_hi
-        factor = pair_normal(i, j, cons.a, cons.b, d, diagonal)
-        if not cholesky(factor):
-            return None
-        scaling = (d, d_lo, d_hi)
-        affine = _direction(q, p, residuals, factor, scaling, p.t * p.z, p.t_lo * p.z_lo, p.t_hi * p.z_hi)
-        sigma = (p.gap(p.largest_step(affine), affine) / count / mu) ** 3 if mu > 0 else 0.0  # Mehrotra's centring
-        target = sigma * mu
-        step = _direction(q, p, residuals, factor, scaling, p.t * p.z + affine.t * affine.z - target,
-                          p.t_lo * p.z_lo + affine.t_lo * affine.z_lo - target,
-                          p.t_hi * p.z_hi + affine.t_hi * affine.z_hi - target)  # fmt: skip
-        p = p.moved(_STEP_TO_BOUNDARY * p.largest_step(step), step)
-        if not (np.isfinite(p.x).all() and np.isfinite(p.z).all()):
-            return None
-    return None
+    a, b, c = (np.ascontiguousarray(v, dtype=float) for v in (cons.a, cons.b, cons.c))
+    x, converged = _mehrotra(i, j, a, b, c, w, r, lo, hi, float(penalty), TOLERANCE, MAX_ITERATIONS)
+    if not converged:
+        return None
+    u = np.minimum(np.maximum(reference, lb), ub)
+    u[robots] = np.clip(x, lo, hi).reshape(k, 2)
+    return u
 
 
 @registers_warm_up
@@ -254,6 +269,5 @@ def _warm_up() -> None:
     spd = np.eye(2)
     cholesky(spd)
     cholesky_solve(spd, np.ones(2))
-    one, none = np.ones(2), np.zeros(0)
-    _largest_step(one, -one, one, one, none, none, none, none, one, one, one, -one)
-    _gap(one, one, none, none, one, one, 0.5, one, one, none, none, one, one)
+    i, j, box = np.array([0], dtype=np.intp), np.array([-1], dtype=np.intp), np.ones(2)
+    _mehrotra(i, j, np.ones((1, 2)), np.zeros((1, 2)), np.array([-3.0]), box, 0 * box, -box, box, 1e6, TOLERANCE, 9)
