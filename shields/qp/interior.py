@@ -11,6 +11,9 @@ row enters at once, without constraint-generation rounds: the layer takes it whe
 Measured on the unsafe 200-robot 0.4 m grid of issue 14 (400 variables, 10,479 rows, 2,595 violated at the
 clipped reference): generation over the slack QP through piqp took 5 rounds and 297 ms, this solver 36
 iterations and 100-110 ms, to the same optimum (objectives equal to 1e-8, inputs to 7e-4: piqp's accuracy).
+Its whole loop is one compiled kernel (``_mehrotra``; session 10): the numpy loop before it took 77 ms on that QP
+where the kernel takes 66 ms (same process, alternated), with the same iterates (inputs equal to 2e-14); the
+Cholesky is most of what is left (36 factorizations of about 1 ms each on a quiet machine).
 
 The method is Mehrotra's predictor-corrector on the KKT system of the slack form, started from a point
 inside the box (rows may start violated: an infeasible start). It stops when the residuals, relative to the
