@@ -11,9 +11,9 @@ row enters at once, without constraint-generation rounds: the layer takes it whe
 Measured on the unsafe 200-robot 0.4 m grid of issue 14 (400 variables, 10,479 rows, 2,595 violated at the
 clipped reference): generation over the slack QP through piqp took 5 rounds and 297 ms, this solver 36
 iterations and 100-110 ms, to the same optimum (objectives equal to 1e-8, inputs to 7e-4: piqp's accuracy).
-Its whole loop is one compiled kernel (``_mehrotra``; session 10): the numpy loop before it took 77 ms on that QP
-where the kernel takes 66 ms (same process, alternated), with the same iterates (inputs equal to 2e-14); the
-Cholesky is most of what is left (36 factorizations of about 1 ms each on a quiet machine).
+Its whole loop is one compiled kernel (``_mehrotra``; session 10), with the same iterates as the numpy loop before
+it (inputs equal to 2e-14) and 0-11% faster (that QP: 71-81 ms before, 65-83 ms after, alternated in one process
+with another job on the second core): the 36 Cholesky factorizations are most of the time.
 
 The method is Mehrotra's predictor-corrector on the KKT system of the slack form, started from a point
 inside the box (rows may start violated: an infeasible start). It stops when the residuals, relative to the
@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._compile import jit, registers_warm_up
-from ..barriers import PairConstraints, pair_normal
+from ..barriers import PairConstraints, pair_normal, pair_residual, pair_transpose
 
 MAX_VARIABLES = 800  # 2 x robots in the rows up to which this solver is used (400 robots: ~13 ms per factorization)
 MAX_ITERATIONS = 100  # the tempered overlapping 200-robot crowds took up to 75
@@ -75,29 +75,6 @@ def cholesky_solve(factor, rhs):
 
 
 @jit
-def _rows_at(i, j, a, b, c, x, out):
-    """out = A x + c over the rows (flat x, two entries per robot); c may be zeros (A x alone)."""
-    for r in range(i.shape[0]):
-        p, q = 2 * i[r], 2 * j[r]
-        value = c[r] + a[r, 0] * x[p] + a[r, 1] * x[p + 1]
-        if q >= 0:
-            value += b[r, 0] * x[q] + b[r, 1] * x[q + 1]
-        out[r] = value
-
-
-@jit
-def _transpose_add(i, j, a, b, y, sign, out):
-    """out += sign A^T y (flat)."""
-    for r in range(i.shape[0]):
-        p, q = 2 * i[r], 2 * j[r]
-        out[p] += sign * a[r, 0] * y[r]
-        out[p + 1] += sign * a[r, 1] * y[r]
-        if q >= 0:
-            out[q] += sign * b[r, 0] * y[r]
-            out[q + 1] += sign * b[r, 1] * y[r]
-
-
-@jit
 def _direction(i, j, a, b, w, sign, var, live, penalty, t, z, d, factor, rp, rd, rs, rc, dx, dz, dt, ds, work):
     """The Newton step on the KKT system with complementarity residuals rc (t z - target) into dx, dz, dt, ds: the
     slacks and multipliers eliminated, (W + A^T D A + D_bounds) dx = rhs solved with the Cholesky ``factor``."""
@@ -107,12 +84,11 @@ def _direction(i, j, a, b, w, sign, var, live, penalty, t, z, d, factor, rp, rd,
         if e < m:
             dt[e] += rs[e] / penalty
         work[e] = d[e] * dt[e]
-    rhs = -rd
-    _transpose_add(i, j, a, b, work[:m], 1.0, rhs)
+    rhs = pair_transpose(i, j, a, b, work[:m], w.shape[0] // 2).ravel() - rd
     for e in range(m, t.shape[0]):
         rhs[var[e]] += sign[e] * work[e]
     dx[:] = cholesky_solve(factor, rhs)
-    _rows_at(i, j, a, b, np.zeros(m), dx, work[:m])
+    work[:m] = pair_residual(i, j, a, b, np.zeros(m), dx.reshape(-1, 2))  # A dx
     for e in range(t.shape[0]):
         if e >= m:
             work[e] = sign[e] * dx[var[e]]
@@ -173,7 +149,7 @@ def _mehrotra(i, j, a, b, c, w, r, lo, hi, penalty, tolerance, iterations):
         if live[m + nv + v]:
             x[v] = min(x[v], hi[v] - margin)
     t, z, s = np.ones(pairs), np.where(live, root, 0.0), np.empty(m)
-    _rows_at(i, j, a, b, c, x, t[:m])
+    t[:m] = pair_residual(i, j, a, b, c, x.reshape(-1, 2))
     for e in range(pairs):
         if e < m:
             s[e] = max(-t[e], 0.0)
@@ -198,11 +174,9 @@ def _mehrotra(i, j, a, b, c, w, r, lo, hi, penalty, tolerance, iterations):
     for _ in range(iterations):
         # the KKT residuals: the pairs' primal (A x + c + s - t; x - lo - t; hi - x - t), the inputs' dual
         # (W (x - r) - A^T z - z_lo + z_hi) and the slacks' (rho s - z)
-        _rows_at(i, j, a, b, c, x, rp[:m])
+        rp[:m] = pair_residual(i, j, a, b, c, x.reshape(-1, 2))
         primal, dual = 0.0, 0.0
-        for v in range(nv):
-            rd[v] = w[v] * (x[v] - r[v])
-        _transpose_add(i, j, a, b, z[:m], -1.0, rd)
+        rd[:] = w * (x - r) - pair_transpose(i, j, a, b, z[:m], nv // 2).ravel()
         for e in range(pairs):
             if e < m:
                 rp[e] += s[e] - t[e]
