@@ -74,25 +74,14 @@ def row_range(i, j, a, b, c, lo, hi):
 
 @jit
 def _cull(i, j, a, b, c, lo, hi, tol):
-    """``cull``'s pass: each row's range over the box (as ``row_range``), whether some row fails on the whole box
-    (its highest value below -tol (1 + |c|)), and the rows that may bind (lowest value < 0), written compacted."""
+    """``cull``'s pass: each row's range over the box (``row_range``), whether some row fails on the whole box (its
+    highest value below -tol (1 + |c|)), and the rows that may bind (lowest value < 0), written compacted."""
     m = i.shape[0]
-    low, high = np.empty(m), np.empty(m)
+    low, high = row_range(i, j, a, b, c, lo, hi)
     count, hopeless = 0, False
     for r in range(m):
-        p, q = i[r], j[r]
-        lower = upper = c[r]
-        for k in range(2):
-            x, y = a[r, k] * lo[p, k], a[r, k] * hi[p, k]
-            lower += min(x, y)
-            upper += max(x, y)
-            if q >= 0:
-                x, y = b[r, k] * lo[q, k], b[r, k] * hi[q, k]
-                lower += min(x, y)
-                upper += max(x, y)
-        low[r], high[r] = lower, upper
-        hopeless = hopeless or upper < -tol * (1.0 + abs(c[r]))
-        count += lower < 0.0
+        hopeless = hopeless or high[r] < -tol * (1.0 + abs(c[r]))
+        count += low[r] < 0.0
     kept = np.empty(count, dtype=np.int64)
     ki, kj, kc = np.empty(count, dtype=i.dtype), np.empty(count, dtype=j.dtype), np.empty(count)
     ka, kb, klow, khigh = np.empty((count, 2)), np.empty((count, 2)), np.empty(count), np.empty(count)
