@@ -2,7 +2,8 @@
 
 Starting from the rows the clipped reference violates, the QP restricted to them is solved cluster by
 cluster (robots linked by rows; the QP separates across clusters), every row is checked and the
-violated ones are added, until nothing is violated. The last solution is then optimal for the full
+violated ones are added (after the first round also those within ``LOOKAHEAD`` of failing), until nothing is
+violated. The last solution is then optimal for the full
 problem: it is optimal for a relaxation of it and feasible. Robots in no added row keep their clipped
 reference, which is their optimum.
 """
@@ -31,6 +32,15 @@ GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0
 # N = 10,000 277 -> 212 ms, cold N = 1000 under 10-100 a_max 46-53 -> 36-42 ms; N = 50-200 unchanged)
 GROUP_ROBOTS = 32
 MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row at once
+# after the first round, the rows its answer violates join, and so do the rows that hold there by less than this,
+# relative to 1 + |c| (the acceptance test's scale): the next answer moves those robots, and a row that then fails
+# costs the large cluster's sparse solve one more round. Only the number of rounds changes, not the answer
+# (generation still stops only when no row fails). Measured, alternated in one process (median, 0 -> 0.03 ->
+# 0.06): N = 1000 crossing once the robots meet 140 -> 117 -> 116 ms (two piqp solves per layer instead of
+# four), N = 200 there 36 -> 24 -> 22 ms, cold N = 1000 at 1 robot/m^2 under 100 a_max 94 -> 71 -> 72 ms
+# (seed 2: 91 -> 90 -> 84), from rest and under 1 a_max unchanged; 0.1 and more grew the second solve's rows
+# faster than it saved rounds (0.2: cold 82 -> 106 ms)
+LOOKAHEAD = 0.05
 
 
 @jit
@@ -268,9 +278,12 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
                 return None, None
             u[robots] = x[robots]
             warm.adopt(cons, group_rows, robots, u, lb, ub)
-        fresh = (cons.residual(u) < -tol) & ~active
+        residual = cons.residual(u)
+        fresh = (residual < -tol) & ~active
         if not fresh.any():
             return u, warm
+        if round_ == 0 and LOOKAHEAD:  # the rows that hold by less than the look-ahead margin join too
+            fresh |= (residual < LOOKAHEAD * (1.0 + np.abs(cons.c))) & ~active
         active |= fresh
     # constraint generation did not settle: solve with every row
     return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, None), None
