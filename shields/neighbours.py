@@ -17,11 +17,12 @@ from .config import ShieldConfig
 from .mass_point import reachable_half_widths
 from .sampled import far_margin
 
-# robot x obstacle rows from which only the obstacles within each robot's reach get rows (a k-d tree); below,
-# every robot is paired with every obstacle (a cached layout, cheaper than the tree for a few obstacles)
+# robot x obstacle rows from which only the obstacles within each robot's reach get rows (``near_obstacles``);
+# below, every robot is paired with every obstacle (a cached layout, cheaper than the search for a few obstacles)
 OBSTACLE_TREE_FROM = 2_000
-# cells per robot of ``reach_pairs``'s grid beyond which it takes the k-d tree instead (a swarm spread far wider
-# than its reach: the grid would be mostly empty)
+# cells per robot (per robot and obstacle for ``near_obstacles``) of the grids beyond which ``reach_pairs`` and
+# ``near_obstacles`` take the k-d tree instead (a swarm spread far wider than its reach: the grid would be mostly
+# empty)
 CELLS_PER_ROBOT = 4
 
 
@@ -157,12 +158,84 @@ def reach_pairs(positions: np.ndarray, reach: np.ndarray, cap: float = np.inf, n
     return i[keep], j[keep]
 
 
+@jit
+def _obstacle_pairs(positions, reach, obstacles, max_cells):
+    """(robot, obstacle) pairs with |p_i - o_k| <= reach_i + r_k, robot-major and by obstacle within a robot:
+    (ok, robot, obstacle).
+
+    The robots are binned (a counting sort) into square cells of side max reach + max r over their bounding box,
+    so a robot within reach of an obstacle lies in one of the 3 x 3 cells around the obstacle's; the obstacles are
+    taken in order and each pair is written at its robot's offset (counted per robot first), which leaves the
+    pairs sorted by robot, then obstacle. ok is False, with no pairs, when the box needs more than ``max_cells``
+    cells."""
+    n, m = positions.shape[0], obstacles.shape[0]
+    none = np.empty(0, dtype=np.int64)
+    side, x0, y0 = 0.0, positions[0, 0], positions[0, 1]
+    x1, y1, radius = x0, y0, 0.0
+    for k in range(n):
+        side = max(side, reach[k])
+        x0, x1 = min(x0, positions[k, 0]), max(x1, positions[k, 0])
+        y0, y1 = min(y0, positions[k, 1]), max(y1, positions[k, 1])
+    for k in range(m):
+        radius = max(radius, obstacles[k, 2])
+    side += radius
+    if not side > 0.0 or (x1 - x0) / side + 1 > max_cells or (y1 - y0) / side + 1 > max_cells:
+        return False, none, none
+    nx, ny = int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1
+    if nx * ny > max_cells:
+        return False, none, none
+    cell = np.empty(n, dtype=np.int64)
+    first = np.zeros(nx * ny + 1, dtype=np.int64)
+    for k in range(n):
+        cell[k] = min(int((positions[k, 0] - x0) / side), nx - 1) * ny + min(int((positions[k, 1] - y0) / side), ny - 1)
+        first[cell[k] + 1] += 1
+    for c in range(nx * ny):
+        first[c + 1] += first[c]
+    order, put = np.empty(n, dtype=np.int64), first[:-1].copy()
+    for k in range(n):
+        order[put[cell[k]]] = k
+        put[cell[k]] += 1
+    offset = np.zeros(n + 1, dtype=np.int64)
+    robot, obstacle = none, none
+    for fill in range(2):  # pass 0 counts per robot, pass 1 writes at each robot's offset
+        for k in range(m):
+            ox, oy = obstacles[k, 0], obstacles[k, 1]
+            cx, cy = math.floor((ox - x0) / side), math.floor((oy - y0) / side)  # may lie outside the box
+            for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
+                for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
+                    c = gx * ny + gy
+                    for q in range(first[c], first[c + 1]):
+                        a = order[q]
+                        ex, ey, limit = positions[a, 0] - ox, positions[a, 1] - oy, reach[a] + obstacles[k, 2]
+                        if ex * ex + ey * ey <= limit * limit:
+                            if fill:
+                                robot[offset[a]], obstacle[offset[a]] = a, k
+                                offset[a] += 1
+                            else:
+                                offset[a + 1] += 1
+        if not fill:
+            for a in range(n):
+                offset[a + 1] += offset[a]
+            robot, obstacle = np.empty(offset[n], dtype=np.int64), np.empty(offset[n], dtype=np.int64)
+    return True, robot, obstacle
+
+
 def near_obstacles(states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray):
     """(robot, obstacle) index pairs (robot-major, as the full layout) within rho_i + r of each other.
 
     A farther obstacle row holds for every admissible input: ``interaction_reach``'s argument with the
-    obstacle at rest (S = |v_i|, A_j = 0) and D_s / 2 + r in place of D_s / 2 + rho_j.
+    obstacle at rest (S = |v_i|, A_j = 0) and D_s / 2 + r in place of D_s / 2 + rho_j. A compiled grid of cells
+    over the obstacles (``_obstacle_pairs``); obstacles spread over more than ``CELLS_PER_ROBOT`` cells per
+    robot and obstacle take the k-d tree instead.
     """
+    if obstacles.shape[0] == 0 or states.shape[0] == 0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    positions = np.ascontiguousarray(states[:, :2], dtype=float)
+    reach = np.ascontiguousarray(reach, dtype=float)
+    cells = CELLS_PER_ROBOT * (states.shape[0] + obstacles.shape[0]) + 16
+    ok, robot, obstacle = _obstacle_pairs(positions, reach, np.ascontiguousarray(obstacles, dtype=float), cells)
+    if ok:
+        return robot.astype(np.intp, copy=False), obstacle.astype(np.intp, copy=False)
     from scipy.spatial import cKDTree
 
     limit = float(reach.max(initial=0.0) + obstacles[:, 2].max(initial=0.0))
@@ -183,7 +256,7 @@ def shield_rows(states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacl
     reach = None if dense else interaction_reach(states, cfg)
     many_obstacles = obstacles is not None and states.shape[0] * obstacles.shape[0] >= OBSTACLE_TREE_FROM
     if obstacle_pairs is None and many_obstacles and cfg.barrier == "headway":
-        obstacle_pairs = near_obstacles(states, obstacles, interaction_reach(states, cfg))
+        obstacle_pairs = near_obstacles(states, obstacles, interaction_reach(states, cfg) if reach is None else reach)
     if reach is None:
         i, j = candidate_pairs(states[:, :2], None, cfg.dense_below, n_swarms)
     else:
@@ -209,3 +282,4 @@ def shield_rows(states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacl
 @registers_warm_up
 def _warm_up() -> None:
     reach_pairs(np.array([[0.0, 0.0], [0.5, 0.0], [9.0, 9.0]]), np.array([0.3, 0.3, 0.3]))
+    near_obstacles(np.zeros((2, 4)), np.array([[0.5, 0.0, 0.1], [9.0, 9.0, 0.1]]), np.array([0.3, 0.3]))

@@ -671,8 +671,38 @@ def test_reach_pairs_are_exactly_the_pairs_within_each_others_reach(rng):
     assert reach_pairs(np.zeros((1, 2)), np.ones(1))[0].shape == (0,)
 
 
+def test_near_obstacles_are_exactly_the_obstacles_within_each_robots_reach(rng):
+    """``neighbours.near_obstacles`` (a compiled grid of cells over the robots) returns every (robot, obstacle) pair
+    with |p_i - o_k| <= rho_i + r_k and no other, sorted by robot then obstacle (the full layout's order), on dense
+    fields, obstacles far outside the swarm, coincident obstacles and robots, zero radii, and spread-out swarms
+    (the k-d tree fallback); checked by brute force."""
+    from shields.neighbours import near_obstacles
+
+    def brute(positions, obstacles, reach):
+        d = np.hypot(*(positions[:, None, :] - obstacles[None, :, :2]).transpose(2, 0, 1))
+        return np.nonzero(d <= reach[:, None] + obstacles[None, :, 2])  # row-major: robot, then obstacle
+
+    scenes = []
+    for spread in (3.0, 8.0, 40.0):  # obstacles among the robots, around them, mostly far outside
+        scenes.append((rng.uniform(-5.0, 5.0, (120, 2)), rng.uniform(-spread, spread, (500, 2))))
+    scenes.append((np.zeros((20, 2)), np.repeat(rng.uniform(-1.0, 1.0, (40, 2)), 3, axis=0)))  # coincident
+    spread_out = np.vstack([rng.uniform(-1, 1, (30, 2)), rng.uniform(-1, 1, (30, 2)) + 1e7])
+    scenes.append((spread_out, rng.uniform(-2.0, 2.0, (50, 2))))
+    for positions, centres in scenes:
+        for radii in (rng.uniform(0.0, 0.3, centres.shape[0]), np.zeros(centres.shape[0])):
+            obstacles = np.column_stack([centres, radii])
+            reach = rng.uniform(0.0, 2.5, positions.shape[0])
+            states = np.column_stack([positions, np.zeros((positions.shape[0], 2))])
+            robot, obstacle = near_obstacles(states, obstacles, reach)
+            expected = brute(positions, obstacles, reach)
+            np.testing.assert_array_equal(robot, expected[0])
+            np.testing.assert_array_equal(obstacle, expected[1])
+    empty = near_obstacles(np.zeros((3, 4)), np.zeros((0, 3)), np.ones(3))
+    assert empty[0].shape == empty[1].shape == (0,)
+
+
 def test_obstacles_beyond_their_reach_hold_for_every_admissible_input(rng, monkeypatch):
-    """With many obstacles only those within rho_i + r of robot i get rows (a k-d tree); every (robot, obstacle)
+    """With many obstacles only those within rho_i + r of robot i get rows (``near_obstacles``); every (robot, obstacle)
     row left out holds for every input in QP2's box and QP1's rectangle, and the filter's answer is that of the
     full set of rows."""
     from shields import neighbours
