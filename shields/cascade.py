@@ -8,14 +8,15 @@ import time
 import numpy as np
 
 from ._compile import jit, registers_warm_up, warm_up
-from .barriers import batch_obstacle_pairs
+from .barriers import batch_obstacle_pairs, double_integrator_constraints, unicycle_constraints
 from .config import MAX_MAGNITUDE, ShieldConfig, real_array
 from .decentralized import Decentralized
 from .linearization import feedback_linearize
 from .mass_point import MassPointQP
-from .neighbours import interaction_reach, shield_rows
+from .neighbours import answer_acceleration, box_acceleration, interaction_reach, shield_rows
 from .passes import Pass
 from .qp import REMEMBER_FROM_ROWS, row_keys
+from .qp.backends import FEASIBILITY_TOL
 from .sampled import class_k_term, parameters
 from .unicycle import UnicycleQP, clip_to_limits, input_bounds, unshielded_input
 
@@ -50,6 +51,12 @@ def _within(values, bound):
     return True
 
 
+# the rows are posed for the pairs within the reach of each robot's expected acceleration (``interaction_reach``
+# with ``accel``), not its box's: the last call's answer (else the nominal command) times this, at least the box of
+# a robot at rest; a robot whose answer exceeds it gets this times its answer (``CascadedCBFShield._posed``)
+REACH_GROWTH = 1.5
+# cascade runs with answer-bounded reaches before every robot takes its box's reach (the rows a box-only shield poses)
+REACH_PASSES = 2
 _PER_ROBOT = ("u_nominal", "u_qp1", "u_fl", "u_qp2", "intervention", "intervention_qp1")  # info arrays over robots
 
 
@@ -132,11 +139,14 @@ class CascadedCBFShield:
         # filter_batch's per-swarm re-solves, without the batch's memory
         self._cold: Centralized | Decentralized | None = None
         self._qp2_alone: UnicycleQP | None = None  # filter_unicycle's layer
+        self._accel: np.ndarray | None = None  # the last answer's accelerations (``answer_acceleration``)
         warm_up()
 
     def reset(self) -> None:
-        """Forget the active sets kept for warm starts: the next call solves as the first one did."""
+        """Forget the active sets kept for warm starts and the last answer's accelerations: the next call solves
+        as the first one did."""
         self._strategy.reset()
+        self._accel = None
         if self._qp2_alone is not None:
             self._qp2_alone.reset()
 
@@ -150,8 +160,65 @@ class CascadedCBFShield:
         reach = self.interaction_reach(states)
         return float("inf") if reach is None else 2 * float(reach.max(initial=0.0))
 
-    def _rows(self, states, obstacles, n_swarms: int = 1, obstacle_pairs=None):
-        return shield_rows(states, obstacles, self.config, n_swarms, obstacle_pairs)
+    def _rows(self, states, obstacles, n_swarms: int = 1, obstacle_pairs=None, accel=None):
+        return shield_rows(states, obstacles, self.config, n_swarms, obstacle_pairs, accel)
+
+    def _reach_guess(self, states, u_nominal, n_swarms: int = 1) -> np.ndarray | None:
+        """Each robot's expected |p_ddot| (N,) for the reach the rows are posed in: ``REACH_GROWTH`` times the last
+        answer's (a swarm of the same size) or the nominal command's, at least the box of a robot at rest; None
+        where the box's reach is used (decentralized mode, a swarm small enough for every pair, the braking
+        barrier)."""
+        cfg = self.config
+        if cfg.mode == "decentralized" or cfg.barrier != "headway" or states.shape[0] // n_swarms < cfg.dense_below:
+            return None
+        last = self._accel if self._accel is not None and self._accel.shape[0] == states.shape[0] else None
+        size = np.hypot(u_nominal[:, 0], u_nominal[:, 1]) if last is None else last
+        return np.maximum(REACH_GROWTH * size, math.hypot(cfg.a_max, cfg.a_max))
+
+    def _posed(self, states, u_nominal, obstacles, n_swarms=1, obstacle_pairs=None):
+        """Rows and the cascade on validated arrays, the rows in answer-bounded reaches (``_reach_guess``).
+
+        A robot whose answer accelerates beyond its bound gets ``REACH_GROWTH`` times that acceleration (its box's,
+        after ``REACH_PASSES`` solves) and the rows are posed again: when the answer meets every added row it
+        stands, else the cascade runs again on them. On return every robot's answer is within its bound (or its
+        box's), so every row left out holds at the answer (``interaction_reach``) and every posed row does (the
+        solves, the check): the answer is the optimum with every row within the box's reach, the same QPs' answer.
+        Returns (u, info, rows); info["reach_passes"] counts the cascade's runs."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        accel = self._reach_guess(states, u_nominal, n_swarms)
+        rows = self._rows(states, obstacles, n_swarms, obstacle_pairs, accel)
+        u, info = self._cascade(states, u_nominal, rows, t0)
+        passes = 1
+        if accel is not None:
+            box = box_acceleration(states, cfg)
+            qp1 = (lambda: info["u_qp1"]) if cfg.mode == "cascaded" else (lambda: np.zeros((0, 2)))
+            while True:
+                used = answer_acceleration(states, qp1(), u)
+                beyond = (used > accel) & (accel < box)
+                if not beyond.any():
+                    self._accel = used
+                    break
+                accel = box.copy() if passes >= REACH_PASSES else np.where(beyond, REACH_GROWTH * used, accel)
+                rows = self._rows(states, obstacles, n_swarms, obstacle_pairs, accel)
+                if self._answer_holds(rows, states, qp1(), u):  # the added rows hold: the answer stands
+                    pairs, lowest, _ = _row_summary(rows.i, rows.j, rows.h, u, u)
+                    info.update(min_barrier=lowest, barrier_values=rows.h, barrier_pairs=pairs)
+                    continue
+                u, info = self._cascade(states, u_nominal, rows, time.perf_counter())
+                passes += 1
+        info["reach_passes"] = passes
+        info["solve_time"]["total"] = time.perf_counter() - t0
+        return u, info, rows
+
+    def _answer_holds(self, rows, states, u_qp1, u) -> bool:
+        """Whether QP1's answer u_qp1 (none: QP1 skipped) and QP2's u meet every one of ``rows`` within the
+        acceptance test's tolerance (row r's value >= -FEASIBILITY_TOL (1 + |c_r|))."""
+        alpha_h = class_k_term(rows, states, self.config, self._row_parameters)
+        layers = [(unicycle_constraints(rows, states, alpha_h), u)]
+        if u_qp1.shape[0]:
+            layers.append((double_integrator_constraints(rows, alpha_h), u_qp1))
+        return all((cons.residual(x) >= -FEASIBILITY_TOL * (1.0 + np.abs(cons.c))).all() for cons, x in layers)
 
     def _validate(self, states, command, command_name, obstacles):
         states = _checked("states", states, 4, bound=MAX_MAGNITUDE)
@@ -171,9 +238,8 @@ class CascadedCBFShield:
         states (N, 4) [x, y, v, phi]; obstacles (M, 3) [x, y, r] or None.
         """
         states, u_nominal, obstacles = self._validate(states, u_nominal, "u_nominal", obstacles)
-        t0 = time.perf_counter()
-        rows = self._rows(states, obstacles)
-        return self._cascade(states, u_nominal, rows, t0)
+        u, info, _ = self._posed(states, u_nominal, obstacles)
+        return u, info
 
     def filter_batch(self, states, u_nominal, obstacles=None) -> tuple[np.ndarray, dict]:
         """Shield B independent swarms in one call: states (B, N, 4), u_nominal (B, N, 2) -> u (B, N, 2).
@@ -211,8 +277,7 @@ class CascadedCBFShield:
             states.reshape(-1, 4), u_nominal.reshape(-1, 2), "u_nominal", flat_obstacles
         )
         t0 = time.perf_counter()
-        rows = self._rows(states_flat, flat_obstacles, n_swarms, obstacle_pairs)
-        u, info = self._cascade(states_flat, u_flat, rows, t0)
+        u, info, rows = self._posed(states_flat, u_flat, flat_obstacles, n_swarms, obstacle_pairs)
         swarm_of_row = rows.i // n
         min_barrier = np.full(n_swarms, np.inf)
         np.minimum.at(min_barrier, swarm_of_row, rows.h)

@@ -26,10 +26,34 @@ OBSTACLE_TREE_FROM = 2_000
 CELLS_PER_ROBOT = 4
 
 
-def interaction_reach(states: np.ndarray, cfg: ShieldConfig) -> np.ndarray | None:
+def box_acceleration(states: np.ndarray, cfg: ShieldConfig) -> np.ndarray:
+    """A_k (N,): the bound on |p_ddot_k| over QP2's box and QP1's reachable rectangle (``interaction_reach``),
+    sqrt(a_max^2 + max(omega_max |v_k|, a_max)^2)."""
+    half = reachable_half_widths(states, cfg)
+    return np.hypot(half[:, 0], half[:, 1])
+
+
+@jit
+def answer_acceleration(states, u_qp1, u):
+    """|p_ddot_k| (N,) of each robot at the cascade's answer: QP2's, |a e_k + v_k omega e_k_perp| = sqrt(a^2 +
+    (v_k omega)^2), and, when ``u_qp1`` (N, 2) has rows (the cascaded mode), the larger of that and QP1's |u_qp1|."""
+    out = np.empty(states.shape[0])
+    for k in range(states.shape[0]):
+        out[k] = math.hypot(u[k, 0], states[k, 2] * u[k, 1])
+        if u_qp1.shape[0]:
+            out[k] = max(out[k], math.hypot(u_qp1[k, 0], u_qp1[k, 1]))
+    return out
+
+
+def interaction_reach(states: np.ndarray, cfg: ShieldConfig, accel: np.ndarray | None = None) -> np.ndarray | None:
     """Per-robot reach rho (N,) [m]: a robot pair farther apart than rho_i + rho_j has a row that holds for
     every input QP2 (and the reachable QP1) may choose, so dropping it changes neither answer. None for the
     braking barrier (no such bound is derived for (12)).
+
+    ``accel`` (N,): bounds A_k on |p_ddot_k| to use instead of the box's (``box_acceleration``; the smaller of
+    the two is taken). The argument below then covers only inputs within those bounds: a row dropped by that
+    reach holds at any answer whose accelerations stay within them, which the cascade checks after solving
+    (``answer_acceleration``; ``CascadedCBFShield.filter``).
 
     Proof, for the headway barrier (14) and a pair row r = drift + alpha(h) + tau n . (p_ddot_i - p_ddot_j)
     at distance d. Let S = |v_i| + |v_j| >= |dv|. Then h = d - D_s + tau n . dv >= d - D_s - tau S, and
@@ -55,8 +79,9 @@ def interaction_reach(states: np.ndarray, cfg: ShieldConfig) -> np.ndarray | Non
     if cfg.barrier != "headway":
         return None
     speed = np.abs(states[:, 2])
-    half = reachable_half_widths(states, cfg)  # |n . p_ddot_k| <= A_k = |half_k| (the docstring's bound)
-    reach = np.hypot(half[:, 0], half[:, 1])
+    reach = box_acceleration(states, cfg)  # |n . p_ddot_k| <= A_k (the docstring's bound)
+    if accel is not None:
+        reach = np.minimum(reach, accel)
     need = ((speed + cfg.headway * reach) / cfg.alpha) ** (1 / cfg.alpha_exponent)
     if not cfg.sampled_data:
         return cfg.safe_distance / 2 + cfg.headway * speed + need
@@ -249,14 +274,18 @@ def near_obstacles(states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray)
     return robot[order], obstacle[order]
 
 
-def shield_rows(states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacle_pairs=None) -> BarrierRows:
+def shield_rows(
+    states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacle_pairs=None, accel=None
+) -> BarrierRows:
     """The rows the shield poses for states (B N, 4) of ``n_swarms`` swarms: every pair of a small swarm, else the
-    pairs within each other's reach (a k-d tree), and the obstacle rows (those within reach when many)."""
+    pairs within each other's reach (``reach_pairs``), and the obstacle rows (those within reach when many);
+    ``accel``: the reach's acceleration bounds (``interaction_reach``), the box's when None."""
     dense = states.shape[0] // n_swarms < cfg.dense_below
-    reach = None if dense else interaction_reach(states, cfg)
+    reach = None if dense else interaction_reach(states, cfg, accel)
     many_obstacles = obstacles is not None and states.shape[0] * obstacles.shape[0] >= OBSTACLE_TREE_FROM
     if obstacle_pairs is None and many_obstacles and cfg.barrier == "headway":
-        obstacle_pairs = near_obstacles(states, obstacles, interaction_reach(states, cfg) if reach is None else reach)
+        own = interaction_reach(states, cfg, accel) if reach is None else reach
+        obstacle_pairs = near_obstacles(states, obstacles, own)
     if reach is None:
         i, j = candidate_pairs(states[:, :2], None, cfg.dense_below, n_swarms)
     else:
@@ -283,3 +312,5 @@ def shield_rows(states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacl
 def _warm_up() -> None:
     reach_pairs(np.array([[0.0, 0.0], [0.5, 0.0], [9.0, 9.0]]), np.array([0.3, 0.3, 0.3]))
     near_obstacles(np.zeros((2, 4)), np.array([[0.5, 0.0, 0.1], [9.0, 9.0, 0.1]]), np.array([0.3, 0.3]))
+    answer_acceleration(np.zeros((2, 4)), np.ones((2, 2)), np.ones((2, 2)))
+    answer_acceleration(np.zeros((2, 4)), np.zeros((0, 2)), np.ones((2, 2)))

@@ -7,6 +7,7 @@ import pytest
 
 from shields import CascadedCBFShield, ShieldConfig, feedback_linearize
 from shields.barriers import cartesian, headway_rows, unicycle_input_map, unicycle_matrix
+from shields.cascade import Centralized
 from shields.sampled import class_k_term
 from shields.unicycle import input_bounds
 from tests import oracles
@@ -879,3 +880,85 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
         assert interior is not None and (interior >= lo).all() and (interior <= hi).all()
         assert cost(interior.ravel()) <= cost(theirs) * (1 + 1e-7) + 1e-9
         np.testing.assert_allclose(interior.ravel(), theirs, atol=1e-4)
+
+
+@pytest.mark.parametrize("qp1_bounds", ["reachable", "none"])
+def test_answer_bounded_reach_gives_the_box_reach_answer(rng, monkeypatch, qp1_bounds):
+    """Rows posed within each robot's expected-acceleration reach (the last answer's, ``REACH_GROWTH``) give, call
+    after call in a closed loop, the answer of a shield that poses every row within the box's reach, with fewer
+    rows; commands that jump (the expectation too small) take the check of the added rows or another run of the
+    cascade and still give it, and every row within the box's reach holds at the answer."""
+    from safe_swarm_env.dynamics import step
+    from shields import cascade
+    from shields.barriers import double_integrator_constraints, unicycle_constraints
+
+    config = ShieldConfig(qp1_bounds=qp1_bounds)
+    ours, boxed = CascadedCBFShield(config), CascadedCBFShield(config)
+    monkeypatch.setattr(boxed, "_reach_guess", lambda *args: None)  # the box's reach for every robot
+    checks = []
+    real = cascade.CascadedCBFShield._answer_holds
+
+    def spy(self, *args):
+        checks.append(real(self, *args))
+        return checks[-1]
+
+    monkeypatch.setattr(cascade.CascadedCBFShield, "_answer_holds", spy)
+    n = 120
+    grid = np.stack(np.meshgrid(np.arange(12.0), np.arange(10.0)), axis=-1).reshape(-1, 2) * 0.8
+    grid += rng.uniform(-0.1, 0.1, grid.shape) - grid.mean(axis=0)
+    states = np.column_stack([grid, np.zeros(n), rng.uniform(-np.pi, np.pi, n)])
+    goals = -states[:, :2]
+    fewer, passes = 0, []
+    for k in range(70):
+        u_nominal = (goals - states[:, :2]) - 1.5 * cartesian(states)[1]
+        if k % 20 == 19:  # a jump: hard sideways commands the last answers did not announce
+            u_nominal = u_nominal + 6.0 * rng.normal(size=(n, 2))
+        u, info = ours.filter(states, u_nominal)
+        u_box, info_box = boxed.filter(states, u_nominal)
+        assert (info["qp1_status"], info["qp2_status"]) == (info_box["qp1_status"], info_box["qp2_status"])
+        np.testing.assert_allclose(u, u_box, atol=1e-5)
+        np.testing.assert_allclose(info["u_qp1"], info_box["u_qp1"], atol=1e-5)
+        assert len(info["barrier_values"]) <= len(info_box["barrier_values"])
+        fewer += len(info["barrier_values"]) < len(info_box["barrier_values"])
+        passes.append(info["reach_passes"])
+        rows = boxed._rows(states, None)  # every row within the box's reach holds at the answer
+        alpha_h = class_k_term(rows, states, config)
+        layers = {"qp2": (unicycle_constraints(rows, states, alpha_h), u)}
+        layers["qp1"] = (double_integrator_constraints(rows, alpha_h), info["u_qp1"])
+        for layer, (cons, x) in layers.items():
+            if info[f"{layer}_status"] == "optimal":
+                assert (cons.residual(x) >= -1e-6 * (1 + np.abs(cons.c))).all(), layer
+        states = step(states, u_box, config.dt)
+    assert fewer >= 50, fewer
+    assert checks or max(passes) > 1  # the jumps took the enlargement path
+    ours.reset()
+    assert ours._accel is None
+
+
+def test_a_too_small_expected_acceleration_is_corrected_to_the_box_reach_answer(rng, monkeypatch):
+    """Two lanes of robots 8 m apart driving side by side at v_max, each lane commanded hard towards the other: the
+    rows between the lanes bind, though the lanes are beyond the reach of a robot expected at the smallest
+    acceleration (a robot at rest's box). With every robot expected there, the first answer leaves its bounds, the
+    enlarged rows fail at it and the cascade runs again: the answer is the box-reach shield's; the first run's
+    (the expected reach alone) is not."""
+    config = ShieldConfig()
+    small = np.hypot(config.a_max, config.a_max)
+    ours, boxed = CascadedCBFShield(config), CascadedCBFShield(config)
+    monkeypatch.setattr(ours, "_reach_guess", lambda states, *args: np.full(states.shape[0], small))
+    monkeypatch.setattr(boxed, "_reach_guess", lambda *args: None)
+    n = 80
+    for gap in (7.0, 8.0, 9.0):
+        x = np.tile(np.arange(n // 2, dtype=float), 2) + rng.uniform(-0.05, 0.05, n)
+        y = np.repeat([0.0, gap], n // 2) + rng.uniform(-0.05, 0.05, n)
+        states = np.column_stack([x, y, np.full(n, config.v_max), rng.uniform(-0.05, 0.05, n)])
+        u_nominal = np.column_stack([np.zeros(n), np.repeat([30.0, -30.0], n // 2)]) * config.a_max
+        u, info = ours.filter(states, u_nominal)
+        u_box, info_box = boxed.filter(states, u_nominal)
+        assert info["qp1_status"] == info_box["qp1_status"] == "optimal"
+        assert info["qp2_status"] == info_box["qp2_status"] == "optimal"
+        assert info["reach_passes"] >= 2
+        np.testing.assert_allclose(u, u_box, atol=1e-5)
+        np.testing.assert_allclose(info["u_qp1"], info_box["u_qp1"], atol=1e-5)
+        rows = ours._rows(states, None, accel=np.full(n, small))
+        first, _ = ours._cascade(states, u_nominal, rows, 0.0, Centralized(config, warm_start=False))
+        assert np.abs(first - u_box).max() > 1e-2  # some row between the lanes binds
