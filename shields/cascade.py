@@ -167,9 +167,12 @@ class CascadedCBFShield:
         """Each robot's expected |p_ddot| (N,) for the reach the rows are posed in: ``REACH_GROWTH`` times the last
         answer's (a swarm of the same size) or the nominal command's, at least the box of a robot at rest; None
         where the box's reach is used (decentralized mode, a swarm small enough for every pair, the braking
-        barrier)."""
+        barrier, and an unbounded QP1, whose answer may leave the box: its rows stay those of the box's reach)."""
         cfg = self.config
-        if cfg.mode == "decentralized" or cfg.barrier != "headway" or states.shape[0] // n_swarms < cfg.dense_below:
+        unbounded_qp1 = cfg.mode == "cascaded" and cfg.qp1_bounds != "reachable"
+        if cfg.mode == "decentralized" or cfg.barrier != "headway" or unbounded_qp1:
+            return None
+        if states.shape[0] // n_swarms < cfg.dense_below:
             return None
         last = self._accel if self._accel is not None and self._accel.shape[0] == states.shape[0] else None
         size = np.hypot(u_nominal[:, 0], u_nominal[:, 1]) if last is None else last

@@ -882,8 +882,8 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
         np.testing.assert_allclose(interior.ravel(), theirs, atol=1e-4)
 
 
-@pytest.mark.parametrize("qp1_bounds", ["reachable", "none"])
-def test_answer_bounded_reach_gives_the_box_reach_answer(rng, monkeypatch, qp1_bounds):
+@pytest.mark.parametrize("mode", ["cascaded", "fl_qp2"])
+def test_answer_bounded_reach_gives_the_box_reach_answer(rng, monkeypatch, mode):
     """Rows posed within each robot's expected-acceleration reach (the last answer's, ``REACH_GROWTH``) give, call
     after call in a closed loop, the answer of a shield that poses every row within the box's reach, with fewer
     rows; commands that jump (the expectation too small) take the check of the added rows or another run of the
@@ -892,7 +892,7 @@ def test_answer_bounded_reach_gives_the_box_reach_answer(rng, monkeypatch, qp1_b
     from shields import cascade
     from shields.barriers import double_integrator_constraints, unicycle_constraints
 
-    config = ShieldConfig(qp1_bounds=qp1_bounds)
+    config = ShieldConfig(mode=mode)
     ours, boxed = CascadedCBFShield(config), CascadedCBFShield(config)
     monkeypatch.setattr(boxed, "_reach_guess", lambda *args: None)  # the box's reach for every robot
     checks = []
@@ -924,7 +924,8 @@ def test_answer_bounded_reach_gives_the_box_reach_answer(rng, monkeypatch, qp1_b
         rows = boxed._rows(states, None)  # every row within the box's reach holds at the answer
         alpha_h = class_k_term(rows, states, config)
         layers = {"qp2": (unicycle_constraints(rows, states, alpha_h), u)}
-        layers["qp1"] = (double_integrator_constraints(rows, alpha_h), info["u_qp1"])
+        if mode == "cascaded":
+            layers["qp1"] = (double_integrator_constraints(rows, alpha_h), info["u_qp1"])
         for layer, (cons, x) in layers.items():
             if info[f"{layer}_status"] == "optimal":
                 assert (cons.residual(x) >= -1e-6 * (1 + np.abs(cons.c))).all(), layer
@@ -933,6 +934,8 @@ def test_answer_bounded_reach_gives_the_box_reach_answer(rng, monkeypatch, qp1_b
     assert checks or max(passes) > 1  # the jumps took the enlargement path
     ours.reset()
     assert ours._accel is None
+    unbounded = CascadedCBFShield(ShieldConfig(qp1_bounds="none"))  # its QP1 may leave the box: the box's reach
+    assert unbounded._reach_guess(states, np.zeros((n, 2))) is None
 
 
 def test_a_too_small_expected_acceleration_is_corrected_to_the_box_reach_answer(rng, monkeypatch):
