@@ -36,19 +36,37 @@ def row_keys(i, j, n_robots):
 
 
 @jit
-def recall_flags(keys, stored_keys, stored_flags):
+def recall_flags(keys, stored_keys, stored_flags, n_robots):
     """``qp.ActiveSetMemory.recall``'s lookup: the stored flag of each key (0 where not stored).
 
-    ``stored_keys`` is sorted; one binary search per row.
+    ``stored_keys`` is sorted, so a robot pair's key i N + j lies among the stored keys of robot i (a few:
+    its active rows), found from one pass that marks where each robot's keys start; an obstacle row's key
+    (N^2 and up) by binary search among the stored obstacle keys.
     """
-    out = np.zeros(keys.shape[0], dtype=np.int32)
-    if stored_keys.shape[0] == 0:
+    m, s = keys.shape[0], stored_keys.shape[0]
+    out = np.zeros(m, dtype=np.int32)
+    if s == 0:
         return out
-    pos = np.searchsorted(stored_keys, keys)
-    for r in range(keys.shape[0]):
-        p = pos[r]
-        if p < stored_keys.shape[0] and stored_keys[p] == keys[r]:
-            out[r] = stored_flags[p]
+    start = np.empty(n_robots + 1, dtype=np.int64)  # start[r]: the first stored key >= r N (start[N]: obstacles)
+    p = 0
+    for r in range(n_robots + 1):
+        while p < s and stored_keys[p] < r * n_robots:
+            p += 1
+        start[r] = p
+    obstacles = stored_keys[start[n_robots] :]
+    for row in range(m):
+        key = keys[row]
+        if key < n_robots * n_robots:
+            robot = key // n_robots
+            for q in range(start[robot], start[robot + 1]):
+                if stored_keys[q] >= key:
+                    if stored_keys[q] == key:
+                        out[row] = stored_flags[q]
+                    break
+        elif obstacles.shape[0]:
+            q = np.searchsorted(obstacles, key)
+            if q < obstacles.shape[0] and obstacles[q] == key:
+                out[row] = stored_flags[start[n_robots] + q]
     return out
 
 
@@ -102,7 +120,7 @@ class ActiveSetMemory:
         """Sense flags (rows (M,), bounds (2N,)) of the rows ``keys`` for a swarm of n robots, or None."""
         if self.n != n:
             return None
-        rows = recall_flags(keys, self.keys, self.flags)
+        rows = recall_flags(keys, self.keys, self.flags, n)
         return rows.astype(np.intc, copy=False), self.bounds.copy()
 
     def store(self, keys: np.ndarray, n: int, rows: np.ndarray, bounds: np.ndarray) -> None:
@@ -123,5 +141,5 @@ def dense_when_warm(memory: ActiveSetMemory | None, m: int, n: int) -> bool:
 @registers_warm_up
 def _warm_up() -> None:
     keys = row_keys(np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp), 2)
-    recall_flags(keys, keys, np.ones(2, dtype=np.int32))
+    recall_flags(keys, keys, np.ones(2, dtype=np.int32), 2)
     active_keys(keys, sense_flags(np.array([1.0, -1.0])))
