@@ -53,7 +53,7 @@ def interaction_reach(states: np.ndarray, cfg: ShieldConfig, accel: np.ndarray |
     ``accel`` (N,): bounds A_k on |p_ddot_k| to use instead of the box's (``box_acceleration``; the smaller of
     the two is taken). The argument below then covers only inputs within those bounds: a row dropped by that
     reach holds at any answer whose accelerations stay within them, which the cascade checks after solving
-    (``answer_acceleration``; ``CascadedCBFShield.filter``).
+    (``answer_acceleration``; ``CascadedCBFShield._posed``).
 
     Proof, for the headway barrier (14) and a pair row r = drift + alpha(h) + tau n . (p_ddot_i - p_ddot_j)
     at distance d. Let S = |v_i| + |v_j| >= |dv|. Then h = d - D_s + tau n . dv >= d - D_s - tau S, and
@@ -250,8 +250,8 @@ def near_obstacles(states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray)
 
     A farther obstacle row holds for every admissible input: ``interaction_reach``'s argument with the
     obstacle at rest (S = |v_i|, A_j = 0) and D_s / 2 + r in place of D_s / 2 + rho_j. A compiled grid of cells
-    over the obstacles (``_obstacle_pairs``); obstacles spread over more than ``CELLS_PER_ROBOT`` cells per
-    robot and obstacle take the k-d tree instead.
+    over the robots (``_obstacle_pairs``); a swarm spread over more than ``CELLS_PER_ROBOT`` cells per robot and
+    obstacle takes the k-d tree instead.
     """
     if obstacles.shape[0] == 0 or states.shape[0] == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)

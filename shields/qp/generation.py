@@ -35,11 +35,12 @@ MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row
 # after the first round, the rows its answer violates join, and so do the rows that hold there by less than this,
 # relative to 1 + |c| (the acceptance test's scale): the next answer moves those robots, and a row that then fails
 # costs the large cluster's sparse solve one more round. Only the number of rounds changes, not the answer
-# (generation still stops only when no row fails). Measured, alternated in one process (median, 0 -> 0.03 ->
-# 0.06): N = 1000 crossing once the robots meet 140 -> 117 -> 116 ms (two piqp solves per layer instead of
-# four), N = 200 there 36 -> 24 -> 22 ms, cold N = 1000 at 1 robot/m^2 under 100 a_max 94 -> 71 -> 72 ms
-# (seed 2: 91 -> 90 -> 84), from rest and under 1 a_max unchanged; 0.1 and more grew the second solve's rows
-# faster than it saved rounds (0.2: cold 82 -> 106 ms)
+# (generation still stops only when no row fails). Measured, alternated in one process (medians, 0 -> 0.05): the
+# N = 1000 crossing once the robots meet 104 -> 89 ms (two piqp solves per layer instead of four), N = 200 there
+# 32 -> 21 ms, cold N = 1000 at 1 robot / m^2 under 100 a_max 87 -> 57 ms on seed 1 and 81 -> 82 ms on seed 2
+# (still four large solves: 6 rows, then 1, fail after the second), from rest and under 1 a_max unchanged; 0.03
+# and 0.06 within 10% of 0.05, while 0.1 and 0.2 grew the second solve's rows faster than they saved rounds (the
+# cold call 82 -> 106 ms at 0.2)
 LOOKAHEAD = 0.05
 
 
