@@ -160,21 +160,23 @@ class CascadedCBFShield:
         reach = self.interaction_reach(states)
         return float("inf") if reach is None else 2 * float(reach.max(initial=0.0))
 
-    def _rows(self, states, obstacles, n_swarms: int = 1, obstacle_pairs=None, accel=None):
-        return shield_rows(states, obstacles, self.config, n_swarms, obstacle_pairs, accel)
+    def _rows(self, states, obstacles, n_swarms: int = 1, obstacle_pairs=None, reach=None):
+        return shield_rows(states, obstacles, self.config, n_swarms, obstacle_pairs, reach)
 
     def _reach_guess(self, states, u_nominal, n_swarms: int = 1) -> np.ndarray | None:
         """Each robot's expected |p_ddot| (N,) for the reach the rows are posed in: ``REACH_GROWTH`` times the last
-        answer's (a swarm of the same size) or the nominal command's, at least the box of a robot at rest; None
-        where the box's reach is used (decentralized mode, a swarm small enough for every pair, the braking
-        barrier, and an unbounded QP1, whose answer may leave the box: its rows stay those of the box's reach)."""
+        answer's (a swarm of the same size, with warm starts) or the nominal command's, at least the box of a robot
+        at rest; None where the box's reach is used (decentralized mode, a swarm small enough for every pair, the
+        braking barrier, and an unbounded QP1, whose answer may leave the box: its rows stay those of the box's
+        reach)."""
         cfg = self.config
         unbounded_qp1 = cfg.mode == "cascaded" and cfg.qp1_bounds != "reachable"
         if cfg.mode == "decentralized" or cfg.barrier != "headway" or unbounded_qp1:
             return None
         if states.shape[0] // n_swarms < cfg.dense_below:
             return None
-        last = self._accel if self._accel is not None and self._accel.shape[0] == states.shape[0] else None
+        remembered = cfg.warm_start and self._accel is not None and self._accel.shape[0] == states.shape[0]
+        last = self._accel if remembered else None  # warm_start=False: every call independent
         size = np.hypot(u_nominal[:, 0], u_nominal[:, 1]) if last is None else last
         return np.maximum(REACH_GROWTH * size, math.hypot(cfg.a_max, cfg.a_max))
 
@@ -182,20 +184,23 @@ class CascadedCBFShield:
         """Rows and the cascade on validated arrays, the rows in answer-bounded reaches (``_reach_guess``).
 
         A robot whose answer accelerates beyond its bound gets ``REACH_GROWTH`` times that acceleration (its box's,
-        after ``REACH_PASSES`` solves) and the rows are posed again: when the answer meets every added row it
-        stands, else the cascade runs again on them. On return every robot's answer is within its bound (or its
-        box's), so every row left out holds at the answer (``interaction_reach``) and every posed row does (the
-        solves, the check): the answer is the optimum with every row within the box's reach, the same QPs' answer.
-        Returns (u, info, rows); info["reach_passes"] counts the cascade's runs."""
+        after ``REACH_PASSES`` runs) and the rows are posed again in reaches no smaller than before, so the new rows
+        include the old: when the answer violates no more of them than of the old (no added row fails; a relaxed
+        layer's own rows may), it stands, else the cascade runs again on them. On return every robot's answer is
+        within its bound (or its box's), so every row left out holds at the answer (``interaction_reach``) and
+        every added one does: the answer is the optimum (exact or relaxed) with every row within the box's reach,
+        the same QPs' answer. Returns (u, info, rows); info["reach_passes"] counts the cascade's runs."""
         t0 = time.perf_counter()
         cfg = self.config
         accel = self._reach_guess(states, u_nominal, n_swarms)
-        rows = self._rows(states, obstacles, n_swarms, obstacle_pairs, accel)
+        reach = None if accel is None else interaction_reach(states, cfg, accel)
+        rows = self._rows(states, obstacles, n_swarms, obstacle_pairs, reach)
         u, info = self._cascade(states, u_nominal, rows, t0)
         passes = 1
         if accel is not None:
             box = box_acceleration(states, cfg)
             qp1 = (lambda: info["u_qp1"]) if cfg.mode == "cascaded" else (lambda: np.zeros((0, 2)))
+            violated = None  # rows the answer violates, per layer, among those it was solved on or checked
             while True:
                 used = answer_acceleration(states, qp1(), u)
                 beyond = (used > accel) & (accel < box)
@@ -203,25 +208,34 @@ class CascadedCBFShield:
                     self._accel = used
                     break
                 accel = box.copy() if passes >= REACH_PASSES else np.where(beyond, REACH_GROWTH * used, accel)
-                rows = self._rows(states, obstacles, n_swarms, obstacle_pairs, accel)
-                if self._answer_holds(rows, states, qp1(), u):  # the added rows hold: the answer stands
+                reach = np.maximum(interaction_reach(states, cfg, accel), reach)
+                wider = self._rows(states, obstacles, n_swarms, obstacle_pairs, reach)
+                if violated is None:
+                    violated = self._violated(rows, states, qp1(), u)
+                rows = wider
+                now = self._violated(rows, states, qp1(), u)
+                if now == violated:  # no added row fails at the answer: it stands
                     pairs, lowest, _ = _row_summary(rows.i, rows.j, rows.h, u, u)
                     info.update(min_barrier=lowest, barrier_values=rows.h, barrier_pairs=pairs)
                     continue
                 u, info = self._cascade(states, u_nominal, rows, time.perf_counter())
                 passes += 1
+                violated = None
         info["reach_passes"] = passes
         info["solve_time"]["total"] = time.perf_counter() - t0
         return u, info, rows
 
-    def _answer_holds(self, rows, states, u_qp1, u) -> bool:
-        """Whether QP1's answer u_qp1 (none: QP1 skipped) and QP2's u meet every one of ``rows`` within the
-        acceptance test's tolerance (row r's value >= -FEASIBILITY_TOL (1 + |c_r|))."""
+    def _violated(self, rows, states, u_qp1, u) -> tuple[int, int]:
+        """How many of ``rows`` QP2's answer u and QP1's u_qp1 (none: QP1 skipped) violate beyond the acceptance
+        test's tolerance (row r's value below -FEASIBILITY_TOL (1 + |c_r|))."""
         alpha_h = class_k_term(rows, states, self.config, self._row_parameters)
         layers = [(unicycle_constraints(rows, states, alpha_h), u)]
         if u_qp1.shape[0]:
             layers.append((double_integrator_constraints(rows, alpha_h), u_qp1))
-        return all((cons.residual(x) >= -FEASIBILITY_TOL * (1.0 + np.abs(cons.c))).all() for cons, x in layers)
+        counts = [
+            int(np.count_nonzero(cons.residual(x) < -FEASIBILITY_TOL * (1.0 + np.abs(cons.c)))) for cons, x in layers
+        ]
+        return counts[0], counts[1] if len(counts) > 1 else 0
 
     def _validate(self, states, command, command_name, obstacles):
         states = _checked("states", states, 4, bound=MAX_MAGNITUDE)

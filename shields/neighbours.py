@@ -275,18 +275,20 @@ def near_obstacles(states: np.ndarray, obstacles: np.ndarray, reach: np.ndarray)
 
 
 def shield_rows(
-    states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacle_pairs=None, accel=None
+    states, obstacles, cfg: ShieldConfig, n_swarms: int = 1, obstacle_pairs=None, reach=None
 ) -> BarrierRows:
     """The rows the shield poses for states (B N, 4) of ``n_swarms`` swarms: every pair of a small swarm, else the
     pairs within each other's reach (``reach_pairs``), and the obstacle rows (those within reach when many);
-    ``accel``: the reach's acceleration bounds (``interaction_reach``), the box's when None."""
+    ``reach`` (B N,): the robots' reaches when the caller has them (at least ``interaction_reach``'s for the
+    accelerations its answer is checked against), else the box's."""
     dense = states.shape[0] // n_swarms < cfg.dense_below
-    reach = None if dense else interaction_reach(states, cfg, accel)
     many_obstacles = obstacles is not None and states.shape[0] * obstacles.shape[0] >= OBSTACLE_TREE_FROM
-    if obstacle_pairs is None and many_obstacles and cfg.barrier == "headway":
-        own = interaction_reach(states, cfg, accel) if reach is None else reach
-        obstacle_pairs = near_obstacles(states, obstacles, own)
-    if reach is None:
+    near = obstacle_pairs is None and many_obstacles and cfg.barrier == "headway"  # obstacles within reach
+    if reach is None and (near or not dense):
+        reach = interaction_reach(states, cfg)  # None for the braking barrier
+    if near:
+        obstacle_pairs = near_obstacles(states, obstacles, reach)
+    if dense or reach is None:
         i, j = candidate_pairs(states[:, :2], None, cfg.dense_below, n_swarms)
     else:
         cap = cfg.communication_radius if cfg.mode == "decentralized" else np.inf

@@ -8,6 +8,7 @@ import pytest
 from shields import CascadedCBFShield, ShieldConfig, feedback_linearize
 from shields.barriers import cartesian, headway_rows, unicycle_input_map, unicycle_matrix
 from shields.cascade import Centralized
+from shields.neighbours import answer_acceleration, interaction_reach
 from shields.sampled import class_k_term
 from shields.unicycle import input_bounds
 from tests import oracles
@@ -896,13 +897,13 @@ def test_answer_bounded_reach_gives_the_box_reach_answer(rng, monkeypatch, mode)
     ours, boxed = CascadedCBFShield(config), CascadedCBFShield(config)
     monkeypatch.setattr(boxed, "_reach_guess", lambda *args: None)  # the box's reach for every robot
     checks = []
-    real = cascade.CascadedCBFShield._answer_holds
+    real = cascade.CascadedCBFShield._violated
 
     def spy(self, *args):
         checks.append(real(self, *args))
         return checks[-1]
 
-    monkeypatch.setattr(cascade.CascadedCBFShield, "_answer_holds", spy)
+    monkeypatch.setattr(cascade.CascadedCBFShield, "_violated", spy)
     n = 120
     grid = np.stack(np.meshgrid(np.arange(12.0), np.arange(10.0)), axis=-1).reshape(-1, 2) * 0.8
     grid += rng.uniform(-0.1, 0.1, grid.shape) - grid.mean(axis=0)
@@ -962,6 +963,27 @@ def test_a_too_small_expected_acceleration_is_corrected_to_the_box_reach_answer(
         assert info["reach_passes"] >= 2
         np.testing.assert_allclose(u, u_box, atol=1e-5)
         np.testing.assert_allclose(info["u_qp1"], info_box["u_qp1"], atol=1e-5)
-        rows = ours._rows(states, None, accel=np.full(n, small))
+        rows = ours._rows(states, None, reach=interaction_reach(states, config, np.full(n, small)))
         first, _ = ours._cascade(states, u_nominal, rows, 0.0, Centralized(config, warm_start=False))
         assert np.abs(first - u_box).max() > 1e-2  # some row between the lanes binds
+
+
+def test_a_relaxed_answer_stands_when_the_added_rows_hold(rng, monkeypatch):
+    """An overlapping crowd of 100 robots at speed with no command: both layers are infeasible and relaxed, the
+    answers leave the expected accelerations, and the added rows hold at the answer while the layers' own rows
+    keep their slack. The answer stands (one run of the cascade, not another on the wider rows) and is the
+    box-reach shield's relaxed answer (to the interior-point solver's accuracy)."""
+    config = ShieldConfig(warm_start=False)
+    ours, boxed = CascadedCBFShield(config), CascadedCBFShield(config)
+    monkeypatch.setattr(boxed, "_reach_guess", lambda *args: None)
+    n = 100
+    states = np.column_stack([rng.uniform(-1.5, 1.5, (n, 2)), rng.uniform(-1.0, 1.0, n), rng.uniform(-3, 3, n)])
+    u_nominal = np.zeros((n, 2))
+    u, info = ours.filter(states, u_nominal)
+    u_box, info_box = boxed.filter(states, u_nominal)
+    assert info["qp2_status"] == info_box["qp2_status"] == "relaxed"
+    assert info["qp1_status"] == info_box["qp1_status"]
+    assert info["reach_passes"] == 1
+    guess = np.full(n, np.hypot(config.a_max, config.a_max))
+    assert (answer_acceleration(states, info["u_qp1"], u) > guess).any()  # the check really ran
+    np.testing.assert_allclose(u, u_box, atol=2e-3)
