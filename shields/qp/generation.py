@@ -2,8 +2,8 @@
 
 Starting from the rows the clipped reference violates, the QP restricted to them is solved cluster by
 cluster (robots linked by rows; the QP separates across clusters), every row is checked and the
-violated ones are added (after the first round also those within ``LOOKAHEAD`` of failing), until nothing is
-violated. The last solution is then optimal for the full
+violated ones are added (after the first round also those of a large cluster's robots within ``LOOKAHEAD`` of
+failing), until nothing is violated. The last solution is then optimal for the full
 problem: it is optimal for a relaxation of it and feasible. Robots in no added row keep their clipped
 reference, which is their optimum.
 """
@@ -32,15 +32,17 @@ GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0
 # N = 10,000 277 -> 212 ms, cold N = 1000 under 10-100 a_max 46-53 -> 36-42 ms; N = 50-200 unchanged)
 GROUP_ROBOTS = 32
 MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row at once
-# after the first round, the rows its answer violates join, and so do the rows that hold there by less than this,
-# relative to 1 + |c| (the acceptance test's scale): the next answer moves those robots, and a row that then fails
-# costs the large cluster's sparse solve one more round. Only the number of rounds changes, not the answer
-# (generation still stops only when no row fails). Measured, alternated in one process (medians, 0 -> 0.05): the
-# N = 1000 crossing once the robots meet 104 -> 89 ms (two piqp solves per layer instead of four), N = 200 there
-# 32 -> 21 ms, cold N = 1000 at 1 robot / m^2 under 100 a_max 87 -> 57 ms on seed 1 and 81 -> 82 ms on seed 2
-# (still four large solves: 6 rows, then 1, fail after the second), from rest and under 1 a_max unchanged; 0.03
-# and 0.06 within 10% of 0.05, while 0.1 and 0.2 grew the second solve's rows faster than they saved rounds (the
-# cold call 82 -> 106 ms at 0.2)
+# after the first round, the rows its answer violates join, and so do the rows of a large cluster's robots (one too
+# large to pack, over ``GROUP_ROBOTS``) that hold there by less than this, relative to 1 + |c| (the acceptance
+# test's scale): the next answer moves those robots, and a row that then fails costs the large cluster's sparse
+# solve one more round. Only the number of rounds changes, not the answer (generation still stops only when no
+# row fails). Measured, alternated in one process (medians, 0 -> 0.05): the N = 1000 crossing once the robots
+# meet 104 -> 89 ms (two piqp solves per layer instead of four), N = 200 there 32 -> 21 ms, cold N = 1000 at
+# 1 robot / m^2 under 100 a_max 87 -> 57 ms on seed 1 and 81 -> 82 ms on seed 2 (still four large solves: 6 rows,
+# then 1, fail after the second); 0.03 and 0.06 within 10% of 0.05, while 0.1 and 0.2 grew the second solve's rows
+# faster than they saved rounds (the cold call 82 -> 106 ms at 0.2). Small clusters' rounds are cheap warm daqp
+# calls, so their near rows are left out (from rest at N = 1000, 6 alternated rounds: 14.0 ms without the
+# look-ahead, 14.2 ms with it)
 LOOKAHEAD = 0.05
 
 
@@ -263,12 +265,15 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
         if GUESS_PER_ROBOT:
             warm.guess(cons, np.flatnonzero(active))
     u, fresh = start.copy(), active.copy()
+    large = np.zeros(n, dtype=bool)  # the first round's robots in clusters too large to pack (``LOOKAHEAD``)
     for round_ in range(MAX_ROUNDS):
         rows = np.flatnonzero(active)
         # a cold first round starts daqp from a guess, not a solve: the cold crossover to the sparse backend
         # holds there (N = 1000, 100 a_max: one 213-robot cluster took daqp 189 ms and piqp 10 ms)
         seeded = warm.remembered or round_ > 0
         for group_rows, robots in _clusters(cons, rows, fresh[rows], n):
+            if round_ == 0 and robots.shape[0] > GROUP_ROBOTS:
+                large[robots] = True
             size = (group_rows.shape[0], 2 * robots.shape[0])
             if choose_solver(solver, *size, warm=seeded) == "daqp":
                 if not warm.solve(cons, group_rows, robots, weights, reference, lb, ub, u, solver):
@@ -283,8 +288,9 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
         fresh = (residual < -tol) & ~active
         if not fresh.any():
             return u, warm
-        if round_ == 0 and LOOKAHEAD:  # the rows that hold by less than the look-ahead margin join too
-            fresh |= (residual < LOOKAHEAD * (1.0 + np.abs(cons.c))) & ~active
+        if round_ == 0 and LOOKAHEAD and large.any():  # near rows of the large clusters join too
+            near = (residual < LOOKAHEAD * (1.0 + np.abs(cons.c))) & ~active
+            fresh |= near & (large[cons.i] | ((cons.j >= 0) & large[np.maximum(cons.j, 0)]))
         active |= fresh
     # constraint generation did not settle: solve with every row
     return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, None), None
