@@ -106,6 +106,39 @@ def interaction_reach(states: np.ndarray, cfg: ShieldConfig, accel: np.ndarray |
 
 
 @jit
+def _grid(positions, start, n, side, max_cells):
+    """Robots start .. start + n - 1 binned (a counting sort) into square cells of ``side`` over their bounding box:
+    (ok, x0, y0, nx, ny, cell, first, order), robot start + k in cell[k] = cx ny + cy, cell c holding the robots
+    start + order[first[c] : first[c + 1]]. ok is False (and the rest empty) when the box needs more than
+    ``max_cells`` cells."""
+    x0, y0 = positions[start, 0], positions[start, 1]
+    x1, y1 = x0, y0
+    for k in range(start, start + n):
+        x0, x1 = min(x0, positions[k, 0]), max(x1, positions[k, 0])
+        y0, y1 = min(y0, positions[k, 1]), max(y1, positions[k, 1])
+    empty = np.empty(0, dtype=np.int64)
+    if not side > 0.0 or (x1 - x0) / side + 1 > max_cells or (y1 - y0) / side + 1 > max_cells:
+        return False, x0, y0, 0, 0, empty, empty, empty
+    nx, ny = int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1
+    if nx * ny > max_cells:
+        return False, x0, y0, 0, 0, empty, empty, empty
+    cell = np.empty(n, dtype=np.int64)
+    first = np.zeros(nx * ny + 1, dtype=np.int64)
+    for k in range(n):
+        cx = min(int((positions[start + k, 0] - x0) / side), nx - 1)
+        cy = min(int((positions[start + k, 1] - y0) / side), ny - 1)
+        cell[k] = cx * ny + cy
+        first[cell[k] + 1] += 1
+    for c in range(nx * ny):
+        first[c + 1] += first[c]
+    order, put = np.empty(n, dtype=np.int64), first[:-1].copy()
+    for k in range(n):
+        order[put[cell[k]]] = k
+        put[cell[k]] += 1
+    return True, x0, y0, nx, ny, cell, first, order
+
+
+@jit
 def _reach_pairs(positions, reach, cap, n, max_cells):
     """Pairs i < j within each block of n robots with |p_i - p_j| <= min(reach_i + reach_j, cap): (ok, i, j).
 
@@ -117,31 +150,12 @@ def _reach_pairs(positions, reach, cap, n, max_cells):
     for fill in range(2):  # pass 0 counts, pass 1 writes
         count = 0
         for start in range(0, total, n):
-            side, x0, y0 = 0.0, positions[start, 0], positions[start, 1]
-            x1, y1 = x0, y0
+            side = 0.0
             for k in range(start, start + n):
                 side = max(side, 2.0 * reach[k])
-                x0, x1 = min(x0, positions[k, 0]), max(x1, positions[k, 0])
-                y0, y1 = min(y0, positions[k, 1]), max(y1, positions[k, 1])
-            side = min(side, cap)
-            if (x1 - x0) / side + 1 > max_cells or (y1 - y0) / side + 1 > max_cells:
+            ok, _, _, nx, ny, cell, first, order = _grid(positions, start, n, min(side, cap), max_cells)
+            if not ok:
                 return False, out_i, out_j
-            nx, ny = int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1
-            if nx * ny > max_cells:
-                return False, out_i, out_j
-            cell = np.empty(n, dtype=np.int64)
-            first = np.zeros(nx * ny + 1, dtype=np.int64)
-            for k in range(n):
-                cx = min(int((positions[start + k, 0] - x0) / side), nx - 1)
-                cy = min(int((positions[start + k, 1] - y0) / side), ny - 1)
-                cell[k] = cx * ny + cy
-                first[cell[k] + 1] += 1
-            for c in range(nx * ny):
-                first[c + 1] += first[c]
-            order, put = np.empty(n, dtype=np.int64), first[:-1].copy()
-            for k in range(n):
-                order[put[cell[k]]] = k
-                put[cell[k]] += 1
             for a in range(n):
                 pa = start + a
                 cx, cy = cell[a] // ny, cell[a] % ny
@@ -195,31 +209,15 @@ def _obstacle_pairs(positions, reach, obstacles, max_cells):
     cells."""
     n, m = positions.shape[0], obstacles.shape[0]
     none = np.empty(0, dtype=np.int64)
-    side, x0, y0 = 0.0, positions[0, 0], positions[0, 1]
-    x1, y1, radius = x0, y0, 0.0
+    side, radius = 0.0, 0.0
     for k in range(n):
         side = max(side, reach[k])
-        x0, x1 = min(x0, positions[k, 0]), max(x1, positions[k, 0])
-        y0, y1 = min(y0, positions[k, 1]), max(y1, positions[k, 1])
     for k in range(m):
         radius = max(radius, obstacles[k, 2])
     side += radius
-    if not side > 0.0 or (x1 - x0) / side + 1 > max_cells or (y1 - y0) / side + 1 > max_cells:
+    ok, x0, y0, nx, ny, _, first, order = _grid(positions, 0, n, side, max_cells)
+    if not ok:
         return False, none, none
-    nx, ny = int((x1 - x0) / side) + 1, int((y1 - y0) / side) + 1
-    if nx * ny > max_cells:
-        return False, none, none
-    cell = np.empty(n, dtype=np.int64)
-    first = np.zeros(nx * ny + 1, dtype=np.int64)
-    for k in range(n):
-        cell[k] = min(int((positions[k, 0] - x0) / side), nx - 1) * ny + min(int((positions[k, 1] - y0) / side), ny - 1)
-        first[cell[k] + 1] += 1
-    for c in range(nx * ny):
-        first[c + 1] += first[c]
-    order, put = np.empty(n, dtype=np.int64), first[:-1].copy()
-    for k in range(n):
-        order[put[cell[k]]] = k
-        put[cell[k]] += 1
     offset = np.zeros(n + 1, dtype=np.int64)
     robot, obstacle = none, none
     for fill in range(2):  # pass 0 counts per robot, pass 1 writes at each robot's offset
