@@ -178,7 +178,8 @@ class CascadedCBFShield:
         remembered = cfg.warm_start and self._accel is not None and self._accel.shape[0] == states.shape[0]
         last = self._accel if remembered else None  # warm_start=False: every call independent
         size = np.hypot(u_nominal[:, 0], u_nominal[:, 1]) if last is None else last
-        return np.maximum(REACH_GROWTH * size, math.hypot(cfg.a_max, cfg.a_max))
+        resting = box_acceleration(np.zeros((1, 4)), cfg)[0]  # the box of a robot at rest, the smallest
+        return np.maximum(REACH_GROWTH * size, resting)
 
     def _posed(self, states, u_nominal, obstacles, n_swarms=1, obstacle_pairs=None):
         """Rows and the cascade on validated arrays, the rows in answer-bounded reaches (``_reach_guess``).
@@ -199,10 +200,10 @@ class CascadedCBFShield:
         passes = 1
         if accel is not None:
             box = box_acceleration(states, cfg)
-            qp1 = (lambda: info["u_qp1"]) if cfg.mode == "cascaded" else (lambda: np.zeros((0, 2)))
             violated = None  # rows the answer violates, per layer, among those it was solved on or checked
             while True:
-                used = answer_acceleration(states, qp1(), u)
+                u_qp1 = info["u_qp1"] if cfg.mode == "cascaded" else np.zeros((0, 2))  # none: QP1 skipped
+                used = answer_acceleration(states, u_qp1, u)
                 beyond = (used > accel) & (accel < box)
                 if not beyond.any():
                     self._accel = used
@@ -211,9 +212,9 @@ class CascadedCBFShield:
                 reach = np.maximum(interaction_reach(states, cfg, accel), reach)
                 wider = self._rows(states, obstacles, n_swarms, obstacle_pairs, reach)
                 if violated is None:
-                    violated = self._violated(rows, states, qp1(), u)
+                    violated = self._violated(rows, states, u_qp1, u)
                 rows = wider
-                now = self._violated(rows, states, qp1(), u)
+                now = self._violated(rows, states, u_qp1, u)
                 if now == violated:  # no added row fails at the answer: it stands
                     pairs, lowest, _ = _row_summary(rows.i, rows.j, rows.h, u, u)
                     info.update(min_barrier=lowest, barrier_values=rows.h, barrier_pairs=pairs)
