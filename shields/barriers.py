@@ -305,26 +305,34 @@ def pair_transpose(i, j, a, b, y, k):
 
 @jit
 def pair_normal(i, j, a, b, d, diagonal):
-    """diag(diagonal) + A^T diag(d) A, dense (2K, 2K); only the lower triangle is written (Cholesky reads it)."""
+    """diag(diagonal) + A^T diag(d) A, dense (2K, 2K); only the lower triangle is written (Cholesky reads it).
+    Each row adds d a a^T to its robot's 2 x 2 block, d b b^T to its partner's and d b a^T below the diagonal."""
     n = diagonal.shape[0]
     out = np.zeros((n, n))
     for k in range(n):
         out[k, k] = diagonal[k]
-    cols = np.empty(4, dtype=np.int64)
-    vals = np.empty(4)
     for r in range(i.shape[0]):
-        p, q = i[r], j[r]
-        cols[0], cols[1] = 2 * p, 2 * p + 1
-        vals[0], vals[1] = a[r, 0], a[r, 1]
-        count = 2
-        if q >= 0:
-            cols[2], cols[3] = 2 * q, 2 * q + 1
-            vals[2], vals[3] = b[r, 0], b[r, 1]
-            count = 4
-        for u in range(count):
-            for v in range(count):
-                if cols[u] >= cols[v]:
-                    out[cols[u], cols[v]] += d[r] * vals[u] * vals[v]
+        p, q, w = 2 * i[r], 2 * j[r], d[r]
+        a0, a1 = a[r, 0], a[r, 1]
+        out[p, p] += w * a0 * a0
+        out[p + 1, p] += w * a1 * a0
+        out[p + 1, p + 1] += w * a1 * a1
+        if q < 0:
+            continue
+        b0, b1 = b[r, 0], b[r, 1]
+        out[q, q] += w * b0 * b0
+        out[q + 1, q] += w * b1 * b0
+        out[q + 1, q + 1] += w * b1 * b1
+        if q > p:  # the partner's rows are below the robot's
+            out[q, p] += w * b0 * a0
+            out[q, p + 1] += w * b0 * a1
+            out[q + 1, p] += w * b1 * a0
+            out[q + 1, p + 1] += w * b1 * a1
+        else:
+            out[p, q] += w * a0 * b0
+            out[p, q + 1] += w * a0 * b1
+            out[p + 1, q] += w * a1 * b0
+            out[p + 1, q + 1] += w * a1 * b1
     return out
 
 

@@ -377,6 +377,27 @@ def test_cull_keeps_exactly_the_rows_that_may_bind_and_flags_a_row_failing_on_th
     assert every >= 1  # the all-kept path is exercised
 
 
+def test_blocked_cholesky_matches_numpy_at_every_remainder_and_reports_indefinite_matrices():
+    """The compiled Cholesky works in blocks of four rows: sizes with each remainder mod 4, one block and several,
+    against numpy's factor and solve; an indefinite matrix is reported (False) whether its first non-positive pivot
+    falls in a whole block or in the rows past the last one."""
+    from shields.qp.interior import cholesky, cholesky_solve
+
+    rng = np.random.default_rng(12)
+    for n in (1, 2, 3, 4, 5, 6, 7, 8, 9, 13, 61, 130, 203):
+        g = rng.normal(size=(n, 2 * n))
+        spd = g @ g.T / n + 0.1 * np.eye(n)
+        factor = np.tril(spd) + np.triu(rng.normal(size=(n, n)), 1)  # the upper triangle is never read
+        assert cholesky(factor)
+        np.testing.assert_allclose(np.tril(factor), np.linalg.cholesky(spd), rtol=1e-9, atol=1e-12)
+        rhs = rng.normal(size=n)
+        np.testing.assert_allclose(cholesky_solve(factor, rhs), np.linalg.solve(spd, rhs), rtol=1e-7, atol=1e-10)
+        for bad in {0, n // 2, n - 1}:  # a negative pivot at row ``bad``: inside a block of four or in the tail
+            indefinite = spd.copy()
+            indefinite[bad, bad] = -1.0
+            assert not cholesky(indefinite)
+
+
 def test_row_products_and_the_relaxed_rungs_linear_algebra_match_numpy():
     """The kernels of the relaxed rung's interior-point and Newton solvers against dense numpy:
     ``pair_transpose`` (A^T y), ``pair_normal`` (diag + A^T D A, lower triangle), the compiled Cholesky and its

@@ -883,6 +883,36 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
         np.testing.assert_allclose(interior.ravel(), theirs, atol=1e-4)
 
 
+def test_newton_first_steps_give_up_instead_of_calling_a_backend(rng, monkeypatch):
+    """The finite Newton steps tried first (``fallback=False``) fail the call as soon as a box QP is not solved by
+    the active-set method, never handing it to daqp or piqp (a 200-robot crowd half on one point spent 54 ms there
+    before the interior-point solver took it); with the fallback, the same steps reach the relaxed optimum."""
+    from shields.barriers import unicycle_constraints
+    from shields.qp import relaxed
+    from shields.qp.interior import relaxed_interior
+
+    config = ShieldConfig()
+    shield = CascadedCBFShield(config)
+    n = 25
+    states = np.column_stack([rng.normal(0.0, 0.02, (n, 2)), rng.uniform(-0.3, 0.3, n), rng.uniform(-3, 3, n)])
+    u_nominal = rng.uniform(-3.0, 3.0, (n, 2))
+    rows = shield._rows(states, None)
+    cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+    (lo, hi), w = input_bounds(states, config), np.ones((n, 2))
+    assert cons.residual(np.clip(u_nominal, lo, hi)).min() < -0.1  # the relaxed rung has work to do
+    expected = relaxed_interior(cons, w, u_nominal, lo, hi, config.relax_penalty)
+    assert expected is not None
+    calls = []
+    real = relaxed._box_qp
+    monkeypatch.setattr(relaxed, "_box_qp", lambda *args: calls.append(1) or real(*args))
+    monkeypatch.setattr(relaxed, "BOX_ACTIVE_SET_ITERATIONS", 0)  # the active-set method never converges
+    assert relaxed.relaxed_newton(cons, w, u_nominal, lo, hi, config.relax_penalty, fallback=False) is None
+    assert not calls
+    found = relaxed.relaxed_newton(cons, w, u_nominal, lo, hi, config.relax_penalty)
+    assert calls and found is not None
+    np.testing.assert_allclose(found, expected, atol=1e-4)
+
+
 @pytest.mark.parametrize("mode", ["cascaded", "fl_qp2"])
 def test_answer_bounded_reach_gives_the_box_reach_answer(rng, monkeypatch, mode):
     """Rows posed within each robot's expected-acceleration reach (the last answer's, ``REACH_GROWTH``) give, call

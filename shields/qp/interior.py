@@ -13,7 +13,9 @@ clipped reference): generation over the slack QP through piqp took 5 rounds and 
 iterations and 100-110 ms, to the same optimum (objectives equal to 1e-8, inputs to 7e-4: piqp's accuracy).
 Its whole loop is one compiled kernel (``_mehrotra``; session 10), with the same iterates as the numpy loop before
 it (inputs equal to 2e-14) and 0-11% faster (that QP: 71-81 ms before, 65-83 ms after, alternated in one process
-with another job on the second core): the 36 Cholesky factorizations are most of the time.
+with another job on the second core): the 36 Cholesky factorizations are most of the time. Session 12's blocked
+Cholesky and 2 x 2-block normal matrix: that QP 52-56 ms, the denser crowds' QP1s (53-66 iterations) 137 -> 97-110
+ms.
 
 The method is Mehrotra's predictor-corrector on the KKT system of the slack form, started from a point
 inside the box (rows may start violated: an infeasible start). It stops when the residuals, relative to the
@@ -35,43 +37,107 @@ _STEP_TO_BOUNDARY = 0.99  # fraction of the way to the boundary of t, z >= 0 eac
 
 
 @jit(fastmath=True)
+def _dot(m, i, k, start, stop):
+    """sum over p in [start, stop) of m[i, p] m[k, p]: two rows' inner product, contiguous."""
+    total = 0.0
+    for p in range(start, stop):
+        total += m[i, p] * m[k, p]
+    return total
+
+
+@jit(fastmath=True)
+def _block_products(m, i0, k0):
+    """m[i0:i0 + 4, k0:k0 + 4] -= m[i0:i0 + 4, :k0] m[k0:k0 + 4, :k0]^T: sixteen inner products in one pass over
+    the eight rows, each element loaded once for four products (registers, not memory, carry the sums)."""
+    s00 = s01 = s02 = s03 = s10 = s11 = s12 = s13 = 0.0
+    s20 = s21 = s22 = s23 = s30 = s31 = s32 = s33 = 0.0
+    for p in range(k0):
+        a0, a1, a2, a3 = m[i0, p], m[i0 + 1, p], m[i0 + 2, p], m[i0 + 3, p]
+        b0, b1, b2, b3 = m[k0, p], m[k0 + 1, p], m[k0 + 2, p], m[k0 + 3, p]
+        s00 += a0 * b0
+        s01 += a0 * b1
+        s02 += a0 * b2
+        s03 += a0 * b3
+        s10 += a1 * b0
+        s11 += a1 * b1
+        s12 += a1 * b2
+        s13 += a1 * b3
+        s20 += a2 * b0
+        s21 += a2 * b1
+        s22 += a2 * b2
+        s23 += a2 * b3
+        s30 += a3 * b0
+        s31 += a3 * b1
+        s32 += a3 * b2
+        s33 += a3 * b3
+    m[i0, k0], m[i0, k0 + 1], m[i0, k0 + 2], m[i0, k0 + 3] = (
+        m[i0, k0] - s00, m[i0, k0 + 1] - s01, m[i0, k0 + 2] - s02, m[i0, k0 + 3] - s03,
+    )  # fmt: skip
+    m[i0 + 1, k0], m[i0 + 1, k0 + 1], m[i0 + 1, k0 + 2], m[i0 + 1, k0 + 3] = (
+        m[i0 + 1, k0] - s10, m[i0 + 1, k0 + 1] - s11, m[i0 + 1, k0 + 2] - s12, m[i0 + 1, k0 + 3] - s13,
+    )  # fmt: skip
+    m[i0 + 2, k0], m[i0 + 2, k0 + 1], m[i0 + 2, k0 + 2], m[i0 + 2, k0 + 3] = (
+        m[i0 + 2, k0] - s20, m[i0 + 2, k0 + 1] - s21, m[i0 + 2, k0 + 2] - s22, m[i0 + 2, k0 + 3] - s23,
+    )  # fmt: skip
+    m[i0 + 3, k0], m[i0 + 3, k0 + 1], m[i0 + 3, k0 + 2], m[i0 + 3, k0 + 3] = (
+        m[i0 + 3, k0] - s30, m[i0 + 3, k0 + 1] - s31, m[i0 + 3, k0 + 2] - s32, m[i0 + 3, k0 + 3] - s33,
+    )  # fmt: skip
+
+
+@jit(fastmath=True)
 def cholesky(m):
-    """The lower Cholesky factor of m (K, K), from its lower triangle, written over it (row by row, so each inner
-    product runs along contiguous rows); False when m is not numerically positive definite. Compiled rather than
-    LAPACK's: a threaded BLAS on a loaded 2-core machine took 180-250 ms where this takes 1.7 ms (K = 400)."""
+    """The lower Cholesky factor of m (K, K), from its lower triangle, written over it; False when m is not
+    numerically positive definite. Compiled rather than LAPACK's: a threaded BLAS on a loaded 2-core machine took
+    180-250 ms where this takes under 1 ms (K = 400).
+
+    Row by row (each entry an inner product of two contiguous rows), in blocks of four rows against four columns
+    (``_block_products``): at K = 400, 0.6 ms against 1.2-1.4 ms for one row at a time and 0.8-0.9 ms for
+    single-threaded LAPACK ``dpotrf`` (session 12, this machine). Rows past the last multiple of four go one at a
+    time."""
     n = m.shape[0]
-    for k in range(n):
-        d = m[k, k]
-        for p in range(k):
-            d -= m[k, p] * m[k, p]
-        if not d > 0.0:
-            return False
-        d = np.sqrt(d)
-        m[k, k] = d
-        for i in range(k + 1, n):
-            v = m[i, k]
-            for p in range(k):
-                v -= m[i, p] * m[k, p]
-            m[i, k] = v / d
+    for i0 in range(0, n, 4):
+        rows = min(4, n - i0)
+        for k0 in range(0, i0, 4):  # i0 is a multiple of 4: every column block left of it is whole
+            start = 0
+            if rows == 4:
+                _block_products(m, i0, k0)
+                start = k0
+            for i in range(i0, i0 + rows):
+                for k in range(k0, k0 + 4):
+                    m[i, k] = (m[i, k] - _dot(m, i, k, start, k)) / m[k, k]
+        for i in range(i0, i0 + rows):  # the diagonal block
+            for k in range(i0, i):
+                m[i, k] = (m[i, k] - _dot(m, i, k, 0, k)) / m[k, k]
+            d = m[i, i] - _dot(m, i, i, 0, i)
+            if not d > 0.0:
+                return False
+            m[i, i] = np.sqrt(d)
     return True
 
 
 @jit(fastmath=True)
 def cholesky_solve(factor, rhs):
-    """x with L L^T x = rhs for the lower factor L of ``cholesky``."""
+    """x with L L^T x = rhs for the lower factor L of ``cholesky``: forward along L's rows, then backward
+    subtracting each solved x_p times L's row p (both passes read rows, contiguous)."""
     n = rhs.shape[0]
     y = rhs.copy()
     for k in range(n):
-        v = y[k]
-        for p in range(k):
-            v -= factor[k, p] * y[p]
-        y[k] = v / factor[k, k]
-    for k in range(n - 1, -1, -1):
-        v = y[k]
-        for p in range(k + 1, n):
-            v -= factor[p, k] * y[p]
-        y[k] = v / factor[k, k]
+        y[k] = (y[k] - _dot_vector(factor, k, y, k)) / factor[k, k]
+    for p in range(n - 1, -1, -1):
+        y[p] /= factor[p, p]
+        v = y[p]
+        for k in range(p):
+            y[k] -= factor[p, k] * v
     return y
+
+
+@jit(fastmath=True)
+def _dot_vector(m, i, y, stop):
+    """sum over p < stop of m[i, p] y[p]."""
+    total = 0.0
+    for p in range(stop):
+        total += m[i, p] * y[p]
+    return total
 
 
 @jit

@@ -34,8 +34,9 @@ INTERIOR_FROM_VIOLATED = 3.0
 # the 200 robots of an unsafe 0.4 m grid (its QP2) took 73-129; each step is a box QP, so the cap bounds the cost of
 # a failure (the interior-point solver and generation come first)
 NEWTON_ITERATIONS = 150
-# steps of finite Newton when it goes first (``relaxed_large``): a coincident crowd's relaxed QP takes one (a
-# 200-robot crowd half on one point failed 5 steps in 120 ms before the interior-point solver took it)
+# steps of finite Newton when it goes first (``relaxed_large``): a coincident crowd's relaxed QP takes one. Those
+# steps take no backend (``fallback=False``): on a 200-robot crowd half on one point (its QP2) they failed in 54 ms,
+# two box QPs handed to piqp, before generation took it; without the backend they fail in 5 ms (session 12)
 NEWTON_FIRST_STEPS = 2
 NEWTON_STEP_TOL = 1e-9  # a Newton step shorter than this (relative to 1 + |u|) ends the relaxed rung: converged
 NEWTON_DENSE_ROBOTS = 256  # robots in violated rows up to which a Newton step is one dense box QP, else per cluster
@@ -159,7 +160,14 @@ def _box_qp(H, f, lo, hi, start) -> np.ndarray | None:
 
 
 def relaxed_newton(
-    cons: PairConstraints, weights, reference, lb, ub, penalty: float, iterations: int = NEWTON_ITERATIONS
+    cons: PairConstraints,
+    weights,
+    reference,
+    lb,
+    ub,
+    penalty: float,
+    iterations: int = NEWTON_ITERATIONS,
+    fallback: bool = True,
 ) -> np.ndarray | None:
     """The relaxed rung, min 1/2 sum_k (u_k - r_k)^T W_k (u_k - r_k) + rho/2 |s|^2 s.t. rows + s >= 0, lb <= u <= ub,
     by the finite Newton method on its slack-free form (the optimal slack is s_m = max(0, -row_m(u))):
@@ -171,7 +179,9 @@ def relaxed_newton(
     towards it. It stops when a full step keeps V: the piece's
     box-constrained minimiser is then f's. Variables are the N robots' inputs only, never one slack per row
     (the generic backends failed on 19,315 rows + 19,715 variables: the coincident 200-robot crowd).
-    Returns u (N, 2), or None when it does not converge within ``iterations`` steps or a box QP fails.
+    Returns u (N, 2), or None when it does not converge within ``iterations`` steps or a box QP fails. Without
+    ``fallback`` a box QP the active-set method does not solve fails the call instead of going to daqp or piqp:
+    the few steps tried first (``relaxed_large``) then cost a few Cholesky factorizations when they do not fit.
     """
     n = reference.shape[0]
     w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
@@ -193,7 +203,7 @@ def relaxed_newton(
             for group in groups:
                 # a group is whole clusters of V's rows (or all of V's robots): its rows are those of its robots
                 mine = rows if len(groups) == 1 else rows[row_label == label[group[0]]]
-                y = _newton_target(cons.take(mine), group, n, w, r, lo, hi, x, penalty)
+                y = _newton_target(cons.take(mine), group, n, w, r, lo, hi, x, penalty, fallback)
                 if y is None:
                     return None
                 target[(2 * group[:, None] + np.arange(2)).ravel()] = y
@@ -211,9 +221,10 @@ def relaxed_newton(
     return None
 
 
-def _newton_target(rows: PairConstraints, group, n, w, r, lo, hi, x, penalty):
+def _newton_target(rows: PairConstraints, group, n, w, r, lo, hi, x, penalty, fallback=True):
     """The minimiser over the box of f's quadratic piece on the violated ``rows`` for the robots of ``group``:
-    H = W + rho A_V^T A_V, f = rho A_V^T c_V - W r (flat, 2 per robot), or None when the box QP fails."""
+    H = W + rho A_V^T A_V, f = rho A_V^T c_V - W r (flat, 2 per robot), or None when the box QP fails (without
+    ``fallback``: when the active-set method does not converge)."""
     position = np.full(n, -1)
     position[group] = np.arange(group.shape[0])
     i, j = position[rows.i], np.where(rows.j >= 0, position[np.maximum(rows.j, 0)], -1)
@@ -223,6 +234,8 @@ def _newton_target(rows: PairConstraints, group, n, w, r, lo, hi, x, penalty):
     y, converged = _box_active_set(lower, f, lo[cols], hi[cols], x[cols], BOX_ACTIVE_SET_ITERATIONS)
     if converged and np.isfinite(y).all():
         return np.minimum(np.maximum(y, lo[cols]), hi[cols])
+    if not fallback:
+        return None
     H = lower + np.tril(lower, -1).T  # the backends read the whole matrix
     return _box_qp(H, f, lo[cols], hi[cols], x[cols])
 
@@ -267,7 +280,7 @@ def relaxed_large(cons: PairConstraints, weights, reference, lb, ub, penalty: fl
     many = violated >= INTERIOR_FROM_VIOLATED * 2 * reference.shape[0]
     order = [relaxed_interior, relaxed_generation] if many else [relaxed_generation, relaxed_interior]
     if newton_first:
-        order.insert(0, lambda *args: relaxed_newton(*args, iterations=NEWTON_FIRST_STEPS))
+        order.insert(0, lambda *args: relaxed_newton(*args, iterations=NEWTON_FIRST_STEPS, fallback=False))
     for solver in (*order, relaxed_newton):
         u = solver(cons, weights, reference, lb, ub, penalty)
         if u is not None:
