@@ -18,8 +18,10 @@ from .backends import DAQP_INFINITY, FEASIBILITY_TOL, scaled_violation
 from .memory import ActiveSetMemory, sense_flags
 
 # corrections of a remembered active set that fails its KKT test before daqp is asked (``certify``);
-# measured on the N = 20 control-loop windows, median call: 0 -> 98 us, 1 -> 69, 2 -> 65, 3 -> 66
-CERTIFY_REPAIRS = 2
+# measured on the N = 20 control-loop windows, median call: 0 -> 98 us, 1 -> 69, 2 -> 65, 3 -> 66. Session 12,
+# paired calls on the same states (5 against 2): the crossing from rest at N = 1000 0.93x (certified groups 13 ->
+# 33 per call), N = 10,000 0.97x, the N = 100 crossing 0.97x, the N = 6 / 20 / 100 loop windows 1.00x
+CERTIFY_REPAIRS = 5
 
 
 @jit
