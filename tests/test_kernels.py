@@ -349,15 +349,17 @@ def test_row_range_is_the_rows_extremes_over_the_box():
 
 
 def test_cull_keeps_exactly_the_rows_that_may_bind_and_flags_a_row_failing_on_the_whole_box():
-    """``qp.layer.cull`` (one compiled pass) against ``row_range`` and numpy masks: the kept rows are those whose
-    lowest value over the box is below zero, in their order, with their ranges; the flag is set exactly when some
-    row's highest value is below the acceptance tolerance; all rows kept returns the rows themselves."""
+    """``qp.layer.cull`` (one compiled pass) against ``row_range`` and numpy masks: when fewer than
+    ``CULL_COMPACT_BELOW`` of the rows may bind, the kept rows are exactly those whose lowest value over the box is
+    below zero, in their order, with their ranges; from that share on, the rows themselves come back with every
+    row's range; the flag is set exactly when some row's highest value is below the acceptance tolerance."""
     from shields.qp.backends import FEASIBILITY_TOL
-    from shields.qp.layer import cull, row_range
+    from shields.qp.layer import CULL_COMPACT_BELOW, cull, row_range
 
     rng = np.random.default_rng(11)
-    n, every = 30, 0
-    for shift in (0.0, 3.0, -3.0, -100.0, 50.0):  # some may bind; fewer; some fail on the whole box; all; none
+    n, regimes = 30, set()
+    # most may bind; about half; fewer; some fail on the whole box; all; none
+    for shift in (-1.0, 0.0, 3.0, -3.0, -100.0, 50.0):
         cons = _random_pair_rows(rng, 300, n)
         cons = cons._replace(c=cons.c + shift)
         lo, hi = -rng.uniform(0.0, 2.0, (n, 2)), rng.uniform(0.0, 2.0, (n, 2))
@@ -365,16 +367,19 @@ def test_cull_keeps_exactly_the_rows_that_may_bind_and_flags_a_row_failing_on_th
         keep = low < 0.0
         rows, kept_low, kept_high, kept, hopeless = cull(cons, lo, hi)
         assert hopeless == bool(np.any(high < -FEASIBILITY_TOL * (1.0 + np.abs(cons.c))))
-        if keep.all():
+        if keep.mean() >= CULL_COMPACT_BELOW:
             assert kept is None and rows is cons
-            every += 1
+            np.testing.assert_array_equal(kept_low, low)
+            np.testing.assert_array_equal(kept_high, high)
+            regimes.add("unchanged")
             continue
         np.testing.assert_array_equal(kept, np.flatnonzero(keep))
         for got, full in zip(rows, cons, strict=True):
             np.testing.assert_array_equal(got, full[keep])
         np.testing.assert_array_equal(kept_low, low[keep])
         np.testing.assert_array_equal(kept_high, high[keep])
-    assert every >= 1  # the all-kept path is exercised
+        regimes.add("compacted")
+    assert regimes == {"unchanged", "compacted"}  # both paths are exercised
 
 
 def test_blocked_cholesky_matches_numpy_at_every_remainder_and_reports_indefinite_matrices():

@@ -48,6 +48,13 @@ REMEMBER_FROM_ROWS = 64
 # rows from which a QP solved by generation first drops the rows that hold on the whole box (a handful cost less
 # to keep); a dense QP keeps them: daqp never activates them, and the test costs more than it saves there
 CULL_FROM_ROWS = 64
+# the share of rows that may bind below which ``cull`` copies them out; from it on the rows stay as they are (those
+# that hold on the whole box never fail, so generation never adds them for failing; they cost one residual per
+# round). Copying 65,000-70,000 of the N = 1000 meeting phase's 77,000 rows took 1.2 ms and 5.6 MB of fresh pages
+# per layer. Paired calls on the same states (session 12), against copying always: the meeting phase 0.91x, N =
+# 10,000 from rest 0.95x, the N = 100 crossing 0.97x, N = 200 0.99x, N = 1000 from rest 1.01x; answers equal to
+# 2e-6 (piqp's accuracy: the look-ahead may add a row that holds on the whole box)
+CULL_COMPACT_BELOW = 0.5
 # a row whose input-free part exceeds this many times (1 + its half-range over the box) enters the relaxed rung
 # scaled down to that size (``tempered``). Near-coincident pairs give c ~ -1e6, and with them in their own units the
 # interior-point solver needed over 60 iterations (an overlapping 100-robot crowd: 200) and finite Newton 400 steps
@@ -73,15 +80,20 @@ def row_range(i, j, a, b, c, lo, hi):
 
 
 @jit
-def _cull(i, j, a, b, c, lo, hi, tol):
+def _cull(i, j, a, b, c, lo, hi, tol, compact_below):
     """``cull``'s pass: each row's range over the box (``row_range``), whether some row fails on the whole box (its
-    highest value below -tol (1 + |c|)), and the rows that may bind (lowest value < 0), written compacted."""
+    highest value below -tol (1 + |c|)), and the rows that may bind (lowest value < 0), written compacted when they
+    are fewer than ``compact_below`` of the rows (the last value says whether they were; if not, the row arrays
+    returned are empty)."""
     m = i.shape[0]
     low, high = row_range(i, j, a, b, c, lo, hi)
     count, hopeless = 0, False
     for r in range(m):
         hopeless = hopeless or high[r] < -tol * (1.0 + abs(c[r]))
         count += low[r] < 0.0
+    if count >= compact_below * m:
+        return (np.empty(0, dtype=np.int64), np.empty(0, dtype=i.dtype), np.empty(0, dtype=j.dtype),
+                np.empty((0, 2)), np.empty((0, 2)), np.empty(0), low, high, hopeless, False)  # fmt: skip
     kept = np.empty(count, dtype=np.int64)
     ki, kj, kc = np.empty(count, dtype=i.dtype), np.empty(count, dtype=j.dtype), np.empty(count)
     ka, kb, klow, khigh = np.empty((count, 2)), np.empty((count, 2)), np.empty(count), np.empty(count)
@@ -91,16 +103,19 @@ def _cull(i, j, a, b, c, lo, hi, tol):
             kept[n], ki[n], kj[n], kc[n], klow[n], khigh[n] = r, i[r], j[r], c[r], low[r], high[r]
             ka[n, 0], ka[n, 1], kb[n, 0], kb[n, 1] = a[r, 0], a[r, 1], b[r, 0], b[r, 1]
             n += 1
-    return kept, ki, kj, ka, kb, kc, klow, khigh, hopeless
+    return kept, ki, kj, ka, kb, kc, klow, khigh, hopeless, True
 
 
 def cull(cons: PairConstraints, lo, hi):
     """The rows that may bind over the box lo <= u <= hi (the others hold for every input there: dropping them
     changes neither the feasible set nor the optimum, ``redundant``), their (low, high) over the box, the kept
     rows' indices (None: all kept) and whether some row fails on the whole box (the QP is infeasible without a
-    solve: a coincident pair; beyond the acceptance test's tolerance)."""
-    kept, i, j, a, b, c, low, high, hopeless = _cull(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi, FEASIBILITY_TOL)
-    if kept.shape[0] == cons.c.shape[0]:
+    solve: a coincident pair; beyond the acceptance test's tolerance). When the rows that may bind are
+    ``CULL_COMPACT_BELOW`` of them or more, every row is kept (None), unchanged: copying most rows costs more than
+    checking the others."""
+    args = (cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi, FEASIBILITY_TOL, CULL_COMPACT_BELOW)
+    kept, i, j, a, b, c, low, high, hopeless, compacted = _cull(*args)
+    if not compacted or kept.shape[0] == cons.c.shape[0]:
         return cons, low, high, None, hopeless
     return PairConstraints(i, j, a, b, c), low, high, kept, hopeless
 
@@ -263,4 +278,4 @@ def solve_cbf_qp(weights, reference, cons: PairConstraints, lb, ub, solver: str,
 def _warm_up() -> None:
     i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
     row_range(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), -np.ones((2, 2)), np.ones((2, 2)))
-    _cull(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), -np.ones((2, 2)), np.ones((2, 2)), FEASIBILITY_TOL)
+    _cull(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), -np.ones((2, 2)), np.ones((2, 2)), FEASIBILITY_TOL, 0.5)
