@@ -883,6 +883,48 @@ def test_relaxed_rung_equals_the_slack_qp_of_a_generic_solver(rng):
         np.testing.assert_allclose(interior.ravel(), theirs, atol=1e-4)
 
 
+def test_relaxed_rung_takes_only_the_rows_that_may_bind_when_the_cull_keeps_them_all(monkeypatch):
+    """When most rows may bind, ``cull`` hands every row on uncopied (``CULL_COMPACT_BELOW``); the relaxed rung, which
+    takes every row at once, still gets only those that may bind. On the unsafe 0.4 m grid of issue 14 (200 robots,
+    both layers relaxed) the relaxed rung's rows are then exactly the copied cull's, and so is the answer."""
+    from shields.qp import layer
+    from shields.qp.layer import row_range
+
+    rng = np.random.default_rng(0)
+    n = 200
+    heading = rng.uniform(-np.pi, np.pi, n)
+    goals = rng.uniform(-5.0, 5.0, (n, 2))
+    cells = np.stack(np.meshgrid(np.arange(15), np.arange(15)), axis=-1).reshape(-1, 2)[:n] * 0.4
+    states = np.column_stack([cells - cells.mean(axis=0), rng.uniform(-0.5, 0.5, n), heading])
+    velocity = states[:, 2:3] * np.column_stack([np.cos(heading), np.sin(heading)])
+    u_nominal = goals - states[:, :2] - 1.5 * velocity
+    seen, culled = [], []
+    real_relaxed, real_cull = layer.relaxed_large, layer.cull
+
+    def spy_cull(cons, lo, hi):
+        out = real_cull(cons, lo, hi)
+        low, _ = row_range(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
+        culled.append((int((low < 0.0).sum()), cons.c.shape[0], out[3] is None))
+        return out
+
+    monkeypatch.setattr(
+        layer, "relaxed_large", lambda rows, *a, **k: seen.append(rows.c.shape[0]) or real_relaxed(rows, *a, **k)
+    )
+    monkeypatch.setattr(layer, "cull", spy_cull)
+    config = ShieldConfig(warm_start=False)
+    u, info = CascadedCBFShield(config).filter(states, u_nominal)
+    assert info["qp1_status"] == info["qp2_status"] == "relaxed"
+    uncopied = [(bind, total) for bind, total, whole in culled if whole and bind < total]
+    assert uncopied  # some layer's cull kept every row although some hold on the whole box
+    assert seen == [bind for bind, _, _ in culled]  # the relaxed rung got exactly the rows that may bind
+    monkeypatch.setattr(layer, "CULL_COMPACT_BELOW", 1.01)  # always copy: the rows the relaxed rung got before
+    seen.clear()
+    culled.clear()
+    u_copied, _ = CascadedCBFShield(config).filter(states, u_nominal)
+    assert seen == [bind for bind, _, _ in culled]
+    np.testing.assert_allclose(u, u_copied, atol=1e-9)
+
+
 def test_newton_first_steps_give_up_instead_of_calling_a_backend(rng, monkeypatch):
     """The finite Newton steps tried first (``fallback=False``) fail the call as soon as a box QP is not solved by
     the active-set method, never handing it to daqp or piqp (a 200-robot crowd half on one point spent 54 ms there

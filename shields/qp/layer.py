@@ -257,7 +257,11 @@ class CBFQP:
                 if memory is not None and warm is not None:
                     memory.store(keys, n, warm.rows, warm.bounds)
                 return QPResult(u, "optimal", 0.0)
-        rows, scaled = tempered(cons, lo, hi, *(ranges or (None, None)))
+        relaxed, ranges = cons, ranges or (None, None)
+        if ranges[0] is not None and (ranges[0] >= 0.0).any():  # the cull kept every row (``CULL_COMPACT_BELOW``):
+            bind = ranges[0] < 0.0  # the relaxed rung takes every row at once, so only those that may bind
+            relaxed, ranges = cons.take(np.flatnonzero(bind)), (ranges[0][bind], ranges[1][bind])
+        rows, scaled = tempered(relaxed, lo, hi, *ranges)
         count = int(np.count_nonzero(violated))
         # finite Newton first when the scaled rows are most of the violated ones (a coincident crowd: one step)
         u = relaxed_large(rows, weights, reference, lo, hi, self.relax_penalty, count, newton_first=2 * scaled >= count)
