@@ -52,12 +52,13 @@ def _within(values, bound):
 
 
 # the rows are posed for the pairs within the reach of each robot's expected acceleration (``interaction_reach``
-# with ``accel``), not its box's: the last call's answer (else the nominal command) times this, at least a_max (what
-# a robot at rest can do: |p_ddot| = |a|, omega v = 0); a robot whose answer exceeds it gets this times its answer
-# (``CascadedCBFShield._posed``). The floor was the box of a robot at rest (sqrt(2) a_max, QP1's reachable corner)
-# until session 12: a_max poses 63,000 rows instead of 77,000 on the N = 1000 crossing once the robots meet, the
-# same answers, 11% faster (paired calls on the same states), with no more re-posed calls there, from rest or at
-# N = 10,000
+# with ``accel``), not its box's: the last call's answer times this, at least a_max (what a robot at rest can do:
+# |p_ddot| = |a|, omega v = 0), or on a first call the nominal command times this, at least the box of a robot at
+# rest (sqrt(2) a_max, QP1's reachable corner); a robot whose answer exceeds it gets this times its answer
+# (``CascadedCBFShield._posed``). Session 12 lowered the floor after a remembered answer from the resting box to
+# a_max: 63,000 rows instead of 77,000 on the N = 1000 crossing once the robots meet, the same answers, 11% faster
+# (paired calls on the same states), no more re-posed calls there, from rest or at N = 10,000. On a first call the
+# answer is guessed from the nominal, and a_max there re-posed the rows of a coincident crowd (11 -> 16 ms)
 REACH_GROWTH = 1.5
 # cascade runs with answer-bounded reaches before every robot takes its box's reach (the rows a box-only shield poses)
 REACH_PASSES = 2
@@ -169,10 +170,10 @@ class CascadedCBFShield:
 
     def _reach_guess(self, states, u_nominal, n_swarms: int = 1) -> np.ndarray | None:
         """Each robot's expected |p_ddot| (N,) for the reach the rows are posed in: ``REACH_GROWTH`` times the last
-        answer's (a swarm of the same size, with warm starts) or the nominal command's, at least a_max (a robot
-        at rest); None where the box's reach is used (decentralized mode, a swarm small enough for every pair, the
-        braking barrier, and an unbounded QP1, whose answer may leave the box: its rows stay those of the box's
-        reach)."""
+        answer's (a swarm of the same size, with warm starts; at least a_max, a robot at rest) or the nominal
+        command's (at least the box of a robot at rest); None where the box's reach is used (decentralized mode, a
+        swarm small enough for every pair, the braking barrier, and an unbounded QP1, whose answer may leave the
+        box: its rows stay those of the box's reach)."""
         cfg = self.config
         unbounded_qp1 = cfg.mode == "cascaded" and cfg.qp1_bounds != "reachable"
         if cfg.mode == "decentralized" or cfg.barrier != "headway" or unbounded_qp1:
@@ -181,8 +182,10 @@ class CascadedCBFShield:
             return None
         remembered = cfg.warm_start and self._accel is not None and self._accel.shape[0] == states.shape[0]
         last = self._accel if remembered else None  # warm_start=False: every call independent
-        size = np.hypot(u_nominal[:, 0], u_nominal[:, 1]) if last is None else last
-        return np.maximum(REACH_GROWTH * size, cfg.a_max)  # at rest, |p_ddot| = |a| <= a_max (omega v = 0)
+        if last is None:  # the nominal command guesses: a robot at rest may take its box's corner (QP1's answer)
+            resting = box_acceleration(np.zeros((1, 4)), cfg)[0]
+            return np.maximum(REACH_GROWTH * np.hypot(u_nominal[:, 0], u_nominal[:, 1]), resting)
+        return np.maximum(REACH_GROWTH * last, cfg.a_max)  # at rest, |p_ddot| = |a| <= a_max (omega v = 0)
 
     def _posed(self, states, u_nominal, obstacles, n_swarms=1, obstacle_pairs=None):
         """Rows and the cascade on validated arrays, the rows in answer-bounded reaches (``_reach_guess``).
