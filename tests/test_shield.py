@@ -761,18 +761,24 @@ def test_coincident_crowd_relaxes_instead_of_braking():
         assert np.isfinite(u).all() and (u >= lo - 1e-9).all() and (u <= hi + 1e-9).all()
 
 
+def _unsafe_tight_grid(n: int = 200):
+    """Issue 14's unsafe slow scene: n robots on a 0.4 m grid at speeds of up to 0.5 m/s, each sent by the
+    unbounded PD towards a random goal; (states, u_nominal)."""
+    rng = np.random.default_rng(0)
+    heading = rng.uniform(-np.pi, np.pi, n)
+    goals = rng.uniform(-5.0, 5.0, (n, 2))
+    side = int(np.ceil(np.sqrt(n)))
+    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:n] * 0.4
+    states = np.column_stack([cells - cells.mean(axis=0), rng.uniform(-0.5, 0.5, n), heading])
+    velocity = states[:, 2:3] * np.column_stack([np.cos(heading), np.sin(heading)])
+    return states, goals - states[:, :2] - 1.5 * velocity
+
+
 def test_unsafe_tight_grid_relaxes_instead_of_braking():
     """200 robots on a 0.4 m grid at speeds of up to 0.5 m/s, each sent by the unbounded PD to a random goal:
     QP1 and QP2 are infeasible (QP1's relaxed QP goes to the interior-point solver: thousands of its rows violated
     at the clipped reference); the answer is the relaxed QPs', never the braking rung (issue 14's slow scene)."""
-    rng = np.random.default_rng(0)
-    n = 200
-    heading = rng.uniform(-np.pi, np.pi, n)
-    goals = rng.uniform(-5.0, 5.0, (n, 2))
-    cells = np.stack(np.meshgrid(np.arange(15), np.arange(15)), axis=-1).reshape(-1, 2)[:n] * 0.4
-    states = np.column_stack([cells - cells.mean(axis=0), rng.uniform(-0.5, 0.5, n), heading])
-    velocity = states[:, 2:3] * np.column_stack([np.cos(heading), np.sin(heading)])
-    u_nominal = goals - states[:, :2] - 1.5 * velocity
+    states, u_nominal = _unsafe_tight_grid()
     config = ShieldConfig(warm_start=False)
     u, info = CascadedCBFShield(config).filter(states, u_nominal)
     assert info["qp2_status"] == "relaxed" and not info["braking_fallback"]
@@ -890,14 +896,7 @@ def test_relaxed_rung_takes_only_the_rows_that_may_bind_when_the_cull_keeps_them
     from shields.qp import layer
     from shields.qp.layer import row_range
 
-    rng = np.random.default_rng(0)
-    n = 200
-    heading = rng.uniform(-np.pi, np.pi, n)
-    goals = rng.uniform(-5.0, 5.0, (n, 2))
-    cells = np.stack(np.meshgrid(np.arange(15), np.arange(15)), axis=-1).reshape(-1, 2)[:n] * 0.4
-    states = np.column_stack([cells - cells.mean(axis=0), rng.uniform(-0.5, 0.5, n), heading])
-    velocity = states[:, 2:3] * np.column_stack([np.cos(heading), np.sin(heading)])
-    u_nominal = goals - states[:, :2] - 1.5 * velocity
+    states, u_nominal = _unsafe_tight_grid()
     seen, culled = [], []
     real_relaxed, real_cull = layer.relaxed_large, layer.cull
 
