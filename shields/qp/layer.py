@@ -258,9 +258,9 @@ class CBFQP:
                     memory.store(keys, n, warm.rows, warm.bounds)
                 return QPResult(u, "optimal", 0.0)
         relaxed, ranges = cons, ranges or (None, None)
-        if ranges[0] is not None and (ranges[0] >= 0.0).any():  # the cull kept every row (``CULL_COMPACT_BELOW``):
-            bind = ranges[0] < 0.0  # the relaxed rung takes every row at once, so only those that may bind
-            relaxed, ranges = cons.take(np.flatnonzero(bind)), (ranges[0][bind], ranges[1][bind])
+        bind = None if ranges[0] is None else ranges[0] < 0.0  # the rows that may bind over the box
+        if bind is not None and not bind.all():  # the cull kept every row uncopied (``CULL_COMPACT_BELOW``); the
+            relaxed, ranges = cons.take(bind), (ranges[0][bind], ranges[1][bind])  # relaxed rung takes all at once
         rows, scaled = tempered(relaxed, lo, hi, *ranges)
         count = int(np.count_nonzero(violated))
         # finite Newton first when the scaled rows are most of the violated ones (a coincident crowd: one step)
