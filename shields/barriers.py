@@ -267,6 +267,41 @@ def pair_dense(i, j, a, b, n_robots):
 
 
 @jit
+def pair_csc(i, j, a, b, scale, k, slack):
+    """[scale A, slack I] in compressed sparse columns, A the rows' matrix over K robots (``PairConstraints.dense``)
+    and, when ``slack`` is not 0, one more column per row holding ``slack`` at that row (the relaxed rung's slack
+    variables): (data, row indices, column pointers) of the (M, 2K (+ M)) matrix, rows ascending in each column,
+    a sparse backend's own format built without scipy's conversions."""
+    m = i.shape[0]
+    extra = m if slack != 0.0 else 0
+    count = np.zeros(2 * k + extra + 1, dtype=np.int64)
+    for r in range(m):
+        count[2 * i[r] + 1] += 1
+        count[2 * i[r] + 2] += 1
+        if j[r] >= 0:
+            count[2 * j[r] + 1] += 1
+            count[2 * j[r] + 2] += 1
+    for r in range(extra):
+        count[2 * k + r + 1] = 1
+    for col in range(2 * k + extra):
+        count[col + 1] += count[col]
+    fill = count[:-1].copy()
+    data, rows = np.empty(count[-1]), np.empty(count[-1], dtype=np.int32)
+    for r in range(m):
+        for d in range(2):
+            col = 2 * i[r] + d
+            data[fill[col]], rows[fill[col]] = scale * a[r, d], r
+            fill[col] += 1
+            if j[r] >= 0:
+                col = 2 * j[r] + d
+                data[fill[col]], rows[fill[col]] = scale * b[r, d], r
+                fill[col] += 1
+    for r in range(extra):
+        data[fill[2 * k + r]], rows[fill[2 * k + r]] = slack, r
+    return data, rows, count.astype(np.int32)
+
+
+@jit
 def _row_value(c, a0, a1, b0, b1, ui0, ui1, uj0, uj1, pair):
     """One row of ``PairConstraints.residual``: c + a . u_i (+ b . u_j for a robot pair).
 
@@ -478,4 +513,5 @@ def _warm_up() -> None:
     any_violated(cons.i, cons.j, cons.a, cons.b, cons.c, u)
     pair_transpose(cons.i, cons.j, cons.a, cons.b, cons.c, 2)
     pair_normal(cons.i, cons.j, cons.a, cons.b, cons.c, np.ones(4))
+    pair_csc(cons.i, cons.j, cons.a, cons.b, -1.0, 2, -1.0)
     cons.dense(n_robots=2)

@@ -441,3 +441,38 @@ def test_row_products_and_the_relaxed_rungs_linear_algebra_match_numpy():
         assert flag > 0
         np.testing.assert_allclose(x, expected, atol=1e-8)
     assert converged >= 5  # 7 of these 20 within 30 iterations; the others cycle and go to daqp in the shield
+
+
+def test_pair_rows_in_compressed_columns_and_piqps_native_call_match_the_matrix_path():
+    """``pair_csc`` against the rows' dense matrix (with and without the relaxed rung's slack columns, obstacle rows
+    included), and ``piqp_pairs`` (piqp on those arrays directly) against the same QP handed to piqp and clarabel
+    through qpsolvers with matrices (``solve_matrix``), exact and relaxed: the answers agree to solver accuracy."""
+    from scipy.sparse import csc_matrix
+
+    from shields.barriers import pair_csc
+    from shields.qp.backends import piqp_pairs, solve_matrix
+
+    rng = np.random.default_rng(11)
+    n, m = 40, 260
+    cons = _random_pair_rows(rng, m, n)
+    A = cons.dense(n_robots=n)
+    assert (cons.j < 0).any()  # obstacle rows among them
+    data, rows, cols = pair_csc(cons.i, cons.j, cons.a, cons.b, -1.0, n, 0.0)
+    np.testing.assert_array_equal(csc_matrix((data, rows, cols), shape=(m, 2 * n)).toarray(), -A)
+    data, rows, cols = pair_csc(cons.i, cons.j, cons.a, cons.b, 2.0, n, -1.0)
+    np.testing.assert_array_equal(
+        csc_matrix((data, rows, cols), shape=(m, 2 * n + m)).toarray(), np.hstack((2 * A, -np.eye(m)))
+    )
+    assert all(np.all(np.diff(rows[cols[k] : cols[k + 1]]) > 0) for k in range(2 * n + m))  # rows ascending
+    w, r = rng.uniform(0.5, 2.0, 2 * n), rng.normal(0.0, 3.0, 2 * n)
+    lo, hi = -rng.uniform(0.5, 2.0, 2 * n), rng.uniform(0.5, 2.0, 2 * n)
+    # exact: every row holds at u = 0 (inside the box), many fail at the clipped reference; relaxed: some fail
+    # on the whole box
+    for c, penalty in ((np.abs(cons.c), None), (cons.c - 1.0, 1e3)):
+        assert (cons.residual(np.clip(r, lo, hi).reshape(n, 2)) - cons.c + c < 0).sum() > 20
+        ours = piqp_pairs(cons.i, cons.j, cons.a, cons.b, c, w, r, lo, hi, penalty)
+        assert ours is not None
+        for solver in ("piqp", "clarabel"):
+            theirs = solve_matrix(csc_matrix(A), c, w, r, lo, hi, solver, penalty)
+            assert theirs is not None
+            np.testing.assert_allclose(np.clip(ours, lo, hi), theirs, atol=1e-5)

@@ -511,6 +511,7 @@ def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkey
 
     from shields import qp
     from shields.barriers import double_integrator_constraints
+    from shields.qp import generation
     from shields.qp.backends import AUTO_SPARSE_ABOVE_WARM
 
     n, config = 100, ShieldConfig()
@@ -528,6 +529,13 @@ def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkey
         return real(problem, solver=solver, **kwargs)
 
     monkeypatch.setattr(qpsolvers, "solve_problem", spy)
+    native = generation.piqp_pairs  # piqp takes the pair rows directly, without qpsolvers
+
+    def native_spy(*args, **kwargs):
+        used.append("piqp")
+        return native(*args, **kwargs)
+
+    monkeypatch.setattr(generation, "piqp_pairs", native_spy)
     free = np.full((n, 2), np.inf)
     ours = qp.solve_cbf_qp(np.ones((n, 2)), u_nominal, cons, -free, free, "auto", config.relax_penalty)
     assert qp.LARGE_SOLVER in used

@@ -42,6 +42,41 @@ def daqp_solve(P, q, G, h, lb, ub) -> np.ndarray | None:
     return x if exitflag > 0 else None
 
 
+def piqp_pairs(i, j, a, b, c, w, r, lo, hi, penalty: float | None = None) -> np.ndarray | None:
+    """The layer's QP on rows in pair form over K robots (local indices i, j; flat w, r, lo, hi (2K,)), through
+    piqp's sparse solver directly, its matrices built by a kernel (``barriers.pair_csc``) rather than through
+    qpsolvers and scipy's conversions (0.93x the N = 1000 crossing's call once the robots meet, paired on the same
+    states, the same answers; session 13). min 1/2 (x - r)^T diag(w) (x - r) s.t. c + a . x_i + b . x_j >= 0,
+    lo <= x <= hi; with ``penalty`` the relaxed rung's slack form (``solve_matrix``'s). Returns the inputs' flat
+    answer when piqp reports the problem solved, else None: the caller applies the acceptance test."""
+    import piqp
+    from scipy.sparse import csc_matrix
+
+    from ..barriers import pair_csc
+
+    n, m = w.shape[0], c.shape[0]
+    slack = 0.0 if penalty is None else -1.0
+    data, rows, cols = pair_csc(i, j, a, b, -1.0, n // 2, slack)
+    size = n if penalty is None else n + m
+    G = csc_matrix((data, rows, cols), shape=(m, size))
+    diagonal, q = w, -w * r
+    if penalty is not None:
+        diagonal = np.concatenate((w, np.full(m, penalty)))
+        q = np.concatenate((q, np.zeros(m)))
+        lo, hi = np.concatenate((lo, np.zeros(m))), np.concatenate((hi, np.full(m, np.inf)))
+    index = np.arange(size + 1, dtype=np.int32)
+    P = csc_matrix((np.asarray(diagonal, dtype=float), index[:-1], index), shape=(size, size))
+    try:
+        solver = piqp.SparseSolver()
+        solver.settings.verbose = False
+        solver.setup(P, q, None, None, G, None, c, lo, hi)
+        solved = solver.solve() == piqp.PIQP_SOLVED
+        x = np.asarray(solver.result.x, dtype=float)
+    except Exception:  # any backend failure is a rung of the ladder, never a crash
+        return None
+    return x[:n] if solved and x.shape == (size,) and np.isfinite(x).all() else None
+
+
 def backend_solve(P, q, G, h, lb, ub, solver: str) -> np.ndarray | None:
     """One call to a qpsolvers backend: the solution, or None when it did not report success."""
     if solver == "daqp":

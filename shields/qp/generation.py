@@ -21,9 +21,10 @@ from .backends import (
     DAQP_ACTIVE_UPPER,
     FEASIBILITY_TOL,
     choose_solver,
+    piqp_pairs,
     solve_matrix,
 )
-from .dense import CERTIFY_REPAIRS, certify, daqp_dense_solve
+from .dense import CERTIFY_REPAIRS, accept, certify, daqp_dense_solve
 from .memory import sense_flags
 
 GUESS_PER_ROBOT = 2  # rows per robot in the first round's guessed active set (0: cold start)
@@ -135,10 +136,7 @@ class _WarmStart:
         backend instead of daqp (whose work grows with the active set's size cubed) and adopts its answer's
         active set as the next guess.
         """
-        position = np.full(out.shape[0], -1)
-        position[robots] = np.arange(robots.shape[0])
-        j = cons.j[rows]
-        i, j = position[cons.i[rows]], np.where(j >= 0, position[np.maximum(j, 0)], -1)
+        i, j = _local_pairs(cons, rows, robots, out.shape[0])
         cols = (2 * robots[:, None] + np.arange(2)).ravel()
         w, r, lo, hi = (v.ravel()[cols] for v in (weights, reference, lb, ub))
         a, b, c = cons.a[rows], cons.b[rows], cons.c[rows]
@@ -149,7 +147,7 @@ class _WarmStart:
         sense = np.concatenate((self.bounds[cols], self.rows[rows]))
         chosen = choose_solver(solver, rows.shape[0], cols.shape[0], warm=True, active=int(np.count_nonzero(sense)))
         if chosen != "daqp":
-            u = _solve_rows(cons, rows, weights, reference, lb, ub, out, chosen, None, robots, sparse=True)
+            u = _solve_rows(cons, rows, weights, reference, lb, ub, out, chosen, robots, sparse=True)
             if u is None:
                 return False
             out[robots] = u[robots]
@@ -195,20 +193,36 @@ def _robots_of(cons: PairConstraints, rows: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate((cons.i[rows], j[j >= 0])))
 
 
-def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, relax_penalty, robots=None, sparse=False):
-    """Solve the QP restricted to ``rows`` and the robots in them (``robots``, when the caller has them);
-    the others keep ``start``. ``sparse``: CSC matrices whatever the size (a sparse backend chosen for its
-    active set's size, not the problem's)."""
+def _local_pairs(cons: PairConstraints, rows, robots, n: int):
+    """The robot indices (i, j) of ``rows`` as positions in ``robots`` (j stays -1 for an obstacle row)."""
+    position = np.full(n, -1)
+    position[robots] = np.arange(robots.shape[0])
+    j = cons.j[rows]
+    return position[cons.i[rows]], np.where(j >= 0, position[np.maximum(j, 0)], -1)
+
+
+def _solve_rows(cons, rows, weights, reference, lb, ub, start, solver, robots=None, sparse=False):
+    """Solve the exact QP restricted to ``rows`` and the robots in them (``robots``, when the caller has them);
+    the others keep ``start``. ``sparse``: a sparse backend's matrices whatever the size (one chosen for its
+    active set's size, not the problem's). piqp, the large-QP backend, takes the pair rows natively
+    (``backends.piqp_pairs``); any other backend gets matrices through qpsolvers."""
     robots = _robots_of(cons, rows) if robots is None else robots
     w, r = weights[robots].ravel(), reference[robots].ravel()
-    slacks = 0 if relax_penalty is None else rows.shape[0]  # the relaxed rung adds one variable per row
-    solver = choose_solver(solver, rows.shape[0], w.shape[0] + slacks)
+    lo, hi = lb[robots].ravel(), ub[robots].ravel()
+    solver = choose_solver(solver, rows.shape[0], w.shape[0])
     large = (sparse or rows.shape[0] * w.shape[0] > AUTO_SPARSE_ABOVE) and solver in qpsolvers.sparse_solvers
-    build = cons.dense if solver in qpsolvers.dense_solvers and not large else cons.sparse
-    A = build(rows, robots, reference.shape[0])
-    x = solve_matrix(A, cons.c[rows], w, r, lb[robots].ravel(), ub[robots].ravel(), solver, relax_penalty)
-    if x is None:
-        return None
+    if large and solver == "piqp":
+        i, j = _local_pairs(cons, rows, robots, reference.shape[0])
+        a, b, c = cons.a[rows], cons.b[rows], cons.c[rows]
+        x = piqp_pairs(i, j, a, b, c, w, r, lo, hi)
+        ok, x = (False, None) if x is None else accept(i, j, a, b, c, x, lo, hi, FEASIBILITY_TOL)
+        if not ok:
+            return None
+    else:
+        build = cons.dense if solver in qpsolvers.dense_solvers and not large else cons.sparse
+        x = solve_matrix(build(rows, robots, reference.shape[0]), cons.c[rows], w, r, lo, hi, solver, None)
+        if x is None:
+            return None
     u = start.copy()
     u[robots] = x.reshape(-1, 2)
     return u
@@ -279,7 +293,7 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
                 if not warm.solve(cons, group_rows, robots, weights, reference, lb, ub, u, solver):
                     return None, None  # the restricted QP already fails: so does the full one
                 continue
-            x = _solve_rows(cons, group_rows, weights, reference, lb, ub, start, solver, None, robots)
+            x = _solve_rows(cons, group_rows, weights, reference, lb, ub, start, solver, robots)
             if x is None:
                 return None, None
             u[robots] = x[robots]
@@ -293,7 +307,7 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
             fresh |= near & (large[cons.i] | ((cons.j >= 0) & large[np.maximum(cons.j, 0)]))
         active |= fresh
     # constraint generation did not settle: solve with every row
-    return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver, None), None
+    return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver), None
 
 
 @registers_warm_up

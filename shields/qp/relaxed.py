@@ -19,6 +19,7 @@ from .backends import (
     FEASIBILITY_TOL,
     LARGE_SOLVER,
     backend_solve,
+    piqp_pairs,
     solve_matrix,
 )
 from .generation import MAX_ROUNDS, components
@@ -252,16 +253,20 @@ def relaxed_generation(cons: PairConstraints, weights, reference, lb, ub, penalt
     """
     n, m = reference.shape[0], cons.c.shape[0]
     w, r, lo, hi = weights.ravel(), reference.ravel(), lb.ravel(), ub.ravel()
-    A = cons.sparse(np.arange(m), np.arange(n), n).tocsr()  # (M, 2N)
     tol = FEASIBILITY_TOL * (1.0 + np.abs(cons.c))
     x = np.minimum(np.maximum(r, lo), hi)
-    chosen = A @ x + cons.c < -tol
+    chosen = cons.residual(x.reshape(n, 2)) < -tol
+    A = None if LARGE_SOLVER == "piqp" else cons.sparse(np.arange(m), np.arange(n), n).tocsr()  # (M, 2N)
     for _ in range(MAX_ROUNDS):
         rows = np.flatnonzero(chosen)
-        x = solve_matrix(A[rows].tocsc(), cons.c[rows], w, r, lo, hi, LARGE_SOLVER, penalty)
+        if A is None:  # piqp takes the pair rows natively
+            x = piqp_pairs(cons.i[rows], cons.j[rows], cons.a[rows], cons.b[rows], cons.c[rows], w, r, lo, hi, penalty)
+            x = None if x is None else np.clip(x, lo, hi)
+        else:
+            x = solve_matrix(A[rows].tocsc(), cons.c[rows], w, r, lo, hi, LARGE_SOLVER, penalty)
         if x is None:
             return None
-        fresh = (A @ x + cons.c < -tol) & ~chosen
+        fresh = (cons.residual(x.reshape(n, 2)) < -tol) & ~chosen
         if not fresh.any():
             return x.reshape(n, 2)
         chosen |= fresh
