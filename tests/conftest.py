@@ -15,6 +15,13 @@ settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+@pytest.fixture(autouse=True)
+def _sb3_logs_in_pytest_tmp(monkeypatch, tmp_path_factory):
+    """stable-baselines3 makes an empty folder in the system's temp directory for every ``learn`` without a log
+    folder (its logger's default, SB3_LOGDIR unset): the tests' go under pytest's own temporary directory."""
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path_factory.getbasetemp() / "sb3"))
+
+
 @pytest.fixture
 def config() -> ShieldConfig:
     return ShieldConfig()
