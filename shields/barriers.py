@@ -81,6 +81,9 @@ class BarrierRows:
     normal: np.ndarray  # (M, 2) unit vector from j (or the obstacle) to i
     gain: float  # h_dot contains gain * normal . (p_ddot_i - p_ddot_j)
     distance: np.ndarray  # (M,) |dp| (the sampled-data margin of ``shields.sampled`` needs it)
+    # (M,) int, the obstacle of an obstacle row (its index in ``obstacles``), -1 for a robot pair; None without
+    # obstacle rows. It names an obstacle row across calls (``qp.row_keys``) whatever rows are posed
+    obstacle: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.h.shape[0]
@@ -198,7 +201,8 @@ def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway,
     rows_i, rows_j, oi, oc, obstacles = _row_layout(positions.shape[0], i, j, obstacles, obstacle_pairs)
     out = _headway_kernel(positions, velocities, obstacles, i, j, oi, oc, safe_distance, headway, _EPS_DISTANCE)
     h, drift, normal, dist = out
-    return BarrierRows(i=rows_i, j=rows_j, h=h, drift=drift, normal=normal, gain=headway, distance=dist)
+    obstacle = _obstacle_index(i.shape[0], oc)
+    return BarrierRows(rows_i, rows_j, h, drift, normal, headway, dist, obstacle)
 
 
 _NO_OBSTACLES = np.zeros((0, 3))
@@ -218,12 +222,19 @@ def _row_layout(n: int, i, j, obstacles, obstacle_pairs):
     return np.concatenate((i, oi)), np.concatenate((j, np.full(oi.shape[0], -1))), oi, oc, obstacles
 
 
+def _obstacle_index(n_pairs: int, oc: np.ndarray) -> np.ndarray | None:
+    """``BarrierRows.obstacle``: -1 for the n_pairs robot pairs, then the obstacle rows' obstacles (None: none)."""
+    if not oc.shape[0]:
+        return None
+    return np.concatenate((np.full(n_pairs, -1, dtype=np.intp), oc.astype(np.intp, copy=False)))
+
+
 def headway_rows_of_states(states, i, j, obstacles, safe_distance, headway, obstacle_pairs=None) -> BarrierRows:
     """``headway_rows`` on unicycle states (N, 4): the same rows in the same order."""
     rows_i, rows_j, oi, oc, obstacles = _row_layout(states.shape[0], i, j, obstacles, obstacle_pairs)
     out = _headway_of_states(states, obstacles, i, j, oi, oc, safe_distance, headway, _EPS_DISTANCE)
     h, drift, normal, dist = out
-    return BarrierRows(i=rows_i, j=rows_j, h=h, drift=drift, normal=normal, gain=headway, distance=dist)
+    return BarrierRows(rows_i, rows_j, h, drift, normal, headway, dist, _obstacle_index(i.shape[0], oc))
 
 
 def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, obstacle_pairs=None) -> BarrierRows:
@@ -232,6 +243,8 @@ def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, o
     Undefined for |dp| < D_s; there the square root is evaluated at a tiny positive margin, so h
     stays finite and its derivative steep (the paper's point: h^I cannot recover from inside).
     """
+    oc = _row_layout(positions.shape[0], i, j, obstacles, obstacle_pairs)[3]
+    obstacle = _obstacle_index(i.shape[0], oc)
     i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs)
     dist, normal = _relative(dp)
     da = np.where(j >= 0, 2 * a_max, a_max)  # an obstacle cannot brake
@@ -240,7 +253,7 @@ def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, o
     ndv = np.einsum("mk,mk->m", normal, dv)
     h = ndv + np.where(dist - keep >= 0, root, -np.sqrt(2 * da * np.maximum(keep - dist, 0.0)))
     drift = (np.einsum("mk,mk->m", dv, dv) - ndv**2) / dist + da * ndv / root
-    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=1.0, distance=dist)
+    return BarrierRows(i=i, j=j, h=h, drift=drift, normal=normal, gain=1.0, distance=dist, obstacle=obstacle)
 
 
 def barrier_rows(

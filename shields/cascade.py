@@ -113,7 +113,11 @@ class Centralized:
     def solve(self, states, u_nominal, rows, alpha_h, bounds) -> Pass:
         cfg = self.config
         # the rows' identity across calls, for both layers' memories (``qp.row_keys``; the layers skip it below)
-        keys = row_keys(rows.i, rows.j, states.shape[0]) if self.remember and len(rows) >= REMEMBER_FROM_ROWS else None
+        # (an obstacle row keyed by its obstacle: keyed by its place among the rows, the reach's changing choice of
+        # obstacle rows matched the memory's flags to other rows, and a crossing among 2,000 obstacles took 4.8x as
+        # long, N = 100-1000, paired; session 13)
+        remembered = self.remember and len(rows) >= REMEMBER_FROM_ROWS
+        keys = row_keys(rows.i, rows.j, states.shape[0], rows.obstacle) if remembered else None
         u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
         if self.qp1 is not None:
             qp1 = self.qp1.solve(rows, states, u_nominal, alpha_h, keys)

@@ -134,10 +134,13 @@ def capability_split(cons, lo, hi):
     return np.where(cons.c < 0, by_reach, 0.5)
 
 
-def row_keys(i, j, n):
+def row_keys(i, j, n, obstacle=None):
     keys = i.astype(np.int64) * n + j
-    obstacle = j < 0
-    keys[obstacle] = n * n + np.arange(int(obstacle.sum()))
+    rows = j < 0
+    if obstacle is None:
+        keys[rows] = n * n + np.arange(int(rows.sum()))
+    else:
+        keys[rows] = n * n + obstacle[rows].astype(np.int64) * n + i[rows]
     return keys
 
 

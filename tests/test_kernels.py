@@ -240,6 +240,10 @@ def test_warm_start_and_cluster_kernels_match_numpy():
     cons = PairConstraints(i, j, rng.normal(size=(m, 2)), rng.normal(size=(m, 2)), rng.normal(size=m) * 3)
     keys = row_keys(i, j, n)
     np.testing.assert_array_equal(keys, oracles.row_keys(i, j, n))
+    obstacle = np.concatenate((np.full(420, -1), rng.integers(0, 30, 80)))
+    named = row_keys(i, j, n, obstacle)
+    np.testing.assert_array_equal(named, oracles.row_keys(i, j, n, obstacle))
+    np.testing.assert_array_equal(named[:420], keys[:420])  # the robot pairs' keys do not change
     lam = np.where(rng.random(m) < 0.3, rng.normal(size=m), 0.0)
     flags = sense_flags(lam)
     np.testing.assert_array_equal(flags, oracles.sense_flags(lam))
@@ -476,3 +480,38 @@ def test_pair_rows_in_compressed_columns_and_piqps_native_call_match_the_matrix_
             theirs = solve_matrix(csc_matrix(A), c, w, r, lo, hi, solver, penalty)
             assert theirs is not None
             np.testing.assert_allclose(np.clip(ours, lo, hi), theirs, atol=1e-5)
+
+
+def test_an_obstacle_rows_key_names_its_robot_and_obstacle_whatever_rows_are_posed():
+    """``BarrierRows.obstacle`` keys an obstacle row by (robot, obstacle) (``qp.row_keys``): when the reach poses
+    another choice of obstacle rows (robots moved, obstacles fewer or more), the rows of the same robot and obstacle
+    get the same keys, so a layer's memory recalls each row's own flag. Every row builder records it: the headway
+    barrier from positions or states, and the braking one, with every robot x obstacle or chosen pairs."""
+    from shields.barriers import braking_rows, cartesian, headway_rows, headway_rows_of_states
+
+    rng = np.random.default_rng(4)
+    n, m = 12, 9
+    states = np.column_stack([rng.uniform(-3, 3, (n, 2)), rng.uniform(-1, 1, n), rng.uniform(-np.pi, np.pi, n)])
+    obstacles = np.column_stack([rng.uniform(-3, 3, (m, 2)), np.full(m, 0.1)])
+    i, j = _all_pairs(n)
+    every = (np.repeat(np.arange(n), m), np.tile(np.arange(m), n))
+    chosen = rng.random(n * m) < 0.4  # a reach's choice of (robot, obstacle) pairs
+    some = (every[0][chosen], every[1][chosen])
+    key_of = {}
+    for pairs in (None, some):
+        robot, obstacle = every if pairs is None else pairs
+        for rows in (
+            headway_rows(*cartesian(states), i, j, obstacles, 0.3, 0.8, pairs),
+            headway_rows_of_states(states, i, j, obstacles, 0.3, 0.8, pairs),
+            braking_rows(*cartesian(states), i, j, obstacles, 0.3, 1.0, pairs),
+        ):
+            np.testing.assert_array_equal(rows.obstacle[: i.shape[0]], -1)
+            np.testing.assert_array_equal(rows.obstacle[i.shape[0] :], obstacle)
+            np.testing.assert_array_equal(rows.i[i.shape[0] :], robot)
+            keys = row_keys(rows.i, rows.j, n, rows.obstacle)
+            assert np.unique(keys).shape[0] == keys.shape[0]
+            for r, o, key in zip(robot, obstacle, keys[i.shape[0] :], strict=True):
+                assert key_of.setdefault((int(r), int(o)), int(key)) == key
+    no_obstacles = headway_rows(*cartesian(states), i, j, None, 0.3, 0.8)
+    assert no_obstacles.obstacle is None
+    np.testing.assert_array_equal(row_keys(i, j, n, no_obstacles.obstacle), row_keys(i, j, n))

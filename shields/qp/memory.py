@@ -17,22 +17,30 @@ WARM_ALL_ROWS_BELOW = 8_000
 
 
 @jit
-def row_keys(i, j, n_robots):
-    """A key per row (M,) that names the same row in every call on the same swarm: i N + j for the robot
-    pair (i, j), N^2 + k for the k-th obstacle row.
-
-    Obstacle rows follow the pairs, every robot against every obstacle in a fixed order, so k names the same
-    (robot, obstacle) in every call with the same N and obstacles.
-    """
+def _row_keys(i, j, n_robots, obstacle):
     out = np.empty(i.shape[0], dtype=np.int64)
     k = 0
     for r in range(i.shape[0]):
         if j[r] >= 0:
             out[r] = i[r] * n_robots + j[r]
+        elif obstacle[r] >= 0:
+            out[r] = n_robots * n_robots + obstacle[r] * n_robots + i[r]
         else:
             out[r] = n_robots * n_robots + k
             k += 1
     return out
+
+
+def row_keys(i, j, n_robots: int, obstacle=None) -> np.ndarray:
+    """A key per row (M,) that names the same row in every call on the same swarm: i N + j for the robot
+    pair (i, j), N^2 + o N + i for robot i against obstacle o (``BarrierRows.obstacle``), whatever rows are posed.
+
+    Without ``obstacle`` (rows given as bare pairs, j = -1 for an obstacle row) the k-th obstacle row is keyed
+    N^2 + k: it names the same row only in calls that pose the same obstacle rows in the same order (every robot
+    against every obstacle). A layer's memory sees one kind (a wrong key costs a wrong guess, never an answer).
+    """
+    none = obstacle is None
+    return _row_keys(i, j, n_robots, np.full(i.shape[0], -1, dtype=np.intp) if none else obstacle)
 
 
 @jit
@@ -140,6 +148,7 @@ def dense_when_warm(memory: ActiveSetMemory | None, m: int, n: int) -> bool:
 
 @registers_warm_up
 def _warm_up() -> None:
-    keys = row_keys(np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp), 2)
+    keys = row_keys(np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp), 2, np.array([-1, 0]))
+    row_keys(np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp), 2)
     recall_flags(keys, keys, np.ones(2, dtype=np.int32), 2)
     active_keys(keys, sense_flags(np.array([1.0, -1.0])))
