@@ -15,7 +15,6 @@ from .linearization import feedback_linearize
 from .mass_point import MassPointQP
 from .neighbours import answer_acceleration, box_acceleration, interaction_reach, shield_rows
 from .passes import Pass
-from .qp import REMEMBER_FROM_ROWS, row_keys
 from .qp.backends import FEASIBILITY_TOL
 from .sampled import class_k_term, parameters
 from .unicycle import UnicycleQP, clip_to_limits, input_bounds, unshielded_input
@@ -103,7 +102,6 @@ class Centralized:
         self.config = config
         self.qp1 = MassPointQP(config, warm_start) if config.mode == "cascaded" else None
         self.qp2 = UnicycleQP(config, warm_start)
-        self.remember = self.qp2.qp.memory is not None
 
     def reset(self) -> None:
         if self.qp1 is not None:
@@ -112,12 +110,11 @@ class Centralized:
 
     def solve(self, states, u_nominal, rows, alpha_h, bounds) -> Pass:
         cfg = self.config
-        # the rows' identity across calls, for both layers' memories (``qp.row_keys``; the layers skip it below)
-        # (an obstacle row keyed by its obstacle: keyed by its place among the rows, the reach's changing choice of
-        # obstacle rows matched the memory's flags to other rows, and a crossing among 2,000 obstacles took 4.8x as
-        # long, N = 100-1000, paired; session 13)
-        remembered = self.remember and len(rows) >= REMEMBER_FROM_ROWS
-        keys = row_keys(rows.i, rows.j, states.shape[0], rows.obstacle) if remembered else None
+        # the rows' identity across calls, for both layers' memories (``CBFQP.keys_for``; the layers skip it below),
+        # an obstacle row keyed by its obstacle (by its place among the rows, the reach's changing choice of obstacle
+        # rows matched the memory's flags to other rows: a crossing among 2,000 obstacles took 4.8x as long, N =
+        # 100-1000, paired; session 13)
+        keys = self.qp2.qp.keys_for(rows, states.shape[0])
         u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
         if self.qp1 is not None:
             qp1 = self.qp1.solve(rows, states, u_nominal, alpha_h, keys)

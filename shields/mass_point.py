@@ -184,6 +184,7 @@ class MassPointQP:
         """QP1 on ``rows`` for the nominal (N, 2); ``alpha_values`` as in ``mass_point_problem``; ``keys``: the
         rows' ``qp.row_keys`` when the caller has them."""
         problem = mass_point_problem(rows, u_nominal, self.config, states, alpha_values)
+        keys = self.qp.keys_for(rows, states.shape[0]) if keys is None else keys
         result = self.qp.solve(problem.cons, problem.reference, problem.lo, problem.hi, problem.start, keys)
         if result.x is None:
             return QPResult(u_nominal, "failed", result.max_slack)

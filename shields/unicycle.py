@@ -65,6 +65,7 @@ class UnicycleQP:
         besides the drift (the sampled-data term of ``shields.sampled``); ``bounds``: ``input_bounds``; ``keys``:
         the rows' ``qp.row_keys`` when the caller has them."""
         lo, hi = bounds
+        keys = self.qp.keys_for(rows, states.shape[0]) if keys is None else keys
         result = self.qp.solve(unicycle_constraints(rows, states, alpha_values), u_reference, lo, hi, None, keys)
         if result.x is None:
             return QPResult(braking_input(states, self.config, bounds), "failed", result.max_slack)

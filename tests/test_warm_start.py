@@ -347,16 +347,18 @@ def _large_remembered_set(monkeypatch, rng, grid, side, box):
     assert any(spent), "no call reached the sparse backend through a large remembered active set"
 
 
-def test_obstacle_rows_are_remembered_by_robot_and_obstacle_as_the_reach_changes_them(monkeypatch):
+@pytest.mark.parametrize("method", ["filter", "filter_unicycle"])
+def test_obstacle_rows_are_remembered_by_robot_and_obstacle_as_the_reach_changes_them(monkeypatch, method):
     """A crossing among scattered obstacles, enough that only those within each robot's reach are posed
     (``neighbours.near_obstacles``), so the obstacle rows posed change from call to call. Keyed by (robot,
-    obstacle) (``BarrierRows.obstacle``) the memory recalls each row's own flag and the warm shield needs far
-    fewer daqp iterations than with the rows keyed by their place among the obstacle rows (the keys before
-    session 13, which matched the flags to other rows: 4.8x the time at N = 100-1000); the answers are the
-    independent calls' either way."""
+    obstacle) (``BarrierRows.obstacle``, ``CBFQP.keys_for``) the memory recalls each row's own flag and the warm
+    shield needs far fewer daqp iterations than with the rows keyed by their place among the obstacle rows (the
+    keys before session 13, which matched the flags to other rows: 4.8x the time at N = 100-1000), through the
+    cascade and through QP2 alone; the answers are the same either way."""
     from benchmarks.command_scale import crossing_scene, pd, scattered_obstacles
     from safe_swarm_env import dynamics
-    from shields import cascade
+    from shields.linearization import feedback_linearize
+    from shields.qp import layer
 
     states, goals = crossing_scene(60, 0)
     obstacles = scattered_obstacles(states, 150, np.random.default_rng(1))
@@ -364,19 +366,20 @@ def test_obstacle_rows_are_remembered_by_robot_and_obstacle_as_the_reach_changes
     trajectory = []
     driver = CascadedCBFShield(ShieldConfig(warm_start=False))
     for _ in range(40):
-        trajectory.append(states)
         u, _ = driver.filter(states, pd(states, goals), obstacles)
+        command = pd(states, goals)  # filter_unicycle: the nominal through FL, [a, omega], unshielded
+        trajectory.append((states, command if method == "filter" else feedback_linearize(states, command, config)))
         states = dynamics.step(states, u, config.dt)
     counts = _count_iterations(monkeypatch)
-    real_keys = cascade.row_keys
+    real_keys = layer.row_keys
     totals, answers = {}, {}
     for label in ("by obstacle", "by place"):
         if label == "by place":
-            monkeypatch.setattr(cascade, "row_keys", lambda i, j, n, obstacle=None: real_keys(i, j, n))
+            monkeypatch.setattr(layer, "row_keys", lambda i, j, n, obstacle=None: real_keys(i, j, n))
         shield, answers[label] = CascadedCBFShield(config), []
         del counts[:]
-        for s in trajectory:
-            answers[label].append(shield.filter(s, pd(s, goals), obstacles)[0])
+        for s, command in trajectory:
+            answers[label].append(getattr(shield, method)(s, command, obstacles)[0])
         totals[label] = sum(counts)
     for ours, theirs in zip(answers["by obstacle"], answers["by place"], strict=True):
         np.testing.assert_allclose(ours, theirs, atol=1e-5)

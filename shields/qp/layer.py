@@ -183,6 +183,15 @@ class CBFQP:
         if self.memory is not None:
             self.memory.clear()
 
+    def keys_for(self, rows, n: int) -> np.ndarray | None:
+        """``row_keys`` of barrier rows (``BarrierRows``, whose ``obstacle`` names each obstacle row's obstacle) over
+        n robots when this layer's memory will use them (it keeps one, and there are ``REMEMBER_FROM_ROWS`` rows or
+        more), else None. Keyed from the pair form alone (``solve`` without keys), an obstacle row is named by its
+        place among the obstacle rows, which the reach's choice of them changes from call to call."""
+        if self.memory is None or len(rows.i) < REMEMBER_FROM_ROWS:
+            return None
+        return row_keys(rows.i, rows.j, n, getattr(rows, "obstacle", None))
+
     def weights(self, n: int) -> np.ndarray:
         """W's diagonal over n robots (N, 2), kept per swarm size (never written)."""
         w = self._weights.get(n)
