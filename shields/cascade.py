@@ -110,10 +110,7 @@ class Centralized:
 
     def solve(self, states, u_nominal, rows, alpha_h, bounds) -> Pass:
         cfg = self.config
-        # the rows' identity across calls, for both layers' memories (``CBFQP.keys_for``; the layers skip it below),
-        # an obstacle row keyed by its obstacle (by its place among the rows, the reach's changing choice of obstacle
-        # rows matched the memory's flags to other rows: a crossing among 2,000 obstacles took 4.8x as long, N =
-        # 100-1000, paired; session 13)
+        # the rows' identity across calls, computed once for both layers' memories (``CBFQP.keys_for``)
         keys = self.qp2.qp.keys_for(rows, states.shape[0])
         u_qp1, qp1_status, qp1_slack = u_nominal, "skipped", 0.0
         if self.qp1 is not None:

@@ -18,6 +18,7 @@ WARM_ALL_ROWS_BELOW = 8_000
 
 @jit
 def _row_keys(i, j, n_robots, obstacle):
+    """``row_keys``'s pass, ``obstacle`` (M,) -1 where a row's obstacle is not known."""
     out = np.empty(i.shape[0], dtype=np.int64)
     k = 0
     for r in range(i.shape[0]):
