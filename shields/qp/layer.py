@@ -217,7 +217,7 @@ class CBFQP:
             return QPResult(start, "optimal", 0.0)
         memory = self.memory if m >= REMEMBER_FROM_ROWS else None
         if memory is not None and keys is None:
-            keys = row_keys(cons.i, cons.j, n)
+            keys = self.keys_for(cons, n)  # rows in pair form: obstacle rows keyed by their place
         weights = self.weights(n)
         if m < DENSE_ROWS_BELOW or dense_when_warm(memory, m, n):
             return self._dense(cons, weights, reference, lo, hi, memory, keys)
