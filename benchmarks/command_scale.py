@@ -5,7 +5,9 @@ Four tables, each timed on this shared 2-core machine (medians and tails, conten
 - ``crossing``: the grid crossing in a closed loop. Robots on a jittered 0.8 m grid, at rest, each
   driven to its point reflection through the centre by the paper's unbounded PD
   ``u = (goal - p) - 1.5 v`` (and by the same PD saturated at a_max); the cascaded shield with its
-  defaults, warm starts on, the exact dynamics (11) between calls.
+  defaults, warm starts on, the exact dynamics (11) between calls. With the default QP1 every call of a
+  whole crossing (``WHOLE_SECONDS`` from rest) is timed, and reported by phase too: the robots meet and jam
+  in the centre, and the jam, not the start, sets the cost.
 - ``sweep``: one random dense scene of N = 1000 (0.6 robots / m^2, speeds in [-0.5, 0.5] m/s), the
   PD towards random goals saturated at k a_max, cold (independent) calls.
 - ``slow``: single cold calls from unsafe or crowded starts (coincident crowd, 0.4 m grid, a ring of
@@ -13,10 +15,11 @@ Four tables, each timed on this shared 2-core machine (medians and tails, conten
 - ``orca``: one decentralized call against one RVO2 ``doStep`` on the same crossing states
   (``pyrvo2-danieldugas``, the bench extra; the table says so when it is missing).
 - ``seeds``: the targets' scenes on other seeds, and the random scene at 1 robot / m^2, so that no target
-  is read off one scene: the N = 1000 crossing (seeds 1, 2, from rest and once the robots meet) and cold
+  is read off one scene: the N = 1000 whole crossing (seeds 1, 2) and cold
   calls on the random dense scene (seeds 1, 2, 0.6 and 1.0 robots / m^2, the PD at 1 and 100 a_max).
 
-Every table runs under a wall budget per row, so a slow configuration reports the calls it managed.
+Every table but the whole crossings runs under a wall budget per row, so a slow configuration reports the calls
+it managed. The full suite takes about 15 minutes, most of it the N = 1000 whole crossings.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from evaluation.paper import GOAL_TOLERANCE
 from safe_swarm_env import dynamics
 from safe_swarm_env.scenarios import reflection_grid
 from shields import CascadedCBFShield, ShieldConfig
@@ -35,6 +39,11 @@ from shields.barriers import cartesian
 from .common import markdown_table, progress
 
 DAMPING = 1.5  # [s^-1] the crossing PD's velocity gain
+# a whole crossing: every call from rest for this long [s] (at N = 1000 the robots meet from about 3 s and stay in
+# one jam of 700-750 robots until about 24 s; first measured on 2026-12-20, median 82.5 ms against 8.4 ms over the
+# first 40 calls alone), timed in the phases below [s]
+WHOLE_SECONDS = 30.0
+PHASES = ((0.0, 4.0), (4.0, 12.0), (12.0, 20.0), (20.0, 30.0))
 TARGETS = {
     "median_1000": 0.020,  # [s] cascaded control loop, N = 1000
     "p99_1000": 0.060,
@@ -85,8 +94,19 @@ class LoopResult:
     calls: int
     stats: dict[str, float]
     statuses: dict[str, int] = field(default_factory=dict)
-    min_distance: float = float("inf")  # closest pair seen over the timed steps [m]
-    skip: int = 0  # untimed control steps before the timed ones
+    min_distance: float = float("inf")  # closest pair seen over the calls [m]
+    times: tuple = ()  # every call's time [s], in order from rest (a phase is a slice of it)
+    home: float = float("nan")  # share of the robots within GOAL_TOLERANCE of their goal after the last call
+    dt: float = 0.02  # [s] the control period
+
+    @property
+    def whole(self) -> bool:
+        """Every call of a whole crossing (``WHOLE_SECONDS`` from rest), none cut by the wall budget."""
+        return self.calls >= round(WHOLE_SECONDS / self.dt)
+
+    def phase(self, start: float, stop: float) -> dict[str, float]:
+        """The stats of the calls at t in [start, stop) [s]."""
+        return _stats(self.times[round(start / self.dt) : round(stop / self.dt)])
 
 
 def _statuses(counter: dict, info: dict) -> None:
@@ -94,28 +114,25 @@ def _statuses(counter: dict, info: dict) -> None:
     counter[key] = counter.get(key, 0) + 1
 
 
-def closed_loop(n, config, limit, steps, budget, seed=0, label="", skip=0) -> LoopResult:
-    """``steps`` consecutive shield calls on the crossing after ``skip`` untimed ones (the same closed loop),
-    stopping early once the timed calls took ``budget`` seconds."""
+def closed_loop(n, config, limit, steps, budget, seed=0, label="") -> LoopResult:
+    """``steps`` consecutive shield calls on the crossing from rest, each timed, stopping early once they took
+    ``budget`` seconds."""
     from scipy.spatial import cKDTree
 
     shield = CascadedCBFShield(config)
     states, goals = crossing_scene(n, seed)
     times, statuses, closest = [], {}, float("inf")
-    spent = 0.0
-    for step in range(skip + steps):
+    for _ in range(steps):
         (u, info), elapsed = _timed(lambda s=states: shield.filter(s, pd(s, goals, limit)))
         states = dynamics.step(states, u, config.dt)
-        if step < skip:
-            continue
         times.append(elapsed)
-        spent += elapsed
         _statuses(statuses, info)
         d, _ = cKDTree(states[:, :2]).query(states[:, :2], k=2)
         closest = min(closest, float(d[:, 1].min()))
-        if spent > budget:
+        if sum(times) > budget:
             break
-    return LoopResult(label, n, len(times), _stats(times), statuses, closest, skip)
+    home = float(np.mean(np.hypot(*(states[:, :2] - goals).T) <= GOAL_TOLERANCE))
+    return LoopResult(label, n, len(times), _stats(times), statuses, closest, tuple(times), home, config.dt)
 
 
 QP1_VARIANTS = {"reachable": "reachable (default)", "none": "none (the paper's QP1)"}
@@ -123,33 +140,34 @@ TARGET_VARIANT = "reachable"  # the QP1 the issue's targets are checked on: the 
 
 
 def run_crossing(quick: bool = False, config: ShieldConfig | None = None) -> list[LoopResult]:
-    """The grid crossing in a closed loop under the unbounded PD (and the PD saturated at a_max), for the
-    default QP1 and the paper's unbounded one, from rest (steps 0..) and, for the default, from t = 4 s."""
+    """The grid crossing in a closed loop under the unbounded PD (and the PD saturated at a_max): with the default
+    QP1, whole crossings (every call of ``WHOLE_SECONDS`` from rest; the targets are read off them); with the
+    paper's unbounded QP1, the calls a wall budget allows from rest; N = 10,000 from rest, 8 calls."""
     config = config or ShieldConfig()
-    plan = [  # (N, command limit, timed steps, untimed steps first, qp1_bounds)
-        (100, None, 60, 0, "reachable"),
-        (100, None, 60, 200, "reachable"),
-        (100, None, 60, 0, "none"),
-        (200, None, 60, 0, "reachable"),
-        (200, None, 60, 200, "reachable"),
-        (200, None, 60, 0, "none"),
-        (1000, None, 40, 0, "reachable"),
-        (1000, None, 40, 200, "reachable"),
-        (1000, None, 40, 0, "none"),
-        (1000, config.a_max, 40, 0, "reachable"),
-        (1000, config.a_max, 40, 0, "none"),
+    whole = round(WHOLE_SECONDS / config.dt)
+    plan = [  # (N, command limit, timed steps, qp1_bounds, wall budget [s] of the timed calls)
+        (100, None, whole, "reachable", None),
+        (100, None, 60, "none", 20.0),
+        (200, None, whole, "reachable", None),
+        (200, None, 60, "none", 20.0),
+        (1000, None, whole, "reachable", None),
+        (1000, None, 40, "none", 20.0),
+        (1000, config.a_max, whole, "reachable", None),
+        (1000, config.a_max, 40, "none", 20.0),
     ]
     if not quick:
-        plan.append((10_000, None, 8, 0, "reachable"))
-    budget = 8.0 if quick else 20.0
+        plan.append((10_000, None, 8, "reachable", 20.0))
     out = []
-    for n, limit, steps, skip, bounds in plan:
-        if quick:
-            steps, skip = max(4, steps // 4), skip // 4
+    for n, limit, steps, bounds, budget in plan:
+        if quick:  # a smoke run: the small swarms only, a few calls each
+            if n > 200:
+                continue
+            steps, budget = 8, 4.0
+        budget = float("inf") if budget is None else budget
         label = ("unbounded PD" if limit is None else "PD saturated at a_max") + f", QP1 {QP1_VARIANTS[bounds]}"
         cfg = replace(config, qp1_bounds=bounds)
-        progress(f"crossing N={n}, {label}: {skip} untimed steps, up to {steps} timed, {budget:.0f} s budget")
-        out.append(closed_loop(n, cfg, limit, steps, budget, label=label, skip=skip))
+        progress(f"crossing N={n}, {label}: {steps} calls from rest, {budget:.0f} s budget")
+        out.append(closed_loop(n, cfg, limit, steps, budget, label=label))
     return out
 
 
@@ -277,18 +295,17 @@ DENSITIES = (0.6, 1.0)  # [1/m^2] of the random dense scene in the robustness ta
 
 
 def run_seeds(quick: bool = False, config: ShieldConfig | None = None) -> list[dict]:
-    """The robustness table: the crossing (N = 1000, from rest and from t = 4 s) and cold calls on the random
+    """The robustness table: the whole crossing (N = 1000, ``WHOLE_SECONDS`` from rest) and cold calls on the random
     dense scene (``DENSITIES``, the PD at 1 and 100 a_max) on the seeds ``SEEDS``, default QP1 only."""
     config = config or ShieldConfig()
-    n, steps, skip, repeats, budget = (100, 4, 20, 1, 4.0) if quick else (1000, 40, 200, 3, 20.0)
+    n, steps, repeats = (100, 8, 1) if quick else (1000, round(WHOLE_SECONDS / config.dt), 3)
     out = []
     for seed in SEEDS:
-        for start in (0, skip):
-            progress(f"other seeds: crossing N={n}, seed {seed}, from t = {start * config.dt:g} s")
-            r = closed_loop(n, config, None, steps, budget, seed=seed, skip=start)
-            out.append({"kind": "crossing", "seed": seed, "n": n, "detail": f"from t = {start * config.dt:g} s",
-                        "stats": r.stats, "calls": r.calls, "status": ", ".join(sorted(r.statuses)),
-                        "meeting": start > 0})  # fmt: skip
+        progress(f"other seeds: crossing N={n}, seed {seed}, {steps} calls from rest")
+        r = closed_loop(n, config, None, steps, float("inf"), seed=seed)
+        detail = f"whole crossing ({steps * config.dt:g} s), {r.home:.0%} home"
+        out.append({"kind": "crossing", "seed": seed, "n": n, "detail": detail, "stats": r.stats, "calls": r.calls,
+                    "status": ", ".join(sorted(r.statuses))})  # fmt: skip
     cold = CascadedCBFShield(replace(config, warm_start=False))
     for seed in SEEDS:
         for density in DENSITIES:
@@ -302,8 +319,7 @@ def run_seeds(quick: bool = False, config: ShieldConfig | None = None) -> list[d
                     times.append(elapsed)
                 out.append({"kind": "random dense", "seed": seed, "n": states.shape[0],
                             "detail": f"{density:g} robots/m^2, {k:g} a_max, cold", "stats": _stats(times),
-                            "calls": len(times), "status": f"{info['qp1_status']}/{info['qp2_status']}",
-                            "meeting": False})  # fmt: skip
+                            "calls": len(times), "status": f"{info['qp1_status']}/{info['qp2_status']}"})  # fmt: skip
     return out
 
 
@@ -385,33 +401,39 @@ def _met(ok: bool) -> str:
     return "yes" if ok else "**no**"
 
 
+def _crossings(crossing) -> dict:
+    """The default QP1's runs by (N, command): the ones the targets are read off."""
+    default = ", QP1 " + QP1_VARIANTS[TARGET_VARIANT]
+    return {(r.n, r.label.replace(default, "")): r for r in crossing if r.label.endswith(default)}
+
+
+def _worst_phase(r: LoopResult) -> tuple[tuple[float, float], dict]:
+    """The phase of a whole crossing with the slowest median call, and its stats."""
+    return max(((p, r.phase(*p)) for p in PHASES), key=lambda item: item[1]["median"])
+
+
 def tables(crossing, sweep, slow, orca, seeds=()) -> str:
     lines = ["## Grid crossing in a closed loop (cascaded, warm starts, both QP1 variants)", ""]
     body = [
-        [r.n, r.label, f"{r.skip * 0.02:g}", r.calls,
+        [r.n, r.label, f"{r.calls}" + (" (whole)" if r.whole else ""), f"{r.home:.0%}",
          *(_ms(r.stats[k]) for k in ("median", "p90", "p99", "max")),
          f"{r.min_distance:.3f}", ", ".join(f"{k} x{v}" for k, v in sorted(r.statuses.items()))]
         for r in crossing
     ]  # fmt: skip
-    lines.append(
-        markdown_table(
-            [
-                "N",
-                "command, QP1",
-                "from t [s]",
-                "calls",
-                "median [ms]",
-                "p90 [ms]",
-                "p99 [ms]",
-                "max [ms]",
-                "closest pair [m]",
-                "statuses",
-            ],
-            body,
-        )
-    )
-    default = ", QP1 " + QP1_VARIANTS[TARGET_VARIANT]
-    by = {(r.n, r.label.replace(default, "")): r for r in crossing if r.label.endswith(default) and r.skip == 0}
+    header = ["N", "command, QP1", "calls from rest", "home at the end", "median [ms]", "p90 [ms]", "p99 [ms]",
+              "max [ms]", "closest pair [m]", "statuses"]  # fmt: skip
+    lines.append(markdown_table(header, body))
+    body = [
+        [r.n, r.label, f"{start:g}-{stop:g}", *(_ms(r.phase(start, stop)[k]) for k in ("median", "p90", "p99", "max"))]
+        for r in crossing
+        if r.whole
+        for start, stop in PHASES
+    ]  # fmt: skip
+    if body:
+        lines += ["", f"Whole crossings ({WHOLE_SECONDS:g} s from rest) by phase:", ""]
+        header = ["N", "command, QP1", "t [s]", "median [ms]", "p90 [ms]", "p99 [ms]", "max [ms]"]
+        lines.append(markdown_table(header, body))
+    by = _crossings(crossing)
     lines.append("")
     checks = []
     r1000 = by.get((1000, "unbounded PD"))
@@ -426,14 +448,17 @@ def tables(crossing, sweep, slow, orca, seeds=()) -> str:
     r10k = by.get((10_000, "unbounded PD"))
     if r10k is not None:
         med = r10k.stats["median"]
-        checks.append(f"N = 10,000 median {_ms(med)} ms (target <= 250: {_met(med <= TARGETS['median_10000'])})")
-    worst_200 = [r for r in crossing if r.n <= 200 and r.label.endswith(default)]
+        checks.append(
+            f"N = 10,000 median over its {r10k.calls} calls from rest {_ms(med)} ms "
+            f"(target <= 250: {_met(med <= TARGETS['median_10000'])})"
+        )
+    worst_200 = [r for r in crossing if r.n <= 200 and r.label.endswith(", QP1 " + QP1_VARIANTS[TARGET_VARIANT])]
     if worst_200:
         worst = max(r.stats["max"] for r in worst_200)
         checks.append(
             f"slowest call at N <= 200 {_ms(worst)} ms (target <= 100: {_met(worst <= TARGETS['single_200'])})"
         )
-    lines += ["Targets (qp1_bounds='reachable', from rest): " + "; ".join(checks) + ".", ""]
+    lines += ["Targets (qp1_bounds='reachable', unbounded PD, whole crossings): " + "; ".join(checks) + ".", ""]
     lines += ["## Command magnitude, N = 1000 random dense scene, cold calls", ""]
     body = [
         [s.get("qp1", "-"), "unscaled" if s["k"] is None else f"{s['k']:g} a_max", f"{s['max_command']:.1f}",
@@ -518,35 +543,32 @@ def _seed_target(r: dict) -> str:
 def summary_rows(found: dict) -> list[list[str]]:
     """Issue 14's targets beside this run's figures, rows of ``run.summary``'s table."""
     rows = []
-    default = ", QP1 " + QP1_VARIANTS[TARGET_VARIANT]
-    start = {r.n: r for r in found["crossing"] if r.label == "unbounded PD" + default and r.skip == 0}
-    for n, key, target in (
-        (1000, "median", "median_1000"),
-        (1000, "p99", "p99_1000"),
-        (10_000, "median", "median_10000"),
-    ):
-        if n in start:
-            value = start[n].stats[key]
-            label = f"crossing, unbounded PD, N = {n}, {key} call (from rest), QP1 {TARGET_VARIANT}"
-            limit = f"<= {TARGETS[target] * 1e3:.0f} ms"
-            rows.append([label, limit, f"{_ms(value)} ms", _met(value <= TARGETS[target])])
-    meeting = [r for r in found["crossing"] if r.label == "unbounded PD" + default and r.skip > 0 and r.n == 1000]
-    for r in meeting:
-        value = r.stats["median"]
-        label = f"crossing, unbounded PD, N = 1000, median call once the robots meet (from t = {r.skip * 0.02:g} s)"
-        rows.append([label, "<= 20 ms", f"{_ms(value)} ms", _met(value <= TARGETS["median_1000"])])
-    for kind, meets, what in (("crossing", False, "from rest"), ("crossing", True, "once the robots meet"),
-                              ("random dense", False, "cold calls")):  # fmt: skip
-        rows_of = [r for r in found.get("seeds", ()) if r["kind"] == kind and r["meeting"] == meets and r["n"] >= 1000]
+    by = _crossings(found["crossing"])
+    for (n, command), r in sorted(by.items()):
+        span = f"whole crossing ({r.calls * r.dt:g} s)" if r.whole else f"{r.calls} calls from rest"
+        for key, target in (("median", "median_1000" if n < 10_000 else "median_10000"), ("p99", "p99_1000")):
+            if n < 1000 or (n >= 10_000 and key == "p99"):
+                continue
+            label = f"crossing, {command}, N = {n}, {key} call, {span}, QP1 {TARGET_VARIANT}"
+            rows.append([label, f"<= {TARGETS[target] * 1e3:.0f} ms", f"{_ms(r.stats[key])} ms",
+                         _met(r.stats[key] <= TARGETS[target])])  # fmt: skip
+        if n == 1000 and r.whole:
+            (t0, t1), worst = _worst_phase(r)
+            label = f"crossing, {command}, N = 1000, median call of its slowest phase (t = {t0:g}-{t1:g} s)"
+            ok = worst["median"] <= TARGETS["median_1000"]
+            rows.append([label, "<= 20 ms", f"{_ms(worst['median'])} ms", _met(ok)])
+    for kind, what in (("crossing", "whole crossing"), ("random dense", "cold calls")):
+        rows_of = [r for r in found.get("seeds", ()) if r["kind"] == kind and r["n"] >= 1000]
         if rows_of:
             worst = max(rows_of, key=lambda r: r["stats"]["median"])
             limit = TARGETS["median_1000"] if kind == "crossing" else TARGETS["cold_1000"]
             label = f"{kind}, N = 1000, {what}, seeds {', '.join(map(str, SEEDS))} (worst median: {worst['detail']})"
             rows.append([label, f"<= {limit * 1e3:.0f} ms", f"{_ms(worst['stats']['median'])} ms",
                          _met(worst["stats"]["median"] <= limit)])  # fmt: skip
-    if 100 in start and 1000 in start:
-        growth = start[1000].stats["median"] / start[100].stats["median"]
-        label = f"crossing, unbounded PD, t(1000) / t(100), QP1 {TARGET_VARIANT}"
+    r100, r1000 = by.get((100, "unbounded PD")), by.get((1000, "unbounded PD"))
+    if r100 is not None and r1000 is not None:
+        growth = r1000.stats["median"] / r100.stats["median"]
+        label = f"crossing, unbounded PD, t(1000) / t(100), medians of whole crossings, QP1 {TARGET_VARIANT}"
         rows.append([label, f"<= {TARGETS['growth']:.0f}", f"{growth:.1f}", _met(growth <= TARGETS["growth"])])
     worst = max(
         (s["stats"]["median"] for s in found["sweep"] if s.get("qp1", TARGET_VARIANT) == TARGET_VARIANT),

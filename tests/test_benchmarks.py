@@ -48,31 +48,39 @@ def test_sampled_cost_times_both_variants_on_the_same_windows(pool):
     assert "median vs continuous" in sampled_cost.table(results)
 
 
-def test_issue_14_tables_render_a_small_run():
-    """The command-scale suite's pieces on tiny inputs: a closed-loop crossing, the sweep, the tables, the summary."""
+def test_issue_14_tables_render_a_small_run(monkeypatch):
+    """The command-scale suite's pieces on tiny inputs: closed-loop crossings (one of them whole, so its phases and
+    the targets read off it render), the sweep, the seeds, the tables, the summary."""
     from benchmarks import command_scale
 
+    monkeypatch.setattr(command_scale, "WHOLE_SECONDS", 0.1)  # five calls make a whole crossing here
+    monkeypatch.setattr(command_scale, "PHASES", ((0.0, 0.04), (0.04, 0.1)))
     config = ShieldConfig(qp1_bounds="reachable")
     label = command_scale.QP1_VARIANTS["reachable"]
     crossing = [
-        command_scale.closed_loop(n, config, None, 3, 5.0, label=f"unbounded PD, QP1 {label}") for n in (100, 1000)
+        command_scale.closed_loop(n, config, None, 5, float("inf"), label=f"unbounded PD, QP1 {label}")
+        for n in (100, 1000)
     ]
-    assert all(r.calls == 3 and np.isfinite(r.stats["median"]) for r in crossing)
-    assert all(r.min_distance > config.safe_distance - 0.01 for r in crossing)
+    assert all(r.calls == 5 == len(r.times) and r.whole and np.isfinite(r.stats["median"]) for r in crossing)
+    assert all(r.min_distance > config.safe_distance - 0.01 and r.home == 0.0 for r in crossing)  # 0.1 s: none home
+    first, rest = crossing[0].phase(0.0, 0.04), crossing[0].phase(0.04, 0.1)
+    assert first["max"] == max(crossing[0].times[:2]) and rest["max"] == max(crossing[0].times[2:])
+    cut = command_scale.closed_loop(100, config, None, 50, 0.0, label="cut by its budget")
+    assert cut.calls == 1 and not cut.whole
     sweep = command_scale.run_sweep(True, config, n=64)
     assert [s["k"] for s in sweep] == list(command_scale.SWEEP) * len(command_scale.QP1_VARIANTS)
     seeds = command_scale.run_seeds(True, config)
-    # per seed: the crossing from rest and from its later start, then the random scene's densities x 2 commands
-    per_seed = 2 + 2 * len(command_scale.DENSITIES)
+    per_seed = 1 + 2 * len(command_scale.DENSITIES)  # per seed: the crossing, then densities x 2 commands
     assert len(seeds) == len(command_scale.SEEDS) * per_seed
     assert sorted(r["seed"] for r in seeds) == sorted(s for s in command_scale.SEEDS for _ in range(per_seed))
     assert all(np.isfinite(r["stats"]["median"]) and r["calls"] >= 1 for r in seeds)
-    assert sum(r["meeting"] for r in seeds) == len(command_scale.SEEDS)
     found = {"crossing": crossing, "sweep": sweep, "slow": [], "orca": [], "seeds": seeds}
     text = command_scale.tables(**found)
     assert "Grid crossing" in text and "Command magnitude" in text and "t(1000) / t(100)" in text
+    assert "by phase" in text and "0.04-0.1" in text
     assert "other seeds" in text and "robots/m^2" in text
-    assert "random dense N = 1000" in run.summary({"command_scale": found})
+    summary = run.summary({"command_scale": found})
+    assert "random dense N = 1000" in summary and "whole crossing" in summary and "slowest phase" in summary
 
 
 def test_env_throughput_finds_mpe2_under_either_name():
