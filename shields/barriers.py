@@ -149,24 +149,18 @@ def _relative(dp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dist, dp / dist[:, None]
 
 
-def _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs=None):
-    """Relative position/velocity and the distance each row must keep, robots then obstacles.
-
-    ``obstacle_pairs`` = (robot index, obstacle index) arrays; default every robot x every obstacle.
-    Obstacles are appended to the robots as static points (zero velocity), so every row is one
-    gather: keep = D_s/2 + (D_s/2 for a robot, r for an obstacle).
-    """
-    if obstacles is None or not obstacles.shape[0]:
-        return i, j, positions[i] - positions[j], velocities[i] - velocities[j], safe_distance
-    n, m = positions.shape[0], obstacles.shape[0]
-    if obstacle_pairs is None:
-        rows_i, other, rows_j = _obstacle_layout(n, m, i, j)
-    else:
-        oi, oc = obstacle_pairs
-        rows_i, other = np.concatenate((i, oi)), np.concatenate((j, n + oc))
-        rows_j = np.where(other >= n, -1, other)
+def _stack_rows(positions, velocities, layout, safe_distance):
+    """Relative position/velocity and the distance each row must keep, for the rows of ``layout`` (``_row_layout``'s
+    robot pairs, then obstacle rows). Obstacles are static points (zero velocity): keep = D_s/2 + (D_s/2 for a
+    robot, r for an obstacle)."""
+    rows_i, rows_j, oi, oc, obstacles = layout
+    if not obstacles.shape[0]:
+        dp, dv = positions[rows_i] - positions[rows_j], velocities[rows_i] - velocities[rows_j]
+        return rows_i, rows_j, dp, dv, safe_distance
+    n, pairs = positions.shape[0], rows_i.shape[0] - oi.shape[0]
+    other = np.concatenate((rows_j[:pairs], n + oc))
     points = np.concatenate((positions, obstacles[:, :2]))
-    speeds = np.concatenate((velocities, np.zeros((m, 2))))
+    speeds = np.concatenate((velocities, np.zeros((obstacles.shape[0], 2))))
     share = np.concatenate((np.full(n, safe_distance / 2), obstacles[:, 2]))
     dp = points[rows_i] - points[other]  # (M, 2)
     dv = speeds[rows_i] - speeds[other]
@@ -243,9 +237,9 @@ def braking_rows(positions, velocities, i, j, obstacles, safe_distance, a_max, o
     Undefined for |dp| < D_s; there the square root is evaluated at a tiny positive margin, so h
     stays finite and its derivative steep (the paper's point: h^I cannot recover from inside).
     """
-    oc = _row_layout(positions.shape[0], i, j, obstacles, obstacle_pairs)[3]
-    obstacle = _obstacle_index(i.shape[0], oc)
-    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs)
+    layout = _row_layout(positions.shape[0], i, j, obstacles, obstacle_pairs)
+    obstacle = _obstacle_index(i.shape[0], layout[3])
+    i, j, dp, dv, keep = _stack_rows(positions, velocities, layout, safe_distance)
     dist, normal = _relative(dp)
     da = np.where(j >= 0, 2 * a_max, a_max)  # an obstacle cannot brake
     margin = np.maximum(dist - keep, 1e-6)

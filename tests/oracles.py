@@ -8,7 +8,7 @@ import itertools
 
 import numpy as np
 
-from shields.barriers import _EPS_DISTANCE, _FALLBACK_NORMAL, BarrierRows, _stack_rows
+from shields.barriers import _EPS_DISTANCE, _FALLBACK_NORMAL, BarrierRows
 
 
 def relative(dp):
@@ -21,9 +21,23 @@ def relative(dp):
     return dist, normal
 
 
+def stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs=None):
+    """Rows (i, j) of the robot pairs, then (robot, obstacle) rows (default every robot x every obstacle, robot by
+    robot), with their relative positions, velocities (obstacles are static) and the distance each must keep."""
+    if obstacles is None or not len(obstacles):
+        return i, j, positions[i] - positions[j], velocities[i] - velocities[j], safe_distance
+    n, m = positions.shape[0], obstacles.shape[0]
+    oi, oc = (np.repeat(np.arange(n), m), np.tile(np.arange(m), n)) if obstacle_pairs is None else obstacle_pairs
+    rows_i, rows_j = np.concatenate((i, oi)), np.concatenate((j, np.full(len(oi), -1)))
+    dp = np.concatenate((positions[i] - positions[j], positions[oi] - obstacles[oc, :2]))
+    dv = np.concatenate((velocities[i] - velocities[j], velocities[oi]))
+    keep = np.concatenate((np.full(len(i), safe_distance), safe_distance / 2 + obstacles[oc, 2]))
+    return rows_i, rows_j, dp, dv, keep
+
+
 def headway_rows(positions, velocities, i, j, obstacles, safe_distance, headway, obstacle_pairs=None):
     """(14): h = |dp| - D_s + tau n.dv, h_dot = n.dv + tau (|dv|^2 - (n.dv)^2)/|dp| + tau n.(p_ddot_i - p_ddot_j)."""
-    i, j, dp, dv, keep = _stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs)
+    i, j, dp, dv, keep = stack_rows(positions, velocities, i, j, obstacles, safe_distance, obstacle_pairs)
     dist, normal = relative(dp)
     ndv = np.einsum("mk,mk->m", normal, dv)
     h = dist - keep + headway * ndv
