@@ -193,7 +193,7 @@ def test_planar_kernels_match_the_enumeration():
 
     # infeasible robots: the least-violating candidate, over every row (the numpy path looks at generated rows)
     assert np.all(worst(y_k)[~ok_n] <= worst(y_n)[~ok_n] + 1e-9)
-    y_skip, ok_skip = solve_planar_qps(ref, G, c, mask, least_violating=False)
+    y_skip, ok_skip = solve_planar_qps(ref, G, c, mask, "reference")
     np.testing.assert_array_equal(ok_skip, ok_n)
     np.testing.assert_array_equal(y_skip[~ok_n], ref[~ok_n])
 
