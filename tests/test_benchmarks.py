@@ -74,10 +74,12 @@ def test_issue_14_tables_render_a_small_run(monkeypatch):
     assert len(seeds) == len(command_scale.SEEDS) * per_seed
     assert sorted(r["seed"] for r in seeds) == sorted(s for s in command_scale.SEEDS for _ in range(per_seed))
     assert all(np.isfinite(r["stats"]["median"]) and r["calls"] >= 1 for r in seeds)
-    found = {"crossing": crossing, "sweep": sweep, "slow": [], "orca": [], "seeds": seeds}
+    orca = command_scale.run_orca(True, config)
+    assert [(r["n"], r["states"]) for r in orca] == [(100, 2)]
+    found = {"crossing": crossing, "sweep": sweep, "slow": [], "orca": orca, "seeds": seeds}
     text = command_scale.tables(**found)
     assert "Grid crossing" in text and "Command magnitude" in text and "t(1000) / t(100)" in text
-    assert "by phase" in text and "0.04-0.1" in text
+    assert "by phase" in text and "0.04-0.1" in text and "2 over 0.2 s" in text
     assert "other seeds" in text and "robots/m^2" in text
     summary = run.summary({"command_scale": found})
     assert "random dense N = 1000" in summary and "whole crossing" in summary and "slowest phase" in summary
