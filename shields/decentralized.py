@@ -18,8 +18,7 @@ its projection onto one constraint line, or the crossing of two lines; the feasi
 closest to r is the optimum. QP2's weight H is made the identity by scaling y = sqrt(H) u, and
 its box becomes four more half-planes. Rows are added by constraint generation (start from the
 rows the reference violates, add those the solution violates) so the candidate sets stay small.
-A robot whose QP1 share is infeasible takes the optimum of its relaxed QP1 (the relaxed rung's quadratic penalty on
-the violated rows, ``planar_relaxed``). The robots whose QP2 share is
+A robot whose QP1 is infeasible takes its least-violating candidate. The robots whose QP2 share is
 infeasible re-solve in a second round against their neighbours' first-round inputs
 (``Decentralized._second_round``), all together through the ladder of ``shields.qp``.
 """
@@ -42,92 +41,21 @@ from .unicycle import braking_input, unshielded_input
 _TOL = 1e-9  # row violation accepted in the planar QPs
 
 
-def solve_planar_qps(reference, G, c, mask, fallback: str = "least_violating", penalty: float | None = None):
+def solve_planar_qps(reference, G, c, mask, least_violating: bool = True):
     """Solve N independent QPs  min |y - r|^2  s.t.  G_k . y + c_k >= 0 (k where mask), y in R^2.
 
     reference (N, 2), G (N, K, 2), c (N, K), mask (N, K) bool (padding rows False).
-    Returns y (N, 2) and feasible (N,) bool. An infeasible robot gets, by ``fallback``:
-    "least_violating", its least-violating candidate (the reference, its projection on a line or a crossing of two:
-    ORCA's fallback, for the few rows of a planner; O(K^3)); "relaxed", the optimum of its relaxed QP
-    (``planar_relaxed``, the relaxed rung's quadratic penalty ``penalty`` on each row's violation; O(K) per
-    Newton step); "reference", its reference (a caller that re-solves those robots).
-    The exact incremental kernel solves every robot; the fallback only the infeasible ones.
+    Returns y (N, 2) and feasible (N,) bool; an infeasible robot gets its least-violating candidate,
+    or, with ``least_violating=False`` (a caller that re-solves those robots), its reference.
+    The exact incremental kernel solves every robot; the enumeration only the infeasible ones.
     """
-    if fallback not in ("least_violating", "relaxed", "reference"):
-        raise ValueError(f"fallback must be 'least_violating', 'relaxed' or 'reference', got {fallback!r}")
     y, feasible = planar_qps(reference, G, c, mask, _TOL)
     stuck = np.flatnonzero(~feasible)
-    if not stuck.size:
-        return y, feasible
-    if fallback == "reference":
+    if stuck.size and not least_violating:
         y[stuck] = reference[stuck]
-    elif fallback == "relaxed":
-        y[stuck] = planar_relaxed(reference[stuck], G[stuck], c[stuck], mask[stuck], float(penalty))
-    else:
+    elif stuck.size:
         y[stuck], feasible[stuck] = planar_enumerate(reference[stuck], G[stuck], c[stuck], mask[stuck], _TOL)
     return y, feasible
-
-
-_NEWTON_STEPS = 60  # ``planar_relaxed``'s Newton steps per robot (a piecewise quadratic in the plane: a few)
-
-
-@jit
-def _relaxed_value(G, c, mask, r, yx, yy, rx, ry, penalty):
-    """1/2 |y - r|^2 + rho/2 sum_k max(0, -(g_k . y + c_k))^2 over robot r's rows."""
-    f = 0.5 * ((yx - rx) ** 2 + (yy - ry) ** 2)
-    for k in range(c.shape[1]):
-        if mask[r, k]:
-            v = G[r, k, 0] * yx + G[r, k, 1] * yy + c[r, k]
-            if v < 0.0:
-                f += 0.5 * penalty * v * v
-    return f
-
-
-@jit
-def planar_relaxed(reference, G, c, mask, penalty):
-    """Each robot's relaxed planar QP, min 1/2 |y - r|^2 + rho/2 |s|^2 s.t. G_k . y + c_k + s_k >= 0 (the relaxed
-    rung's form, ``qp.relaxed``), with the slacks eliminated: a convex piecewise quadratic in y, minimized by
-    Newton's method with a backtracking line search (exact on the piece where a full step lands). Returns y (N, 2).
-
-    It replaced the least-violating candidate of ``planar_enumerate`` for the decentralized QP1, whose K^2
-    candidates cost O(K^3) each: in the jam of the N = 1000 crossing 436 robots with 330 rows each took 1.2-1.3 s
-    there, from the box's reach (session 14)."""
-    n, k_max = c.shape
-    y = reference.copy()
-    for r in range(n):
-        rx, ry = reference[r, 0], reference[r, 1]
-        yx, yy = rx, ry
-        for _ in range(_NEWTON_STEPS):
-            gx, gy, h00, h01, h11 = yx - rx, yy - ry, 1.0, 0.0, 1.0
-            f = 0.5 * ((yx - rx) ** 2 + (yy - ry) ** 2)
-            for k in range(k_max):
-                if mask[r, k]:
-                    ax, ay = G[r, k, 0], G[r, k, 1]
-                    v = ax * yx + ay * yy + c[r, k]
-                    if v < 0.0:
-                        f += 0.5 * penalty * v * v
-                        gx += penalty * v * ax
-                        gy += penalty * v * ay
-                        h00 += penalty * ax * ax
-                        h01 += penalty * ax * ay
-                        h11 += penalty * ay * ay
-            det = h00 * h11 - h01 * h01
-            dx, dy = -(h11 * gx - h01 * gy) / det, -(h00 * gy - h01 * gx) / det
-            slope = gx * dx + gy * dy
-            if not slope < 0.0:  # the gradient vanishes (or rounds to a non-descent direction): the minimum
-                break
-            t = 1.0
-            while (
-                t > 1e-12
-                and _relaxed_value(G, c, mask, r, yx + t * dx, yy + t * dy, rx, ry, penalty) > f + 1e-4 * t * slope
-            ):
-                t *= 0.5
-            nx, ny = yx + t * dx, yy + t * dy
-            if nx == yx and ny == yy:
-                break
-            yx, yy = nx, ny
-        y[r, 0], y[r, 1] = yx, yy
-    return y
 
 
 @jit
@@ -194,42 +122,64 @@ def planar_qps(reference, G, c, mask, tol):
 
 
 @jit
-def _planar_candidate(G, c, mask, r, yx, yy, rx, ry, eps, best):
-    """Score candidate (yx, yy) of robot r against best = [violation, distance, x, y, feasible]."""
-    violation = 0.0
-    for k in range(c.shape[1]):
-        if mask[r, k]:
-            violation = max(violation, -(G[r, k, 0] * yx + G[r, k, 1] * yy + c[r, k]))
+def _planar_candidate(G, c, order, count, r, yx, yy, rx, ry, eps, best):
+    """Score candidate (yx, yy) of robot r against best = [violation, distance, x, y, feasible] over its rows
+    order[:count]. The loop stops at the first row that settles that the candidate cannot win (a feasible best
+    needs a closer feasible candidate; an infeasible one, less violation): the same choice as scoring every row,
+    since the violation only grows over the rows. That row then goes first, so the next candidates meet it early."""
     distance = (yx - rx) ** 2 + (yy - ry) ** 2
+    feasible_best = best[4] == 1.0
+    if feasible_best and not distance < best[1]:
+        return
+    bound = best[0] + 1e-12 * best[1]
+    violation = 0.0
+    for p in range(count):
+        k = order[p]
+        violation = max(violation, -(G[r, k, 0] * yx + G[r, k, 1] * yy + c[r, k]))
+        if violation > eps and (feasible_best or violation + 1e-12 * distance >= bound):
+            if p:
+                order[1 : p + 1] = order[:p].copy()
+                order[0] = k
+            return
     ok = violation <= eps
-    if ok:
-        better = best[4] == 0.0 or distance < best[1]
-    else:
-        better = best[4] == 0.0 and violation + 1e-12 * distance < best[0] + 1e-12 * best[1]
-    if better:
+    if ok or violation + 1e-12 * distance < bound:  # an infeasible best here: a feasible one returned above
         best[0], best[1], best[2], best[3], best[4] = violation, distance, yx, yy, 1.0 if ok else 0.0
 
 
 @jit
 def planar_enumerate(reference, G, c, mask, tol):
     """The planar QP of every robot by enumeration over every masked row: the closest feasible candidate (the reference,
-    its projection on each line, each crossing of two lines), else the least-violating one."""
+    its projection on each line, each crossing of two lines), else the least-violating one.
+
+    Each candidate is scored only until it is out of the running (``_planar_candidate``), starting from the rows most
+    violated at the reference: on the 62 robots with infeasible shares in a jam of the N = 1000 crossing (about
+    190 rows each) 221 ms became 45 ms, with the same answers (session 14). It stays O(K^2) candidates per robot:
+    436 robots with 330 rows each, later in that jam, take 1.2 s."""
     n, k_max = c.shape
     y = np.empty((n, 2))
     feasible = np.empty(n, dtype=np.bool_)
     best = np.empty(5)
+    value = np.empty(k_max)
+    rows = np.empty(k_max, dtype=np.int64)
     for r in range(n):
         eps = _robot_tolerance(c, mask, r, tol)
         rx, ry = reference[r, 0], reference[r, 1]
+        count = 0
+        for k in range(k_max):
+            if mask[r, k]:
+                rows[count] = k
+                value[count] = G[r, k, 0] * rx + G[r, k, 1] * ry + c[r, k]
+                count += 1
+        order = rows[:count][np.argsort(value[:count], kind="mergesort")]
         best[0], best[1], best[4] = np.inf, np.inf, 0.0
-        _planar_candidate(G, c, mask, r, rx, ry, rx, ry, eps, best)
+        _planar_candidate(G, c, order, count, r, rx, ry, rx, ry, eps, best)
         for p in range(k_max):
             if not mask[r, p]:
                 continue
             gx, gy = G[r, p, 0], G[r, p, 1]
             norm2 = max(gx * gx + gy * gy, 1e-300)
             shift = (gx * rx + gy * ry + c[r, p]) / norm2
-            _planar_candidate(G, c, mask, r, rx - shift * gx, ry - shift * gy, rx, ry, eps, best)
+            _planar_candidate(G, c, order, count, r, rx - shift * gx, ry - shift * gy, rx, ry, eps, best)
             for q in range(p + 1, k_max):
                 if not mask[r, q]:
                     continue
@@ -238,7 +188,7 @@ def planar_enumerate(reference, G, c, mask, tol):
                     continue
                 vx = (-c[r, p] * G[r, q, 1] + c[r, q] * gy) / det  # g_p . v = -c_p, g_q . v = -c_q
                 vy = (-gx * c[r, q] + G[r, q, 0] * c[r, p]) / det
-                _planar_candidate(G, c, mask, r, vx, vy, rx, ry, eps, best)
+                _planar_candidate(G, c, order, count, r, vx, vy, rx, ry, eps, best)
         y[r, 0], y[r, 1], feasible[r] = best[2], best[3], best[4] == 1.0
     return y, feasible
 
@@ -340,7 +290,7 @@ class Decentralized:
         robot = rows.j >= 0
         seen = robot & (rows.distance <= cfg.communication_radius)  # the pairs both robots see
         G, c, mask = shares(double_integrator_constraints(rows, alpha_h), n, seen)
-        u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask, "relaxed", cfg.relax_penalty)
+        u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask)
         t_qp1 = time.perf_counter()
         u_fl = feedback_linearize(states, u_qp1, cfg)
         t_fl = time.perf_counter()
@@ -353,7 +303,7 @@ class Decentralized:
         G = np.concatenate((G / scale, np.broadcast_to(box, (n, 4, 2))), axis=1)
         c = np.concatenate((c, box_c), axis=1)
         mask = np.concatenate((mask, np.ones((n, 4), dtype=bool)), axis=1)
-        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, "reference")  # rounds 2-3 re-solve ~ok2
+        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, least_violating=False)  # rounds 2-3 re-solve ~ok2
         u = np.clip(y / scale, lo, hi)
         qp2_status = "optimal"
         if not ok2.all():
@@ -409,5 +359,4 @@ def _warm_up() -> None:
     G, c, mask = _shares(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), keep, np.full(2, 0.5), 2)
     planar_qps(u, G, c, mask, _TOL)
     planar_enumerate(u, G, c, mask, _TOL)
-    planar_relaxed(u, G, c, mask, 1e6)
     _capability_split(i, j, np.ones((2, 2)), -np.ones((2, 2)), -np.ones(2), -u, u)

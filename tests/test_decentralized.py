@@ -37,40 +37,6 @@ def test_planar_solver_matches_a_qp_backend(rng):
     assert checked > 200 and infeasible > 20
 
 
-def test_an_infeasible_share_takes_the_optimum_of_its_relaxed_qp(rng):
-    """The "relaxed" fallback (the decentralized QP1's): min 1/2 |y - r|^2 + rho/2 |s|^2 s.t. G y + c + s >= 0, the
-    relaxed rung's form, against quadprog on the same QP with the slacks as variables; feasible robots keep the
-    exact optimum, and the flag says which were relaxed."""
-    penalty = 1e6
-    relaxed = 0
-    for trial in range(150):
-        k = int(rng.integers(2, 40))
-        ref = rng.normal(size=(3, 2)) * rng.choice([0.1, 1.0, 10.0])
-        G = rng.normal(size=(3, k, 2))
-        c = rng.normal(size=(3, k)) - rng.choice([0.0, 1.0, 3.0]) * (1e3 if trial % 7 == 0 else 1.0)
-        mask = rng.random((3, k)) < 0.9
-        y, feasible = solve_planar_qps(ref, G, c, mask, "relaxed", penalty)
-        exact, ok = solve_planar_qps(ref, G, c, mask)
-        np.testing.assert_array_equal(feasible, ok)
-        np.testing.assert_array_equal(y[feasible], exact[feasible])
-        for r in np.flatnonzero(~feasible):
-            g, b = G[r][mask[r]], c[r][mask[r]]
-            m = len(b)
-            P = np.diag(np.r_[1.0, 1.0, np.full(m, penalty)])
-            q = np.r_[-ref[r], np.zeros(m)]
-            x = qpsolvers.solve_qp(P, q, -np.hstack((g, np.eye(m))), b, solver="quadprog")
-
-            def objective(v, g=g, b=b, r=r):
-                return 0.5 * np.sum((v - ref[r]) ** 2) + 0.5 * penalty * np.sum(np.maximum(0.0, -(g @ v + b)) ** 2)
-
-            assert objective(y[r]) <= objective(x[:2]) * (1 + 1e-9) + 1e-12
-            np.testing.assert_allclose(y[r], x[:2], rtol=1e-6, atol=1e-6 * (1 + np.abs(x[:2]).max()))
-            relaxed += 1
-    assert relaxed > 100
-    with pytest.raises(ValueError, match="fallback"):
-        solve_planar_qps(ref, G, c, mask, "closest")
-
-
 def test_shares_add_up_to_the_pair_rows(rng):
     """Any inputs meeting both robots' shares meet the joint pair row: the safety of the split."""
     config = ShieldConfig()

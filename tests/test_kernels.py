@@ -193,9 +193,29 @@ def test_planar_kernels_match_the_enumeration():
 
     # infeasible robots: the least-violating candidate, over every row (the numpy path looks at generated rows)
     assert np.all(worst(y_k)[~ok_n] <= worst(y_n)[~ok_n] + 1e-9)
-    y_skip, ok_skip = solve_planar_qps(ref, G, c, mask, "reference")
+    y_skip, ok_skip = solve_planar_qps(ref, G, c, mask, least_violating=False)
     np.testing.assert_array_equal(ok_skip, ok_n)
     np.testing.assert_array_equal(y_skip[~ok_n], ref[~ok_n])
+
+
+def test_the_least_violating_candidate_is_the_exhaustive_enumerations():
+    """The compiled enumeration scores each candidate only until it is out of the running, rows reordered as it goes;
+    its choice must be the numpy enumeration's, which scores every candidate on every row (many rows, jam-like:
+    most robots infeasible, so the early exits and the reordering are exercised)."""
+    from shields.decentralized import _TOL, planar_enumerate
+
+    rng = np.random.default_rng(5)
+    n, k = 80, 60
+    ref = rng.normal(size=(n, 2)) * 3.0
+    G = rng.normal(size=(n, k, 2))
+    c = rng.normal(size=(n, k)) - 0.5
+    mask = rng.random((n, k)) < 0.9
+    G[1, 3], c[1, 3] = G[1, 2], c[1, 2]  # a duplicate row: parallel lines, no crossing
+    y_k, ok_k = planar_enumerate(ref, G, c, mask, _TOL)
+    y_n, ok_n = oracles._enumerate(ref, G, c, mask)
+    assert (~ok_n).sum() > n // 2
+    np.testing.assert_array_equal(ok_k, ok_n)
+    np.testing.assert_allclose(y_k, y_n, rtol=0, atol=1e-9)
 
 
 def _random_pair_rows(rng, m, n):
