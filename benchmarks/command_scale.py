@@ -357,13 +357,15 @@ def orca_simulator(states: np.ndarray, config: ShieldConfig, obstacles=None):
 
 
 ORCA_STRIDE = 100  # the ORCA comparison times every this-many-th state of the decentralized crossing
+ORCA_BUDGET = 300.0  # [s] of wall time for that crossing; the table says how far it got
 
 
 def run_orca(quick: bool = False, config: ShieldConfig | None = None) -> list[dict]:
     """Decentralized calls against ORCA doStep on the same states (PD saturated at a_max): the states of the
     decentralized shield's own closed loop on the crossing, every ``ORCA_STRIDE``-th call of a whole crossing at
-    N = 1000 (so the jam is in), the 5th call from rest at N = 10,000. Each state is timed ``repeats`` times,
-    alternating the decentralized call, the same with 2,000 obstacles and doStep on an RVO2 simulator built on it."""
+    N = 1000 (so the jam is in; ``ORCA_BUDGET`` of wall time at most), the 5th call from rest at N = 10,000. Each
+    state is timed ``repeats`` times, alternating the decentralized call, the same with 2,000 obstacles and doStep
+    on an RVO2 simulator built on it."""
     config = config or ShieldConfig()
     dec = replace(config, mode="decentralized")
     whole = round(WHOLE_SECONDS / config.dt)
@@ -375,12 +377,15 @@ def run_orca(quick: bool = False, config: ShieldConfig | None = None) -> list[di
         states, goals = crossing_scene(n)
         loop = CascadedCBFShield(dec)
         progress(f"orca N={n}: {steps} decentralized calls, every {stride}th state timed against doStep")
-        sampled = []
+        sampled, started, ran = [], time.perf_counter(), 0
         for step in range(steps):
             u, _ = loop.filter(states, pd(states, goals, config.a_max))
             states = dynamics.step(states, u, config.dt)
-            if (step + 1) % stride == 0:
+            ran = step + 1
+            if ran % stride == 0:
                 sampled.append(states)
+            if time.perf_counter() - started > ORCA_BUDGET:
+                break
         times = {"decentralized": [], "decentralized, obstacles": [], "orca": []}
         shield = CascadedCBFShield(dec)
         for x in sampled:
@@ -397,7 +402,7 @@ def run_orca(quick: bool = False, config: ShieldConfig | None = None) -> list[di
                     for k in range(n):
                         sim.setAgentPrefVelocity(k, (float(preferred[k, 0]), float(preferred[k, 1])))
                     times["orca"].append(_timed(sim.doStep)[1])
-        out.append({"n": n, "obstacles": 2000, "states": len(sampled), "span": steps * config.dt,
+        out.append({"n": n, "obstacles": 2000, "states": len(sampled), "span": ran * config.dt,
                     "stats": {k: _stats(v) for k, v in times.items()}})  # fmt: skip
     return out
 
