@@ -600,7 +600,8 @@ def summary_rows(found: dict) -> list[list[str]]:
     for r in found["orca"]:
         dec, orc = r["stats"]["decentralized"]["median"], r["stats"]["orca"]["median"]
         obs = r["stats"]["decentralized, obstacles"]["median"]
-        rows.append([f"decentralized vs ORCA doStep, N = {r['n']}", "<= 1x",
+        span = f"{r['states']} states over {r['span']:g} s of its crossing" if "states" in r else "one state"
+        rows.append([f"decentralized vs ORCA doStep, N = {r['n']}, {span}", "<= 1x",
                      f"{dec / orc:.2f}x ({_ms(dec)} vs {_ms(orc)} ms)" if np.isfinite(orc) else "ORCA not installed",
                      _met(np.isfinite(orc) and dec <= orc)])  # fmt: skip
         rows.append([f"decentralized with {r['obstacles']:,} obstacles vs none, N = {r['n']}", "<= 2x",
