@@ -600,7 +600,7 @@ def summary_rows(found: dict) -> list[list[str]]:
     for r in found["orca"]:
         dec, orc = r["stats"]["decentralized"]["median"], r["stats"]["orca"]["median"]
         obs = r["stats"]["decentralized, obstacles"]["median"]
-        span = f"{r['states']} states over {r['span']:g} s of its crossing" if "states" in r else "one state"
+        span = f"{r['states']} state{'s' * (r['states'] != 1)} over {r['span']:g} s of its crossing"
         rows.append([f"decentralized vs ORCA doStep, N = {r['n']}, {span}", "<= 1x",
                      f"{dec / orc:.2f}x ({_ms(dec)} vs {_ms(orc)} ms)" if np.isfinite(orc) else "ORCA not installed",
                      _met(np.isfinite(orc) and dec <= orc)])  # fmt: skip
