@@ -44,6 +44,13 @@ DAMPING = 1.5  # [s^-1] the crossing PD's velocity gain
 # first 40 calls alone), timed in the phases below [s]
 WHOLE_SECONDS = 30.0
 PHASES = ((0.0, 4.0), (4.0, 12.0), (12.0, 20.0), (20.0, 30.0))
+
+
+def whole_steps(dt: float) -> int:
+    """The control steps of a whole crossing (``WHOLE_SECONDS``) at period dt."""
+    return round(WHOLE_SECONDS / dt)
+
+
 TARGETS = {
     "median_1000": 0.020,  # [s] cascaded control loop, N = 1000
     "p99_1000": 0.060,
@@ -102,7 +109,7 @@ class LoopResult:
     @property
     def whole(self) -> bool:
         """Every call of a whole crossing (``WHOLE_SECONDS`` from rest), none cut by the wall budget."""
-        return self.calls >= round(WHOLE_SECONDS / self.dt)
+        return self.calls >= whole_steps(self.dt)
 
     def phase(self, start: float, stop: float) -> dict[str, float]:
         """The stats of the calls at t in [start, stop) [s]."""
@@ -144,7 +151,7 @@ def run_crossing(quick: bool = False, config: ShieldConfig | None = None) -> lis
     QP1, whole crossings (every call of ``WHOLE_SECONDS`` from rest; the targets are read off them); with the
     paper's unbounded QP1, the calls a wall budget allows from rest; N = 10,000 from rest, 8 calls."""
     config = config or ShieldConfig()
-    whole = round(WHOLE_SECONDS / config.dt)
+    whole = whole_steps(config.dt)
     plan = [  # (N, command limit, timed steps, qp1_bounds, wall budget [s] of the timed calls)
         (100, None, whole, "reachable", None),
         (100, None, 60, "none", 20.0),
@@ -298,7 +305,7 @@ def run_seeds(quick: bool = False, config: ShieldConfig | None = None) -> list[d
     """The robustness table: the whole crossing (N = 1000, ``WHOLE_SECONDS`` from rest) and cold calls on the random
     dense scene (``DENSITIES``, the PD at 1 and 100 a_max) on the seeds ``SEEDS``, default QP1 only."""
     config = config or ShieldConfig()
-    n, steps, repeats = (100, 8, 1) if quick else (1000, round(WHOLE_SECONDS / config.dt), 3)
+    n, steps, repeats = (100, 8, 1) if quick else (1000, whole_steps(config.dt), 3)
     out = []
     for seed in SEEDS:
         progress(f"other seeds: crossing N={n}, seed {seed}, {steps} calls from rest")
@@ -368,7 +375,7 @@ def run_orca(quick: bool = False, config: ShieldConfig | None = None) -> list[di
     on an RVO2 simulator built on it."""
     config = config or ShieldConfig()
     dec = replace(config, mode="decentralized")
-    whole = round(WHOLE_SECONDS / config.dt)
+    whole = whole_steps(config.dt)
     plan = ((100, 10, 5),) if quick else ((1000, whole, ORCA_STRIDE), (10_000, 5, 5))  # (N, steps, stride)
     repeats = 2 if quick else 3
     rng = np.random.default_rng(1)
@@ -466,7 +473,7 @@ def tables(crossing, sweep, slow, orca, seeds=()) -> str:
             f"N = 10,000 median over its {r10k.calls} calls from rest {_ms(med)} ms "
             f"(target <= 250: {_met(med <= TARGETS['median_10000'])})"
         )
-    worst_200 = [r for r in crossing if r.n <= 200 and r.label.endswith(", QP1 " + QP1_VARIANTS[TARGET_VARIANT])]
+    worst_200 = [r for (n, _), r in by.items() if n <= 200]
     if worst_200:
         worst = max(r.stats["max"] for r in worst_200)
         checks.append(
