@@ -349,7 +349,8 @@ class Decentralized:
         u = np.clip(y / scale, lo, hi)
         qp2_status = "optimal"
         if not ok2.all():
-            u, qp2_status = self._second_round(cons2, seen, ~ok2, u, u_fl, states, bounds)
+            # round 2 stops at its exact rung: when it is infeasible round 3 re-solves every robot it did
+            u, qp2_status = self._second_round(cons2, seen, ~ok2, u, u_fl, states, bounds, relax=False)
             if qp2_status != "optimal":  # third round: the stuck robots and their neighbours together
                 linked = robot & seen
                 jr = np.maximum(cons2.j, 0)
@@ -362,7 +363,7 @@ class Decentralized:
         extra = {"infeasible_robots": ~ok2}
         return Pass(u_qp1, qp1_status, 0.0, u_fl, u, qp2_status, 0.0, unshielded, t_qp1, t_fl, extra)
 
-    def _second_round(self, cons, seen, stuck, u, u_fl, states, bounds):
+    def _second_round(self, cons, seen, stuck, u, u_fl, states, bounds, relax=True):
         """The robots ``stuck`` re-solve QP2 jointly against the planned inputs of everyone else.
 
         A row between a re-solving robot i and a settled robot j becomes i's alone with c + b . u_j
@@ -370,7 +371,8 @@ class Decentralized:
         between two re-solving robots stay joint. It is one call of the centralized ladder over the
         re-solving robots (relaxed with the box hard, then braking), so a pair is safe whenever that
         QP is feasible. Round 2 re-solves the robots whose share was infeasible; round 3, if still
-        needed, those robots together with their neighbours.
+        needed, those robots together with their neighbours. Without ``relax`` the joint QP stops at its exact
+        rung (round 2: round 3 replaces every input a relaxed round 2 would have given).
         """
         robot = cons.j >= 0
         jr = np.maximum(cons.j, 0)
@@ -385,7 +387,7 @@ class Decentralized:
         j = np.where(settled_partner, -1, j)
         local = PairConstraints(i[touches], j[touches], a[touches], b[touches], c[touches])
         lo, hi = bounds
-        result = self._joint.solve(local, u_fl, lo, hi)
+        result = self._joint.solve(local, u_fl, lo, hi, relax=relax)
         u = u.copy()
         if result.x is None:
             u[stuck] = braking_input(states[stuck], self.config, (lo[stuck], hi[stuck]))

@@ -141,3 +141,36 @@ def test_resolver_rejects_bad_parameters(kwargs, match):
 
     with pytest.raises(ValueError, match=match):
         DeadlockResolver(CascadedCBFShield(), **kwargs)
+
+
+def test_round_two_stops_at_its_exact_rung_and_round_three_gives_the_same_inputs():
+    """Round 2 of the decentralized QP2 (the robots whose share is infeasible, solved jointly) stops at its exact
+    rung: when that joint QP is infeasible, round 3 re-solves every robot round 2 did, so a relaxed round 2 would
+    be thrown away. On a 30-robot crossing whose jam makes round 2 infeasible, the shield's inputs equal, call for
+    call, those of a shield whose round 2 relaxes, and round 2 is infeasible in some calls."""
+    from benchmarks.command_scale import crossing_scene, pd
+    from safe_swarm_env import dynamics
+
+    config = ShieldConfig(mode="decentralized")
+    states, goals = crossing_scene(30, 0)
+    ours, relaxing = CascadedCBFShield(config), CascadedCBFShield(config)
+    strategy = relaxing._strategy
+    rounds = []
+
+    def relaxed_round(*args, relax=True, **kwargs):
+        u, status = type(strategy)._second_round(strategy, *args, relax=True, **kwargs)
+        rounds.append((relax, status))
+        return u, status
+
+    strategy._second_round = relaxed_round
+    infeasible = 0
+    for _ in range(120):
+        u_nominal = pd(states, goals, config.a_max)
+        rounds.clear()
+        u, info = ours.filter(states, u_nominal)
+        u_relaxing, info_relaxing = relaxing.filter(states, u_nominal)
+        np.testing.assert_array_equal(u, u_relaxing)
+        assert info["qp2_status"] == info_relaxing["qp2_status"]
+        infeasible += bool(rounds) and not rounds[0][0] and rounds[0][1] != "optimal"  # round 2 did not solve
+        states = dynamics.step(states, u, config.dt)
+    assert infeasible >= 10

@@ -1068,3 +1068,51 @@ def test_a_relaxed_answer_stands_when_the_added_rows_hold(rng, monkeypatch):
     guess = np.full(n, np.hypot(config.a_max, config.a_max))
     assert (answer_acceleration(states, info["u_qp1"], u) > guess).any()  # the check really ran
     np.testing.assert_allclose(u, u_box, atol=2e-3)
+
+
+@pytest.mark.parametrize("n", [3, 40])  # 3 robots: the dense path (< 64 rows); 40: constraint generation
+def test_a_layer_without_relax_fails_an_infeasible_qp_and_solves_a_feasible_one_as_before(n, monkeypatch):
+    """``CBFQP.solve(..., relax=False)`` stops after the exact rung: an infeasible QP (overlapping robots at rest) gives
+    "failed" with no input and never reaches a relaxed solver; a feasible QP gives the same optimum as with the
+    relaxed rung allowed."""
+    from shields import qp
+    from shields.barriers import unicycle_constraints
+    from shields.qp import layer
+
+    config = ShieldConfig()
+    shield = CascadedCBFShield(config)
+    rng = np.random.default_rng(3)
+    crowd = np.column_stack([rng.normal(0.0, 0.05, (n, 2)), np.zeros(n), rng.uniform(-3, 3, n)])  # overlapping, at rest
+    side = int(np.ceil(np.sqrt(n)))
+    grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n] * 0.5
+    spread = np.column_stack([grid, rng.uniform(-0.5, 0.5, n), rng.uniform(-3, 3, n)])
+    for states, feasible in ((crowd, False), (spread, True)):
+        rows = shield._rows(states, None)
+        cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
+        assert cons.c.shape[0] >= (64 if n == 40 else 1)
+        lo, hi = input_bounds(states, config)
+        reference = rng.uniform(-3.0, 3.0, (n, 2))
+        if feasible:
+            with_relax = qp.CBFQP(config.H, "auto", config.relax_penalty).solve(cons, reference, lo, hi)
+            exact = qp.CBFQP(config.H, "auto", config.relax_penalty).solve(cons, reference, lo, hi, relax=False)
+            assert with_relax.status == exact.status == "optimal"
+            np.testing.assert_array_equal(exact.x, with_relax.x)
+            continue
+        with monkeypatch.context() as patch:
+            patch.setattr(layer, "relaxed_large", lambda *a, **k: pytest.fail("relaxed rung reached"))
+            patch.setattr(layer, "solve_matrix", _refuse_relaxed(layer.solve_matrix))
+            result = qp.CBFQP(config.H, "auto", config.relax_penalty).solve(cons, reference, lo, hi, relax=False)
+        assert result.status == "failed" and result.x is None
+        relaxed = qp.CBFQP(config.H, "auto", config.relax_penalty).solve(cons, reference, lo, hi)
+        assert relaxed.status == "relaxed" and np.isfinite(relaxed.x).all()
+
+
+def _refuse_relaxed(solve_matrix):
+    """``solve_matrix`` that fails the test when called with a penalty (the dense path's relaxed rung)."""
+
+    def exact_only(*args):
+        if len(args) > 7 and args[7] is not None:
+            pytest.fail("relaxed rung reached")
+        return solve_matrix(*args)
+
+    return exact_only

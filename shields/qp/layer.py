@@ -22,6 +22,8 @@ never an M x 2N matrix, until a backend needs one. One call walks:
    (``tempered``): the feasible set is the same, their slacks weigh less.
 5. ``"failed"``: both solves failed (a backend raised, returned nothing or non-finite values). The
    result has no x; the stage applies its own last rung (QP1 passes its reference on, QP2 brakes).
+   A caller whose next rung is another QP (the decentralized shield's second round) may stop after the exact
+   rung (``relax=False``): an infeasible QP then fails without the relaxed solve.
 
 A call never raises and never returns NaN. An exact daqp solve leaves its active set in the memory for
 the next call; any other outcome but the shortcut empties it.
@@ -202,13 +204,22 @@ class CBFQP:
         return w
 
     def solve(
-        self, cons: PairConstraints, reference: np.ndarray, lo: np.ndarray, hi: np.ndarray, start=None, keys=None
+        self,
+        cons: PairConstraints,
+        reference: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        start=None,
+        keys=None,
+        relax: bool = True,
     ) -> QPResult:
         """The ladder on rows ``cons`` with reference, lo, hi (N, 2) (infinite bounds allowed); see the module.
 
         ``start``: the reference clipped into the box when the caller has it (an unbounded QP1: the reference).
         ``keys``: ``row_keys`` of the rows when the caller has them (the cascade's two layers share their rows'
         pairs, so it computes them once); else computed here when the memory needs them.
+        ``relax=False``: stop after the exact rung, "failed" when the QP is infeasible (a caller with its own next
+        rung, such as a larger QP, that would discard the relaxed answer).
         """
         n, m = reference.shape[0], cons.c.shape[0]
         if start is None:
@@ -220,16 +231,16 @@ class CBFQP:
             keys = self.keys_for(cons, n)  # rows in pair form: obstacle rows keyed by their place
         weights = self.weights(n)
         if m < DENSE_ROWS_BELOW or dense_when_warm(memory, m, n):
-            return self._dense(cons, weights, reference, lo, hi, memory, keys)
+            return self._dense(cons, weights, reference, lo, hi, memory, keys, relax)
         hopeless, ranges = False, None  # hopeless: some row fails on the whole box, the exact rung cannot succeed
         if self.cull and m >= CULL_FROM_ROWS:  # generation checks every row each round: drop those that cannot bind
             cons, low, high, kept, hopeless = cull(cons, lo, hi)
             if kept is not None and keys is not None:
                 keys = keys[kept]
             ranges = (low, high)
-        return self._generated(cons, weights, reference, lo, hi, start, memory, keys, hopeless, ranges)
+        return self._generated(cons, weights, reference, lo, hi, start, memory, keys, hopeless, ranges, relax)
 
-    def _dense(self, cons, weights, reference, lo, hi, memory, keys) -> QPResult:
+    def _dense(self, cons, weights, reference, lo, hi, memory, keys, relax=True) -> QPResult:
         """Every row at once: the certificate and warm daqp (or the configured dense backend), then relaxed."""
         n, m = reference.shape[0], cons.c.shape[0]
         solver = self.solver if self.solver != "auto" else choose_solver("auto", m, 2 * n)
@@ -238,11 +249,13 @@ class CBFQP:
             x = daqp_remembered(cons.i, cons.j, cons.a, cons.b, cons.c, w, r, lb, ub, n, memory, keys)
             if x is not None:
                 return QPResult(x.reshape(n, 2), "optimal", 0.0)
-            rungs = ((self.relax_penalty, "relaxed"),)
+            rungs = ((self.relax_penalty, "relaxed"),) if relax else ()
         else:
-            rungs = ((None, "optimal"), (self.relax_penalty, "relaxed"))
+            rungs = ((None, "optimal"), (self.relax_penalty, "relaxed"))[: 2 if relax else 1]
             if memory is not None:
                 memory.clear()
+        if not rungs:
+            return QPResult(None, "failed", float("inf"))
         A = cons.dense(n_robots=n)  # (M, 2N)
         for penalty, status in rungs:
             rows = cons if penalty is None else tempered(cons, lo, hi)[0]
@@ -251,10 +264,12 @@ class CBFQP:
                 return QPResult(x.reshape(n, 2), status, float(max(0.0, -(A @ x + cons.c).min())))
         return QPResult(None, "failed", float("inf"))
 
-    def _generated(self, cons, weights, reference, lo, hi, start, memory, keys, hopeless=False, ranges=None):
-        """Constraint generation from the violated rows (warm from the memory), then the relaxed rung on the
-        ``tempered`` rows (``relaxed.relaxed_large``); when ``hopeless``, a row fails on the whole box, the exact
-        rung is skipped. ``ranges``: the rows' (low, high) over the box when the caller has them."""
+    def _generated(
+        self, cons, weights, reference, lo, hi, start, memory, keys, hopeless=False, ranges=None, relax=True
+    ):
+        """Constraint generation from the violated rows (warm from the memory), then (with ``relax``) the relaxed
+        rung on the ``tempered`` rows (``relaxed.relaxed_large``); when ``hopeless``, a row fails on the whole box,
+        the exact rung is skipped. ``ranges``: the rows' (low, high) over the box when the caller has them."""
         n = reference.shape[0]
         recalled = None
         if memory is not None:
@@ -268,6 +283,8 @@ class CBFQP:
                 if memory is not None and warm is not None:
                     memory.store(keys, n, warm.rows, warm.bounds)
                 return QPResult(u, "optimal", 0.0)
+        if not relax:
+            return QPResult(None, "failed", float("inf"))
         relaxed, ranges = cons, ranges or (None, None)
         bind = None if ranges[0] is None else ranges[0] < 0.0  # the rows that may bind over the box
         if bind is not None and not bind.all():  # the cull kept every row uncopied (``CULL_COMPACT_BELOW``); the
