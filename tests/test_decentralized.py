@@ -154,23 +154,26 @@ def test_round_two_stops_at_its_exact_rung_and_round_three_gives_the_same_inputs
     config = ShieldConfig(mode="decentralized")
     states, goals = crossing_scene(30, 0)
     ours, relaxing = CascadedCBFShield(config), CascadedCBFShield(config)
-    strategy = relaxing._strategy
-    rounds = []
+    solve, exact_solve = relaxing._strategy._joint.solve, ours._strategy._joint.solve
+    round_two, asked = [], []  # the relaxing shield's round-2 outcomes; our rounds' relax flags
 
-    def relaxed_round(*args, relax=True, **kwargs):
-        u, status = type(strategy)._second_round(strategy, *args, relax=True, **kwargs)
-        rounds.append((relax, status))
-        return u, status
+    def relaxed_solve(*args, relax=True, **kwargs):
+        result = solve(*args, **kwargs)  # relaxed when the exact rung fails, whichever round asks
+        if not relax:
+            round_two.append(result.status)
+        return result
 
-    strategy._second_round = relaxed_round
-    infeasible = 0
+    def recorded_solve(*args, relax=True, **kwargs):
+        asked.append(relax)
+        return exact_solve(*args, relax=relax, **kwargs)
+
+    relaxing._strategy._joint.solve, ours._strategy._joint.solve = relaxed_solve, recorded_solve
     for _ in range(120):
         u_nominal = pd(states, goals, config.a_max)
-        rounds.clear()
         u, info = ours.filter(states, u_nominal)
         u_relaxing, info_relaxing = relaxing.filter(states, u_nominal)
         np.testing.assert_array_equal(u, u_relaxing)
         assert info["qp2_status"] == info_relaxing["qp2_status"]
-        infeasible += bool(rounds) and not rounds[0][0] and rounds[0][1] != "optimal"  # round 2 did not solve
         states = dynamics.step(states, u, config.dt)
-    assert infeasible >= 10
+    assert round_two.count("relaxed") >= 10  # round 2's joint QP had no exact optimum in these calls
+    assert asked.count(False) == len(round_two)  # our round 2 asked for its exact rung alone, every time
