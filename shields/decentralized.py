@@ -374,18 +374,7 @@ class Decentralized:
         needed, those robots together with their neighbours. Without ``relax`` the joint QP stops at its exact
         rung (round 2: round 3 replaces every input a relaxed round 2 would have given).
         """
-        robot = cons.j >= 0
-        jr = np.maximum(cons.j, 0)
-        touches = (stuck[cons.i] | (robot & stuck[jr])) & (seen | ~robot)
-        flip = robot & ~stuck[cons.i] & stuck[jr]  # put the stuck robot first
-        i = np.where(flip, jr, cons.i)
-        j = np.where(flip, cons.i, cons.j)
-        a = np.where(flip[:, None], cons.b, cons.a)
-        b = np.where(flip[:, None], cons.a, cons.b)
-        settled_partner = robot & ~stuck[np.maximum(j, 0)]
-        c = cons.c + np.where(settled_partner, np.einsum("mk,mk->m", b, u[np.maximum(j, 0)]), 0.0)
-        j = np.where(settled_partner, -1, j)
-        local = PairConstraints(i[touches], j[touches], a[touches], b[touches], c[touches])
+        local = PairConstraints(*_joint_rows(cons.i, cons.j, cons.a, cons.b, cons.c, seen, stuck, u))
         lo, hi = bounds
         result = self._joint.solve(local, u_fl, lo, hi, relax=relax)
         u = u.copy()
@@ -396,6 +385,36 @@ class Decentralized:
         return u, "optimal" if result.status == "optimal" else "relaxed"
 
 
+@jit
+def _joint_rows(i, j, a, b, c, seen, stuck, u):
+    """``Decentralized._second_round``'s rows (i, j, a, b, c), compacted: every row of a ``stuck`` robot (a robot
+    pair's only when both robots see each other, ``seen``), the stuck robot first; a row whose partner is settled
+    becomes the stuck robot's alone (j = -1) with c + b . u_partner."""
+    m = i.shape[0]
+    keep = np.zeros(m, dtype=np.bool_)
+    for r in range(m):
+        robot = j[r] >= 0
+        keep[r] = (stuck[i[r]] or (robot and stuck[j[r]])) and (seen[r] or not robot)
+    count = np.count_nonzero(keep)
+    oi, oj, oa, ob, oc = (np.empty(count, dtype=i.dtype), np.empty(count, dtype=j.dtype), np.empty((count, 2)),
+                          np.empty((count, 2)), np.empty(count))  # fmt: skip
+    k = 0
+    for r in range(m):
+        if not keep[r]:
+            continue
+        p, q, first, second = i[r], j[r], a[r], b[r]
+        if q >= 0 and not stuck[p]:  # the partner is the stuck one: it goes first
+            p, q, first, second = q, p, second, first
+        value = c[r]
+        if q >= 0 and not stuck[q]:  # a settled partner: its planned input is fixed
+            value += second[0] * u[q, 0] + second[1] * u[q, 1]
+            q = -1
+        oi[k], oj[k], oc[k] = p, q, value
+        oa[k, 0], oa[k, 1], ob[k, 0], ob[k, 1] = first[0], first[1], second[0], second[1]
+        k += 1
+    return oi, oj, oa, ob, oc
+
+
 @registers_warm_up
 def _warm_up() -> None:
     i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
@@ -404,3 +423,4 @@ def _warm_up() -> None:
     planar_qps(u, G, c, mask, _TOL)
     planar_enumerate(u, G, c, mask, _TOL)
     _capability_split(i, j, np.ones((2, 2)), -np.ones((2, 2)), -np.ones(2), -u, u)
+    _joint_rows(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), keep, keep, u)

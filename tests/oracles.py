@@ -200,6 +200,20 @@ def shares(cons, n_robots, communication=None, split=None):
     return G, c, mask
 
 
+def joint_rows(cons, seen, stuck, u):
+    """The decentralized second round's rows, as its numpy form before ``decentralized._joint_rows``."""
+    robot = cons.j >= 0
+    jr = np.maximum(cons.j, 0)
+    touches = (stuck[cons.i] | (robot & stuck[jr])) & (seen | ~robot)
+    flip = robot & ~stuck[cons.i] & stuck[jr]  # put the stuck robot first
+    i, j = np.where(flip, jr, cons.i), np.where(flip, cons.i, cons.j)
+    a, b = np.where(flip[:, None], cons.b, cons.a), np.where(flip[:, None], cons.a, cons.b)
+    settled_partner = robot & ~stuck[np.maximum(j, 0)]
+    c = cons.c + np.where(settled_partner, np.einsum("mk,mk->m", b, u[np.maximum(j, 0)]), 0.0)
+    j = np.where(settled_partner, -1, j)
+    return i[touches], j[touches], a[touches], b[touches], c[touches]
+
+
 PLANAR_TOL = 1e-9
 
 

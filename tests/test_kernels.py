@@ -237,6 +237,21 @@ def test_shares_kernel_matches_numpy():
             np.testing.assert_array_equal(a, b)
 
 
+def test_second_round_rows_kernel_matches_numpy():
+    from shields.decentralized import _joint_rows
+
+    rng = np.random.default_rng(8)
+    m, n = 600, 40
+    cons = _random_pair_rows(rng, m, n)
+    assert (cons.j < 0).any() and (cons.j >= 0).any()  # obstacle rows and robot pairs
+    u = rng.normal(0.0, 1.0, (n, 2))
+    for share in (0.1, 0.5, 1.0):  # a few stuck robots, half of them, all (round 3 of a whole jam)
+        stuck, seen = rng.random(n) < share, rng.random(m) < 0.7
+        ours = _joint_rows(cons.i, cons.j, cons.a, cons.b, cons.c, seen, stuck, u)
+        for a, b in zip(ours, oracles.joint_rows(cons, seen, stuck, u), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-15, atol=0)
+
+
 def test_capability_split_kernel_matches_numpy():
     from shields.decentralized import capability_split
 
