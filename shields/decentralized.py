@@ -236,8 +236,9 @@ def planar_enumerate(reference, G, c, mask, tol):
 
 
 @jit
-def _shares(i, j, a, b, c, keep, w, n_robots):
-    """``shares``' split, one pass: pair rows split into per-robot rows (G (N, K, 2), c (N, K), mask (N, K)).
+def _shares(i, j, a, b, c, keep, w, n_robots, scale, extra):
+    """``shares``' split, one pass: pair rows split into per-robot rows (G (N, K + extra, 2), c, mask (N, K +
+    extra)), the coefficients divided by ``scale`` (2,) and the last ``extra`` slots left empty for the caller.
 
     Robot i gets w c + a . u_i >= 0 (all of c for an obstacle row, j < 0), robot j gets
     (1 - w) c + b . u_j >= 0; each robot's rows in the numpy order: first those where it is i, then
@@ -253,21 +254,21 @@ def _shares(i, j, a, b, c, keep, w, n_robots):
     k = 1
     for q in range(n_robots):
         k = max(k, count[q])
-    G = np.zeros((n_robots, k, 2))
-    out = np.zeros((n_robots, k))
-    mask = np.zeros((n_robots, k), dtype=np.bool_)
+    G = np.zeros((n_robots, k + extra, 2))
+    out = np.zeros((n_robots, k + extra))
+    mask = np.zeros((n_robots, k + extra), dtype=np.bool_)
     fill = np.zeros(n_robots, dtype=np.int64)
     for r in range(m):
         if keep[r]:
             q, s = i[r], fill[i[r]]
-            G[q, s, 0], G[q, s, 1] = a[r, 0], a[r, 1]
+            G[q, s, 0], G[q, s, 1] = a[r, 0] / scale[0], a[r, 1] / scale[1]
             out[q, s] = (w[r] if j[r] >= 0 else 1.0) * c[r]
             mask[q, s] = True
             fill[q] += 1
     for r in range(m):
         if keep[r] and j[r] >= 0:
             q, s = j[r], fill[j[r]]
-            G[q, s, 0], G[q, s, 1] = b[r, 0], b[r, 1]
+            G[q, s, 0], G[q, s, 1] = b[r, 0] / scale[0], b[r, 1] / scale[1]
             out[q, s] = (1.0 - w[r]) * c[r]
             mask[q, s] = True
             fill[q] += 1
@@ -299,17 +300,26 @@ def capability_split(cons, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return _capability_split(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
 
 
-def shares(cons, n_robots: int, communication: np.ndarray | None = None, split: np.ndarray | None = None):
+def shares(
+    cons,
+    n_robots: int,
+    communication: np.ndarray | None = None,
+    split: np.ndarray | None = None,
+    scale: np.ndarray | None = None,
+    extra: int = 0,
+):
     """Split pair rows into per-robot rows: (G (N, K, 2), c (N, K), mask (N, K)).
 
     ``cons`` is a ``PairConstraints``; ``communication`` (M,) bool marks the rows both robots can
     see (robot pairs only; obstacle rows are always kept); ``split`` (M,) is robot i's fraction of c
-    (default 1/2).
+    (default 1/2). ``scale`` (2,): the coefficients come divided by it (a change of variables y = scale u); ``extra``:
+    that many empty slots (mask False) after each robot's K, for rows of the caller's own (QP2's box).
     """
     robot = cons.j >= 0
     keep = np.ones(cons.c.shape[0], dtype=bool) if communication is None else (communication | ~robot)
     w = np.full(cons.c.shape[0], 0.5) if split is None else np.ascontiguousarray(split, dtype=float)
-    return _shares(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots)
+    scale = np.ones(2) if scale is None else np.asarray(scale, dtype=float)
+    return _shares(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots, scale, extra)
 
 
 class Decentralized:
@@ -338,13 +348,12 @@ class Decentralized:
         t_fl = time.perf_counter()
         lo, hi = bounds
         cons2 = unicycle_constraints(rows, states, alpha_h)
-        G, c, mask = shares(cons2, n, seen, capability_split(cons2, lo, hi))
         scale = np.sqrt(np.asarray(cfg.H, dtype=float))  # y = sqrt(H) u turns H into the identity
-        box = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # y_a >= .., -y_a >= .., ...
-        box_c = np.column_stack((-scale[0] * lo[:, 0], scale[0] * hi[:, 0], -scale[1] * lo[:, 1], scale[1] * hi[:, 1]))
-        G = np.concatenate((G / scale, np.broadcast_to(box, (n, 4, 2))), axis=1)
-        c = np.concatenate((c, box_c), axis=1)
-        mask = np.concatenate((mask, np.ones((n, 4), dtype=bool)), axis=1)
+        G, c, mask = shares(cons2, n, seen, capability_split(cons2, lo, hi), scale, extra=4)  # the box's 4 last
+        G[:, -4:] = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # y_a >= .., -y_a >= .., ...
+        c[:, -4], c[:, -3] = -scale[0] * lo[:, 0], scale[0] * hi[:, 0]
+        c[:, -2], c[:, -1] = -scale[1] * lo[:, 1], scale[1] * hi[:, 1]
+        mask[:, -4:] = True
         y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, least_violating=False)  # rounds 2-3 re-solve ~ok2
         u = np.clip(y / scale, lo, hi)
         qp2_status = "optimal"
@@ -419,7 +428,7 @@ def _joint_rows(i, j, a, b, c, seen, stuck, u):
 def _warm_up() -> None:
     i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
     u, keep = np.ones((2, 2)), np.ones(2, dtype=np.bool_)
-    G, c, mask = _shares(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), keep, np.full(2, 0.5), 2)
+    G, c, mask = _shares(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), keep, np.full(2, 0.5), 2, np.ones(2), 4)
     planar_qps(u, G, c, mask, _TOL)
     planar_enumerate(u, G, c, mask, _TOL)
     _capability_split(i, j, np.ones((2, 2)), -np.ones((2, 2)), -np.ones(2), -u, u)

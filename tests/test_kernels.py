@@ -235,6 +235,13 @@ def test_shares_kernel_matches_numpy():
     for split in (None, rng.random(m)):
         for a, b in zip(shares(cons, n, seen, split), oracles.shares(cons, n, seen, split), strict=True):
             np.testing.assert_array_equal(a, b)
+    # QP2's form: coefficients divided by sqrt(H), four empty slots after each robot's rows for its box
+    scale = np.sqrt([1.0, 0.07])
+    G, c, mask = shares(cons, n, seen, split, scale, extra=4)
+    G_ref, c_ref, mask_ref = oracles.shares(cons, n, seen, split)
+    np.testing.assert_array_equal(G, np.concatenate((G_ref / scale, np.zeros((n, 4, 2))), axis=1))
+    np.testing.assert_array_equal(c, np.concatenate((c_ref, np.zeros((n, 4))), axis=1))
+    np.testing.assert_array_equal(mask, np.concatenate((mask_ref, np.zeros((n, 4), dtype=bool)), axis=1))
 
 
 def test_second_round_rows_kernel_matches_numpy():
