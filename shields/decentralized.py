@@ -388,7 +388,8 @@ class Decentralized:
         result = self._joint.solve(local, u_fl, lo, hi, relax=relax)
         u = u.copy()
         if result.x is None:
-            u[stuck] = braking_input(states[stuck], self.config, (lo[stuck], hi[stuck]))
+            if relax:  # the last rung; a failed round 2 leaves its robots to round 3
+                u[stuck] = braking_input(states[stuck], self.config, (lo[stuck], hi[stuck]))
             return u, "failed"
         u[stuck] = result.x[stuck]
         return u, "optimal" if result.status == "optimal" else "relaxed"
