@@ -16,8 +16,10 @@ Each robot's QP has two variables, so all N of them are solved at once, exactly,
 the optimum of  min |y - r|^2  s.t.  g_k . y + c_k >= 0  in the plane is the reference itself,
 its projection onto one constraint line, or the crossing of two lines; the feasible candidate
 closest to r is the optimum. QP2's weight H is made the identity by scaling y = sqrt(H) u, and
-its box becomes four more half-planes. Rows are added by constraint generation (start from the
-rows the reference violates, add those the solution violates) so the candidate sets stay small.
+its box becomes four more half-planes; a robot's QP2 rows that hold for every input in its box are left
+out (in the N = 1000 crossing's jam, two thirds of them), which changes neither its QP's feasible set nor
+its optimum. Rows are added by constraint generation (start from the rows the reference violates, add
+those the solution violates) so the candidate sets stay small.
 A robot whose QP1 is infeasible takes its least-violating candidate. The robots whose QP2 share is
 infeasible re-solve in a second round against their neighbours' first-round inputs
 (``Decentralized._second_round``), all together through the ladder of ``shields.qp``.
@@ -41,15 +43,18 @@ from .unicycle import braking_input, unshielded_input
 _TOL = 1e-9  # row violation accepted in the planar QPs
 
 
-def solve_planar_qps(reference, G, c, mask, least_violating: bool = True):
+def solve_planar_qps(reference, G, c, mask, least_violating: bool = True, size=None):
     """Solve N independent QPs  min |y - r|^2  s.t.  G_k . y + c_k >= 0 (k where mask), y in R^2.
 
     reference (N, 2), G (N, K, 2), c (N, K), mask (N, K) bool (padding rows False).
     Returns y (N, 2) and feasible (N,) bool; an infeasible robot gets its least-violating candidate,
     or, with ``least_violating=False`` (a caller that re-solves those robots), its reference.
     The exact incremental kernel solves every robot; the enumeration only the infeasible ones.
+    ``size`` (N,): each robot's largest |c_k| for its feasibility tolerance ``_TOL`` (1 + size), when the caller
+    has it (``shares`` over a box, which leaves out rows that cannot bind but counts them here); else from c.
     """
-    y, feasible = planar_qps(reference, G, c, mask, _TOL)
+    size = _row_sizes(c, mask) if size is None else size
+    y, feasible = planar_qps(reference, G, c, mask, _TOL, size)
     stuck = np.flatnonzero(~feasible)
     if stuck.size and not least_violating:
         y[stuck] = reference[stuck]
@@ -69,8 +74,20 @@ def _robot_tolerance(c, mask, r, tol):
 
 
 @jit
-def planar_qps(reference, G, c, mask, tol):
-    """``solve_planar_qps`` for the feasible robots: min |y - r|^2 s.t. G_k . y + c_k >= 0.
+def _row_sizes(c, mask):
+    """Each robot's largest |c_k| over its rows (N,): its feasibility tolerance is tol (1 + that)."""
+    size = np.zeros(c.shape[0])
+    for r in range(c.shape[0]):
+        for k in range(c.shape[1]):
+            if mask[r, k]:
+                size[r] = max(size[r], abs(c[r, k]))
+    return size
+
+
+@jit
+def planar_qps(reference, G, c, mask, tol, size):
+    """``solve_planar_qps`` for the feasible robots: min |y - r|^2 s.t. G_k . y + c_k >= 0, robot r's rows accepted
+    within tol (1 + size[r]).
 
     Incremental: take the rows in order; when the optimum so far violates row k, the new optimum
     lies on row k's line (the objective is strictly convex), so it is the clipped projection of r
@@ -82,7 +99,7 @@ def planar_qps(reference, G, c, mask, tol):
     y = reference.copy()
     feasible = np.ones(n, dtype=np.bool_)
     for r in range(n):
-        eps = _robot_tolerance(c, mask, r, tol)
+        eps = tol * (1 + size[r])
         yx, yy = reference[r, 0], reference[r, 1]
         for k in range(k_max):
             if not mask[r, k]:
@@ -236,43 +253,68 @@ def planar_enumerate(reference, G, c, mask, tol):
 
 
 @jit
-def _shares(i, j, a, b, c, keep, w, n_robots, scale, extra):
-    """``shares``' split, one pass: pair rows split into per-robot rows (G (N, K + extra, 2), c, mask (N, K +
-    extra)), the coefficients divided by ``scale`` (2,) and the last ``extra`` slots left empty for the caller.
-
-    Robot i gets w c + a . u_i >= 0 (all of c for an obstacle row, j < 0), robot j gets
-    (1 - w) c + b . u_j >= 0; each robot's rows in the numpy order: first those where it is i, then
-    those where it is j, each in row order.
-    """
-    m = i.shape[0]
+def _share_counts(i, j, a, b, c, keep, w, n_robots, lo, hi, binds):
+    """``shares``' first pass: which shares each robot gets (``binds`` (M, 2), robot i's then robot j's, written for
+    every row), how many (N,) and each robot's largest |c| over every share (N,). With a box (lo, hi (N, 2); empty:
+    none) a share that holds for every input in its robot's box (its least value there, share + sum_k min(a_k lo_k,
+    a_k hi_k), >= 0) is left out."""
+    box = lo.shape[0] > 0
     count = np.zeros(n_robots, dtype=np.int64)
-    for r in range(m):
-        if keep[r]:
-            count[i[r]] += 1
-            if j[r] >= 0:
-                count[j[r]] += 1
-    k = 1
-    for q in range(n_robots):
-        k = max(k, count[q])
-    G = np.zeros((n_robots, k + extra, 2))
-    out = np.zeros((n_robots, k + extra))
-    mask = np.zeros((n_robots, k + extra), dtype=np.bool_)
+    size = np.zeros(n_robots)
+    for r in range(i.shape[0]):
+        binds[r, 0] = binds[r, 1] = False
+        if not keep[r]:
+            continue
+        p, q = i[r], j[r]
+        share = (w[r] if q >= 0 else 1.0) * c[r]
+        size[p] = max(size[p], abs(share))
+        if box:
+            share += min(a[r, 0] * lo[p, 0], a[r, 0] * hi[p, 0]) + min(a[r, 1] * lo[p, 1], a[r, 1] * hi[p, 1])
+        if not box or share < 0.0:
+            binds[r, 0] = True
+            count[p] += 1
+        if q >= 0:
+            share = (1.0 - w[r]) * c[r]
+            size[q] = max(size[q], abs(share))
+            if box:
+                share += min(b[r, 0] * lo[q, 0], b[r, 0] * hi[q, 0]) + min(b[r, 1] * lo[q, 1], b[r, 1] * hi[q, 1])
+            if not box or share < 0.0:
+                binds[r, 1] = True
+                count[q] += 1
+    return count, size
+
+
+@jit
+def _share_fill(i, j, a, b, c, w, binds, scale, lo, hi, size, G, out, mask):
+    """``shares``' second pass into G (N, K, 2), out (N, K), mask (N, K), zeros on entry: robot i gets
+    w c + a . u_i >= 0 (all of c for an obstacle row, j < 0), robot j gets (1 - w) c + b . u_j >= 0, the
+    coefficients divided by ``scale``; each robot's rows in the numpy order: first those where it is i, then those
+    where it is j, each in row order. With a box its four rows take the last four slots, in y = scale u:
+    y_0 - scale_0 lo_0 >= 0, -y_0 + scale_0 hi_0 >= 0, then the same for y_1 (and count in ``size``)."""
+    n_robots, k = mask.shape
     fill = np.zeros(n_robots, dtype=np.int64)
-    for r in range(m):
-        if keep[r]:
+    for r in range(i.shape[0]):
+        if binds[r, 0]:
             q, s = i[r], fill[i[r]]
             G[q, s, 0], G[q, s, 1] = a[r, 0] / scale[0], a[r, 1] / scale[1]
             out[q, s] = (w[r] if j[r] >= 0 else 1.0) * c[r]
             mask[q, s] = True
             fill[q] += 1
-    for r in range(m):
-        if keep[r] and j[r] >= 0:
+    for r in range(i.shape[0]):
+        if binds[r, 1]:
             q, s = j[r], fill[j[r]]
             G[q, s, 0], G[q, s, 1] = b[r, 0] / scale[0], b[r, 1] / scale[1]
             out[q, s] = (1.0 - w[r]) * c[r]
             mask[q, s] = True
             fill[q] += 1
-    return G, out, mask
+    if lo.shape[0] > 0:
+        k -= 4
+        for q in range(n_robots):
+            for d in range(2):
+                G[q, k + 2 * d, d], G[q, k + 2 * d + 1, d] = 1.0, -1.0  # y_d >= scale_d lo_d, -y_d >= -scale_d hi_d
+                out[q, k + 2 * d], out[q, k + 2 * d + 1] = -scale[d] * lo[q, d], scale[d] * hi[q, d]
+                size[q] = max(size[q], abs(out[q, k + 2 * d]), abs(out[q, k + 2 * d + 1]))
+                mask[q, k + 2 * d] = mask[q, k + 2 * d + 1] = True
 
 
 @jit
@@ -306,20 +348,30 @@ def shares(
     communication: np.ndarray | None = None,
     split: np.ndarray | None = None,
     scale: np.ndarray | None = None,
-    extra: int = 0,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
 ):
-    """Split pair rows into per-robot rows: (G (N, K, 2), c (N, K), mask (N, K)).
+    """Split pair rows into per-robot rows: (G (N, K, 2), c (N, K), mask (N, K), size (N,)).
 
     ``cons`` is a ``PairConstraints``; ``communication`` (M,) bool marks the rows both robots can
     see (robot pairs only; obstacle rows are always kept); ``split`` (M,) is robot i's fraction of c
-    (default 1/2). ``scale`` (2,): the coefficients come divided by it (a change of variables y = scale u); ``extra``:
-    that many empty slots (mask False) after each robot's K, for rows of the caller's own (QP2's box).
+    (default 1/2). ``scale`` (2,): the coefficients come divided by it (a change of variables y = scale u).
+    ``box`` (lo, hi), each (N, 2) in u: the planar QP's own bounds (QP2's). A robot's rows that hold for every input in
+    its box are then left out, which leaves its QP's feasible set and optimum as they are, and the box's four rows
+    come last (in y). ``size``: each robot's largest |c| over every row it was given (those left out and the box's
+    too), which ``solve_planar_qps`` scales its tolerance by, as it would over all of them.
     """
     robot = cons.j >= 0
-    keep = np.ones(cons.c.shape[0], dtype=bool) if communication is None else (communication | ~robot)
-    w = np.full(cons.c.shape[0], 0.5) if split is None else np.ascontiguousarray(split, dtype=float)
+    m = cons.c.shape[0]
+    keep = np.ones(m, dtype=bool) if communication is None else (communication | ~robot)
+    w = np.full(m, 0.5) if split is None else np.ascontiguousarray(split, dtype=float)
     scale = np.ones(2) if scale is None else np.asarray(scale, dtype=float)
-    return _shares(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots, scale, extra)
+    lo, hi = (np.zeros((0, 2)), np.zeros((0, 2))) if box is None else box
+    binds = np.empty((m, 2), dtype=bool)
+    count, size = _share_counts(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots, lo, hi, binds)
+    k = max(int(count.max(initial=0)), 1) + (4 if box is not None else 0)
+    G, out, mask = np.zeros((n_robots, k, 2)), np.zeros((n_robots, k)), np.zeros((n_robots, k), dtype=bool)
+    _share_fill(cons.i, cons.j, cons.a, cons.b, cons.c, w, binds, scale, lo, hi, size, G, out, mask)
+    return G, out, mask, size
 
 
 class Decentralized:
@@ -341,20 +393,17 @@ class Decentralized:
         n = states.shape[0]
         robot = rows.j >= 0
         seen = robot & (rows.distance <= cfg.communication_radius)  # the pairs both robots see
-        G, c, mask = shares(double_integrator_constraints(rows, alpha_h), n, seen)
-        u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask)
+        G, c, mask, size = shares(double_integrator_constraints(rows, alpha_h), n, seen)
+        u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask, size=size)
         t_qp1 = time.perf_counter()
         u_fl = feedback_linearize(states, u_qp1, cfg)
         t_fl = time.perf_counter()
         lo, hi = bounds
         cons2 = unicycle_constraints(rows, states, alpha_h)
         scale = np.sqrt(np.asarray(cfg.H, dtype=float))  # y = sqrt(H) u turns H into the identity
-        G, c, mask = shares(cons2, n, seen, capability_split(cons2, lo, hi), scale, extra=4)  # the box's 4 last
-        G[:, -4:] = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # y_a >= .., -y_a >= .., ...
-        c[:, -4], c[:, -3] = -scale[0] * lo[:, 0], scale[0] * hi[:, 0]
-        c[:, -2], c[:, -1] = -scale[1] * lo[:, 1], scale[1] * hi[:, 1]
-        mask[:, -4:] = True
-        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, least_violating=False)  # rounds 2-3 re-solve ~ok2
+        split = capability_split(cons2, lo, hi)
+        G, c, mask, size = shares(cons2, n, seen, split, scale, bounds)  # the box's 4 rows last
+        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, False, size)  # rounds 2-3 re-solve ~ok2
         u = np.clip(y / scale, lo, hi)
         qp2_status = "optimal"
         if not ok2.all():
@@ -429,8 +478,10 @@ def _joint_rows(i, j, a, b, c, seen, stuck, u):
 def _warm_up() -> None:
     i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
     u, keep = np.ones((2, 2)), np.ones(2, dtype=np.bool_)
-    G, c, mask = _shares(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), keep, np.full(2, 0.5), 2, np.ones(2), 4)
-    planar_qps(u, G, c, mask, _TOL)
+    for box in (None, (-u, u)):
+        G, c, mask, _ = shares(PairConstraints(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2)), 2, keep, None,
+                               None, box)  # fmt: skip
+    planar_qps(u, G, c, mask, _TOL, _row_sizes(c, mask))
     planar_enumerate(u, G, c, mask, _TOL)
     _capability_split(i, j, np.ones((2, 2)), -np.ones((2, 2)), -np.ones(2), -u, u)
     _joint_rows(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), keep, keep, u)

@@ -47,7 +47,7 @@ def test_shares_add_up_to_the_pair_rows(rng):
     cons = unicycle_constraints(rows, states, config.alpha_fn(rows.h))
     lo, hi = input_bounds(states, config)
     split = capability_split(cons, lo, hi)
-    G, c, mask = shares(cons, 5, None, split)
+    G, c, mask, _ = shares(cons, 5, None, split)
     for _ in range(200):
         u = rng.uniform(lo, hi)
         own = np.einsum("nkd,nd->nk", G, u) + c

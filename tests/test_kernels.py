@@ -233,15 +233,61 @@ def test_shares_kernel_matches_numpy():
     cons = _random_pair_rows(rng, m, n)
     seen = rng.random(m) < 0.7
     for split in (None, rng.random(m)):
-        for a, b in zip(shares(cons, n, seen, split), oracles.shares(cons, n, seen, split), strict=True):
+        G, c, mask, size = shares(cons, n, seen, split)
+        for a, b in zip((G, c, mask), oracles.shares(cons, n, seen, split), strict=True):
             np.testing.assert_array_equal(a, b)
-    # QP2's form: coefficients divided by sqrt(H), four empty slots after each robot's rows for its box
+        np.testing.assert_array_equal(size, np.where(mask, np.abs(c), 0.0).max(axis=1))
+    # QP2's form: coefficients divided by sqrt(H), a robot's rows that hold over its box left out, the box's four
+    # rows last (in y = sqrt(H) u), the tolerance's size over every row it was given
     scale = np.sqrt([1.0, 0.07])
-    G, c, mask = shares(cons, n, seen, split, scale, extra=4)
+    lo = -rng.uniform(0.1, 1.0, (n, 2))
+    hi = rng.uniform(0.1, 1.0, (n, 2))
+    G, c, mask, size = shares(cons, n, seen, split, scale, (lo, hi))
     G_ref, c_ref, mask_ref = oracles.shares(cons, n, seen, split)
-    np.testing.assert_array_equal(G, np.concatenate((G_ref / scale, np.zeros((n, 4, 2))), axis=1))
-    np.testing.assert_array_equal(c, np.concatenate((c_ref, np.zeros((n, 4))), axis=1))
-    np.testing.assert_array_equal(mask, np.concatenate((mask_ref, np.zeros((n, 4), dtype=bool)), axis=1))
+    least = c_ref + np.einsum("nkd,nd->nk", np.minimum(G_ref * lo[:, None], G_ref * hi[:, None]), np.ones((n, 2)))
+    binds = mask_ref & (least < 0.0)
+    assert 0 < binds.sum() < mask_ref.sum()  # both kinds occur
+    for q in range(n):
+        kept = np.flatnonzero(mask[q, :-4])
+        np.testing.assert_array_equal(kept, np.arange(binds[q].sum()))  # compacted, in the numpy order
+        np.testing.assert_array_equal(G[q, kept], G_ref[q, binds[q]] / scale)
+        np.testing.assert_array_equal(c[q, kept], c_ref[q, binds[q]])
+    np.testing.assert_array_equal(G[:, -4:], np.broadcast_to([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]],
+                                                             (n, 4, 2)))  # fmt: skip
+    box_c = np.column_stack((-scale[0] * lo[:, 0], scale[0] * hi[:, 0], -scale[1] * lo[:, 1], scale[1] * hi[:, 1]))
+    np.testing.assert_array_equal(c[:, -4:], box_c)
+    assert mask[:, -4:].all()
+    every = np.maximum(np.where(mask_ref, np.abs(c_ref), 0.0).max(axis=1), np.abs(box_c).max(axis=1))
+    np.testing.assert_array_equal(size, every)
+
+
+def test_rows_left_out_over_the_box_leave_each_planar_qp_as_it_was():
+    """QP2's planar QPs with the rows that hold over each robot's box left out (``shares(..., box)``) against the
+    same QPs with every row and the box as four more rows: the same feasibility, the same optimum."""
+    from shields.decentralized import shares, solve_planar_qps
+
+    rng = np.random.default_rng(12)
+    m, n = 1200, 150
+    cons = _random_pair_rows(rng, m, n)
+    cons = PairConstraints(cons.i, cons.j, cons.a, cons.b, cons.c + rng.uniform(0.0, 4.0, m))  # many hold on the box
+    seen, split = rng.random(m) < 0.8, rng.random(m)
+    lo, hi = -rng.uniform(0.2, 1.0, (n, 2)), rng.uniform(0.2, 1.0, (n, 2))
+    scale = np.sqrt([1.0, 0.3])
+    ref = rng.normal(size=(n, 2)) * 2.0
+    G, c, mask, size = shares(cons, n, seen, split, scale, (lo, hi))
+    G_all, c_all, mask_all = oracles.shares(cons, n, seen, split)
+    box_G = np.broadcast_to([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]], (n, 4, 2))
+    box_c = np.column_stack((-scale[0] * lo[:, 0], scale[0] * hi[:, 0], -scale[1] * lo[:, 1], scale[1] * hi[:, 1]))
+    G_all = np.concatenate((G_all / scale, box_G), axis=1)
+    c_all = np.concatenate((c_all, box_c), axis=1)
+    mask_all = np.concatenate((mask_all, np.ones((n, 4), dtype=bool)), axis=1)
+    assert mask.sum() < 0.7 * mask_all.sum()
+    y, ok = solve_planar_qps(ref, G, c, mask, False, size)
+    y_all, ok_all = solve_planar_qps(ref, G_all, c_all, mask_all, False)
+    np.testing.assert_array_equal(ok, ok_all)
+    assert 10 < ok.sum() < n - 10
+    np.testing.assert_allclose(y[ok], y_all[ok], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(y[~ok], ref[~ok])
 
 
 def test_second_round_rows_kernel_matches_numpy():
