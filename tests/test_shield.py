@@ -504,6 +504,43 @@ def test_independent_clusters_solved_apart_give_the_full_qp(rng):
     assert groups["qp1"] > 1, groups  # QP1's first round really was split into separate daqp calls
 
 
+def test_later_generation_rounds_solve_only_the_clusters_of_tight_and_violated_rows(monkeypatch):
+    """400 robots on a jittered 1 m grid, each driven at 100 a_max to a random goal: QP1's first round is one large
+    cluster. The later rounds pose only the rows that hold with equality at the last answer and the violated ones,
+    and solve only the clusters of those that hold a violated row: fewer robots than the first round's cluster
+    (every round of the generation before session 16 solved that whole cluster again). The answer is still the
+    full QP's (clarabel, every row)."""
+    from shields.qp import generation, solve_cbf_qp
+
+    rng = np.random.default_rng(3)
+    n, config = 400, ShieldConfig()
+    grid = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), axis=-1).reshape(-1, 2)
+    states = np.column_stack([grid + rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(-0.5, 0.5, n),
+                              rng.uniform(-np.pi, np.pi, n)])  # fmt: skip
+    to_goal = rng.uniform(0.0, 20.0, (n, 2)) - states[:, :2]
+    u_nominal = 100.0 * config.a_max * to_goal / np.hypot(*to_goal.T)[:, None]
+    cons, ref, lb, ub = _layer_problems(CascadedCBFShield(config), states, u_nominal)["qp1"]
+    solved = []  # robots solved per round
+    real = generation._clusters
+
+    def spy(cons, rows, fresh, n):
+        groups = real(cons, rows, fresh, n)
+        solved.append([robots.shape[0] for _, robots in groups])
+        return groups
+
+    monkeypatch.setattr(generation, "_clusters", spy)
+    ours = solve_cbf_qp(np.ones((n, 2)), ref, cons, lb, ub, "auto", config.relax_penalty)
+    first = max(solved[0])
+    assert first > generation.GROUP_ROBOTS and len(solved) >= 3, solved
+    assert any(0 < sum(later) < first for later in solved[1:]), solved
+    full = oracles.full_qp(np.ones((n, 2)), ref, cons, lb, ub, "clarabel")
+    assert ours.status == full.status == "optimal"
+    assert cons.residual(ours.x).min() >= -1e-6 * (1 + np.abs(cons.c).max())
+    f_ours, f_full = (0.5 * np.sum((x - ref) ** 2) for x in (ours.x, full.x))
+    assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full)
+    np.testing.assert_allclose(ours.x, full.x, atol=1e-3)
+
+
 def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkeypatch):
     """100 robots all driven hard at the centre: QP1's first round is too large for dense daqp, so
     "auto" hands it to the sparse backend (piqp, else clarabel); the answer is the full QP's."""

@@ -1,10 +1,11 @@
 """Constraint generation for a large CBF-QP: solve with the violated rows, add the rows the answer violates.
 
 Starting from the rows the clipped reference violates, the QP restricted to them is solved cluster by
-cluster (robots linked by rows; the QP separates across clusters), every row is checked and the
-violated ones are added (after the first round also those of a large cluster's robots within ``LOOKAHEAD`` of
-failing), until nothing is violated. The last solution is then optimal for the full
-problem: it is optimal for a relaxation of it and feasible. Robots in no added row keep their clipped
+cluster (robots linked by rows; the QP separates across clusters), every row is checked, and the next round
+poses the rows that hold with (near) equality at the answer and the violated ones (after the first round also
+those of a large cluster's robots within ``LOOKAHEAD`` of failing); only the clusters that hold a violated row are
+solved again. When no row is violated, the last solution is optimal for the full problem: it is optimal for a
+relaxation of it and feasible (``generate`` has the argument). Robots in no posed row keep their clipped
 reference, which is their optimum.
 """
 
@@ -45,6 +46,10 @@ MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row
 # calls, so their near rows are left out (from rest at N = 1000, 6 alternated rounds: 14.0 ms without the
 # look-ahead, 14.2 ms with it)
 LOOKAHEAD = 0.05
+# rows that hold by less than this at a round's answer, relative to 1 + |c|, stay posed in the next round (with the
+# violated ones; ``generate``): every row with a positive multiplier is among them (it holds with equality, to the
+# backends' accuracy, far below this), the others may be left out
+TIGHT = 1e-3
 
 
 @jit
@@ -265,10 +270,20 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
     """Constraint generation from the rows ``active`` for the exact QP: its solution (N, 2) or None, and the
     final ``_WarmStart`` (daqp's flags; None when the last solve was not daqp's).
 
-    Each round solves the independent clusters that got new rows (warm-started daqp or the
-    configured backend), checks every row and adds the violated ones. ``recalled``: sense flags
-    (rows, bounds) of the last call's active set (``ActiveSetMemory``); when it holds rows, they
-    are the first round and daqp's first guess.
+    Each round solves the independent clusters that got violated rows (warm-started daqp or the configured
+    backend), checks every row, and poses for the next round the rows that hold within ``TIGHT`` at its answer
+    together with the violated ones. ``recalled``: sense flags (rows, bounds) of the last call's active set
+    (``ActiveSetMemory``); when it holds rows, they are the first round and daqp's first guess.
+
+    Why the answer is the full QP's optimum. A round's answer u is optimal for the rows it was solved on, W; a row
+    with a positive multiplier holds with equality there, so u is also optimal for the rows of W that are tight at
+    u (the same multipliers). Adding the rows u violates, V, the QP over T(u) + V separates into clusters of robots
+    linked by its rows, and a cluster with no row of V keeps u as its optimum: only the clusters with a violated
+    row are solved again. When no row fails, u is optimal for the rows it was solved on and feasible for all of
+    them: the full QP's optimum. Each round raises the optimal value (u is optimal for T(u) and violates V), so no
+    set of rows comes back and the rounds end (``MAX_ROUNDS`` bounds them). Measured (session 16): on the cold
+    N = 1000 scene at 1 robot / m^2 under 100 a_max, seed 2, QP1's second to fourth rounds, each a solve of the
+    whole 900-robot cluster before (19 ms), re-solve 667 robots in 37 clusters, then 379 in 9, then 7.
     """
     m, n = cons.c.shape[0], start.shape[0]
     if recalled is not None and recalled[0].any():
@@ -280,6 +295,7 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
             warm.guess(cons, np.flatnonzero(active))
     u, fresh = start.copy(), active.copy()
     large = np.zeros(n, dtype=bool)  # the first round's robots in clusters too large to pack (``LOOKAHEAD``)
+    scale = 1.0 + np.abs(cons.c)
     for round_ in range(MAX_ROUNDS):
         rows = np.flatnonzero(active)
         # a cold first round starts daqp from a guess, not a solve: the cold crossover to the sparse backend
@@ -299,13 +315,13 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
             u[robots] = x[robots]
             warm.adopt(cons, group_rows, robots, u, lb, ub)
         residual = cons.residual(u)
-        fresh = (residual < -tol) & ~active
+        fresh = residual < -tol
         if not fresh.any():
             return u, warm
+        active = residual <= TIGHT * scale  # the tight rows and the violated ones
         if round_ == 0 and LOOKAHEAD and large.any():  # near rows of the large clusters join too
-            near = (residual < LOOKAHEAD * (1.0 + np.abs(cons.c))) & ~active
-            fresh |= near & (large[cons.i] | ((cons.j >= 0) & large[np.maximum(cons.j, 0)]))
-        active |= fresh
+            near = residual < LOOKAHEAD * scale
+            active |= near & (large[cons.i] | ((cons.j >= 0) & large[np.maximum(cons.j, 0)]))
     # constraint generation did not settle: solve with every row
     return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver), None
 
