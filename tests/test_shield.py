@@ -541,6 +541,49 @@ def test_later_generation_rounds_solve_only_the_clusters_of_tight_and_violated_r
     np.testing.assert_allclose(ours.x, full.x, atol=1e-3)
 
 
+def test_rows_left_out_by_generation_do_not_cycle_in_a_jam(monkeypatch):
+    """The jam of the 200-robot grid crossing (t = 8 s, the paper's PD), one cold call, with "tight" read within
+    the backends' rounding (``TIGHT`` = 1e-9): rows that piqp leaves a hair from equality leave the posed set and
+    fail again. A row that came back stays posed, so each layer's generation ends before ``MAX_ROUNDS`` (without
+    that rule QP1 ran into it here, 34 rounds for the two layers, then solved every row at once), and the answer
+    is QP1's full optimum (clarabel, every row)."""
+    from benchmarks.command_scale import crossing_scene, pd
+    from safe_swarm_env import dynamics
+    from shields.qp import generation, layer
+
+    config = ShieldConfig()
+    states, goals = crossing_scene(200)
+    loop = CascadedCBFShield(config)
+    for _ in range(400):
+        u, _ = loop.filter(states, pd(states, goals))
+        states = dynamics.step(states, u, config.dt)
+    monkeypatch.setattr(generation, "TIGHT", 1e-9)
+    rounds, real_clusters, real_generate = [], generation._clusters, generation.generate
+
+    def clusters(*args):
+        rounds[-1] += 1
+        return real_clusters(*args)
+
+    def generate(*args, **kwargs):
+        rounds.append(0)
+        return real_generate(*args, **kwargs)
+
+    monkeypatch.setattr(generation, "_clusters", clusters)
+    monkeypatch.setattr(layer, "generate", generate)
+    cold = CascadedCBFShield(dataclasses.replace(config, warm_start=False))
+    u_nominal = pd(states, goals)
+    _, info = cold.filter(states, u_nominal)
+    assert info["qp1_status"] == info["qp2_status"] == "optimal"
+    assert len(rounds) == 2 and max(rounds) < generation.MAX_ROUNDS, rounds
+    cons, ref, lb, ub = _layer_problems(cold, states, u_nominal)["qp1"]  # QP1 alone, in its heading frame
+    rounds.clear()
+    ours = layer.solve_cbf_qp(np.ones((200, 2)), ref, cons, lb, ub, "auto", config.relax_penalty)
+    assert ours.status == "optimal" and max(rounds) < generation.MAX_ROUNDS, rounds
+    full = oracles.full_qp(np.ones((200, 2)), ref, cons, lb, ub, "clarabel")
+    f_ours, f_full = (0.5 * np.sum((x - ref) ** 2) for x in (ours.x, full.x))
+    assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full)
+
+
 def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkeypatch):
     """100 robots all driven hard at the centre: QP1's first round is too large for dense daqp, so
     "auto" hands it to the sparse backend (piqp, else clarabel); the answer is the full QP's."""

@@ -48,7 +48,9 @@ MAX_ROUNDS = 30  # constraint-generation rounds before falling back to every row
 LOOKAHEAD = 0.05
 # rows that hold by less than this at a round's answer, relative to 1 + |c|, stay posed in the next round (with the
 # violated ones; ``generate``): every row with a positive multiplier is among them (it holds with equality, to the
-# backends' accuracy, far below this), the others may be left out
+# backends' accuracy, far below this), the others may be left out. A row left out that fails again stays posed:
+# without that rule, at 1e-6 (within piqp's accuracy of the jam's near-active rows) rows left the set and came back
+# round after round, and the crossing's jam took 35x as long; with it, 1e-6 and 1e-3 cost the same (session 16)
 TIGHT = 1e-3
 
 
@@ -271,19 +273,22 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
     final ``_WarmStart`` (daqp's flags; None when the last solve was not daqp's).
 
     Each round solves the independent clusters that got violated rows (warm-started daqp or the configured
-    backend), checks every row, and poses for the next round the rows that hold within ``TIGHT`` at its answer
-    together with the violated ones. ``recalled``: sense flags (rows, bounds) of the last call's active set
-    (``ActiveSetMemory``); when it holds rows, they are the first round and daqp's first guess.
+    backend), checks every row, and poses for the next round the rows that hold within ``TIGHT`` at its answer,
+    the violated ones and every row that was left out once and failed again. ``recalled``: sense flags (rows,
+    bounds) of the last call's active set (``ActiveSetMemory``); when it holds rows, they are the first round and
+    daqp's first guess.
 
     Why the answer is the full QP's optimum. A round's answer u is optimal for the rows it was solved on, W; a row
     with a positive multiplier holds with equality there, so u is also optimal for the rows of W that are tight at
-    u (the same multipliers). Adding the rows u violates, V, the QP over T(u) + V separates into clusters of robots
-    linked by its rows, and a cluster with no row of V keeps u as its optimum: only the clusters with a violated
-    row are solved again. When no row fails, u is optimal for the rows it was solved on and feasible for all of
-    them: the full QP's optimum. Each round raises the optimal value (u is optimal for T(u) and violates V), so no
-    set of rows comes back and the rounds end (``MAX_ROUNDS`` bounds them). Measured (session 16): on the cold
-    N = 1000 scene at 1 robot / m^2 under 100 a_max, seed 2, QP1's second to fourth rounds, each a solve of the
-    whole 900-robot cluster before (19 ms), re-solve 667 robots in 37 clusters, then 379 in 9, then 7.
+    u, T(u) (the same multipliers), and for T(u) with any rows that hold at u added. Adding the rows u violates,
+    V, that QP separates into clusters of robots linked by its rows, and a cluster with no row of V keeps u as its
+    optimum: only the clusters with a violated row are solved again. When no row fails, u is optimal for the rows
+    it was solved on and feasible for every row: the full QP's optimum. Each round raises the optimal value (u is
+    optimal without V and violates it), so no set of rows comes back and the rounds end (``MAX_ROUNDS`` bounds
+    them); the rows kept once they came back stop the backends' rounding from cycling a row in and out.
+    Measured (session 16): on the cold N = 1000 scene at 1 robot / m^2 under 100 a_max, seed 2, QP1's second to
+    fourth rounds, each a solve of the whole 900-robot cluster before (19 ms), re-solve 667 robots in 37
+    clusters, then 379 in 9, then 7.
     """
     m, n = cons.c.shape[0], start.shape[0]
     if recalled is not None and recalled[0].any():
@@ -296,6 +301,7 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
     u, fresh = start.copy(), active.copy()
     large = np.zeros(n, dtype=bool)  # the first round's robots in clusters too large to pack (``LOOKAHEAD``)
     scale = 1.0 + np.abs(cons.c)
+    posed, kept = active.copy(), np.zeros(m, dtype=bool)  # every row posed so far; those that came back
     for round_ in range(MAX_ROUNDS):
         rows = np.flatnonzero(active)
         # a cold first round starts daqp from a guess, not a solve: the cold crossover to the sparse backend
@@ -318,10 +324,12 @@ def generate(cons, weights, reference, lb, ub, start, active, solver, tol, recal
         fresh = residual < -tol
         if not fresh.any():
             return u, warm
-        active = residual <= TIGHT * scale  # the tight rows and the violated ones
+        kept |= fresh & posed  # a row left out and violated again stays posed from now on: no row cycles
+        active = (residual <= TIGHT * scale) | kept  # the tight rows, the violated ones and those that came back
         if round_ == 0 and LOOKAHEAD and large.any():  # near rows of the large clusters join too
             near = residual < LOOKAHEAD * scale
             active |= near & (large[cons.i] | ((cons.j >= 0) & large[np.maximum(cons.j, 0)]))
+        posed |= active
     # constraint generation did not settle: solve with every row
     return _solve_rows(cons, np.arange(m), weights, reference, lb, ub, start, solver), None
 
