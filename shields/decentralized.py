@@ -253,39 +253,36 @@ def planar_enumerate(reference, G, c, mask, tol):
 
 
 @jit
-def _share_counts(i, j, a, b, c, keep, w, n_robots, lo, hi, binds):
+def _share_binds(share, ax, ay, lox, loy, hix, hiy, box):
+    """Whether a share row share + (ax, ay) . u >= 0 may fail for some u in the box [lox, hix] x [loy, hiy] (always,
+    without a ``box``): its least value there, share + sum_k min(a_k lo_k, a_k hi_k), is below zero."""
+    return not box or share + min(ax * lox, ax * hix) + min(ay * loy, ay * hiy) < 0.0
+
+
+@jit
+def _share_counts(i, j, a, b, c, keep, w, n_robots, lo, hi, box, binds):
     """``shares``' first pass: which shares each robot gets (``binds`` (M, 2), robot i's then robot j's, written for
-    every row), how many (N,) and each robot's largest |c| over every share (N,). With a box (lo, hi (N, 2); empty:
-    none) a share that holds for every input in its robot's box (its least value there, share + sum_k min(a_k lo_k,
-    a_k hi_k), >= 0) is left out."""
-    box = lo.shape[0] > 0
+    every row), how many (N,) and each robot's largest |c| over every share (N,). With a ``box`` (lo, hi (N, 2)) a
+    share that holds for every input in its robot's box is left out (``_share_binds``)."""
     count = np.zeros(n_robots, dtype=np.int64)
     size = np.zeros(n_robots)
     for r in range(i.shape[0]):
         binds[r, 0] = binds[r, 1] = False
         if not keep[r]:
             continue
-        p, q = i[r], j[r]
-        share = (w[r] if q >= 0 else 1.0) * c[r]
-        size[p] = max(size[p], abs(share))
-        if box:
-            share += min(a[r, 0] * lo[p, 0], a[r, 0] * hi[p, 0]) + min(a[r, 1] * lo[p, 1], a[r, 1] * hi[p, 1])
-        if not box or share < 0.0:
-            binds[r, 0] = True
-            count[p] += 1
-        if q >= 0:
-            share = (1.0 - w[r]) * c[r]
+        for side in range(2 if j[r] >= 0 else 1):
+            q = i[r] if side == 0 else j[r]
+            coefficient = a[r] if side == 0 else b[r]
+            share = ((w[r] if j[r] >= 0 else 1.0) if side == 0 else 1.0 - w[r]) * c[r]
             size[q] = max(size[q], abs(share))
-            if box:
-                share += min(b[r, 0] * lo[q, 0], b[r, 0] * hi[q, 0]) + min(b[r, 1] * lo[q, 1], b[r, 1] * hi[q, 1])
-            if not box or share < 0.0:
-                binds[r, 1] = True
+            if _share_binds(share, coefficient[0], coefficient[1], lo[q, 0], lo[q, 1], hi[q, 0], hi[q, 1], box):
+                binds[r, side] = True
                 count[q] += 1
     return count, size
 
 
 @jit
-def _share_fill(i, j, a, b, c, w, binds, scale, lo, hi, size, G, out, mask):
+def _share_fill(i, j, a, b, c, w, binds, scale, lo, hi, box, size, G, out, mask):
     """``shares``' second pass into G (N, K, 2), out (N, K), mask (N, K), zeros on entry: robot i gets
     w c + a . u_i >= 0 (all of c for an obstacle row, j < 0), robot j gets (1 - w) c + b . u_j >= 0, the
     coefficients divided by ``scale``; each robot's rows in the numpy order: first those where it is i, then those
@@ -307,7 +304,7 @@ def _share_fill(i, j, a, b, c, w, binds, scale, lo, hi, size, G, out, mask):
             out[q, s] = (1.0 - w[r]) * c[r]
             mask[q, s] = True
             fill[q] += 1
-    if lo.shape[0] > 0:
+    if box:
         k -= 4
         for q in range(n_robots):
             for d in range(2):
@@ -365,12 +362,13 @@ def shares(
     keep = np.ones(m, dtype=bool) if communication is None else (communication | ~robot)
     w = np.full(m, 0.5) if split is None else np.ascontiguousarray(split, dtype=float)
     scale = np.ones(2) if scale is None else np.asarray(scale, dtype=float)
-    lo, hi = (np.zeros((0, 2)), np.zeros((0, 2))) if box is None else box
+    bounded = box is not None
+    lo, hi = (np.zeros((n_robots, 2)), np.zeros((n_robots, 2))) if box is None else box  # read only when bounded
     binds = np.empty((m, 2), dtype=bool)
-    count, size = _share_counts(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots, lo, hi, binds)
-    k = max(int(count.max(initial=0)), 1) + (4 if box is not None else 0)
+    count, size = _share_counts(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots, lo, hi, bounded, binds)
+    k = max(int(count.max(initial=0)), 1) + (4 if bounded else 0)
     G, out, mask = np.zeros((n_robots, k, 2)), np.zeros((n_robots, k)), np.zeros((n_robots, k), dtype=bool)
-    _share_fill(cons.i, cons.j, cons.a, cons.b, cons.c, w, binds, scale, lo, hi, size, G, out, mask)
+    _share_fill(cons.i, cons.j, cons.a, cons.b, cons.c, w, binds, scale, lo, hi, bounded, size, G, out, mask)
     return G, out, mask, size
 
 
