@@ -584,6 +584,68 @@ def test_rows_left_out_by_generation_do_not_cycle_in_a_jam(monkeypatch):
     assert abs(f_ours - f_full) <= 1e-6 * (1 + f_full)
 
 
+def test_the_farkas_certificate_never_passes_a_feasible_qp_and_proves_two_pinned_robots_infeasible(rng):
+    """``relaxed.certifies_infeasible``: on random QPs built around a point that meets every row inside the box it
+    is False for any inputs (no certificate of infeasibility can exist); on two robots whose rows ask each for more
+    than its box allows it is True from the relaxed rung's answer, and False from inputs that violate no row."""
+    from shields.barriers import PairConstraints
+    from shields.qp.relaxed import certifies_infeasible
+
+    for _ in range(50):
+        n, m = 20, 120
+        i = rng.integers(0, n, m)
+        j = np.where(rng.random(m) < 0.2, -1, (i + rng.integers(1, n, m)) % n)
+        a, b = rng.normal(size=(m, 2)), rng.normal(size=(m, 2))
+        lo, hi = -rng.uniform(0.2, 1.0, (n, 2)), rng.uniform(0.2, 1.0, (n, 2))
+        feasible = rng.uniform(lo, hi)  # every row holds there, by the choice of c
+        inner = np.einsum("md,md->m", a, feasible[i]) + np.where(j >= 0, np.einsum("md,md->m", b, feasible[j]), 0.0)
+        cons = PairConstraints(i, j, a, b, -inner + rng.uniform(0.0, 0.1, m))
+        for u in (rng.uniform(lo, hi), rng.normal(size=(n, 2)) * 5.0):
+            assert not certifies_infeasible(cons, u, lo, hi)
+    # robot 0 must accelerate by >= 2 along x, robot 1 by <= -2, each with |u| <= 1: infeasible
+    cons = PairConstraints(np.array([0, 1]), np.array([-1, -1]), np.array([[1.0, 0.0], [-1.0, 0.0]]), np.zeros((2, 2)),
+                           np.array([-2.0, -2.0]))  # fmt: skip
+    lo, hi = -np.ones((2, 2)), np.ones((2, 2))
+    assert certifies_infeasible(cons, np.array([[1.0, 0.0], [-1.0, 0.0]]), lo, hi)  # the relaxed answer: the box edge
+    assert not certifies_infeasible(cons, np.array([[3.0, 0.0], [-3.0, 0.0]]), lo, hi)  # no slack, no certificate
+    assert not certifies_infeasible(cons, np.array([[1.0, 0.0], [-1.0, 0.0]]), -np.full((2, 2), np.inf), hi)
+
+
+@pytest.mark.parametrize("n", [100, 200])
+def test_an_unsafe_start_tries_the_relaxed_rung_first_with_the_same_answer(monkeypatch, n):
+    """The 0.4 m grid crowd (``benchmarks.command_scale.slow_scenes``), some barriers already below zero: each layer
+    gets the same answer and status with the hint ``unsafe`` as without it. At N = 200 QP1 is infeasible, and the
+    relaxed rung, tried first, certifies it: the exact rung (constraint generation) is not run for it. At N = 100
+    QP1 is feasible and solved exactly all the same (the certificate cannot pass)."""
+    from benchmarks.command_scale import slow_scenes
+    from shields.mass_point import mass_point_problem
+    from shields.qp import layer
+
+    states, u_nominal, _, _ = slow_scenes(n)[f"{n} robots on a 0.4 m grid"]
+    config = ShieldConfig(warm_start=False)
+    rows = CascadedCBFShield(config)._rows(states, None)
+    problem = mass_point_problem(rows, u_nominal, config, states, class_k_term(rows, states, config))
+    cons, ref, lb, ub = problem.cons, problem.reference, problem.lo, problem.hi  # the shield's QP1, heading frame
+    generated, real = [], layer.generate
+
+    def spy(*args, **kwargs):
+        generated.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(layer, "generate", spy)
+    answers = {}
+    for unsafe in (False, True):
+        generated.clear()
+        qp = layer.CBFQP((1.0, 1.0), "auto", config.relax_penalty, cull=True)
+        answers[unsafe] = (qp.solve(cons, ref, lb, ub, unsafe=unsafe), len(generated))
+    (plain, runs_plain), (hinted, runs_hinted) = answers[False], answers[True]
+    assert plain.status == hinted.status == ("relaxed" if n == 200 else "optimal")
+    np.testing.assert_array_equal(plain.x, hinted.x)
+    assert runs_plain == 1 and runs_hinted == (0 if n == 200 else 1)
+    _, info = CascadedCBFShield(config).filter(states, u_nominal)
+    assert info["min_barrier"] < 0.0  # the shield passes the hint here
+
+
 def test_large_qp_goes_to_the_sparse_backend_and_matches_the_full_qp(rng, monkeypatch):
     """100 robots all driven hard at the centre: QP1's first round is too large for dense daqp, so
     "auto" hands it to the sparse backend (piqp, else clarabel); the answer is the full QP's."""

@@ -40,8 +40,9 @@ from ..barriers import PairConstraints, any_violated
 from .backends import FEASIBILITY_TOL, choose_solver, solve_matrix
 from .dense import daqp_remembered
 from .generation import generate
+from .interior import MAX_VARIABLES
 from .memory import ActiveSetMemory, dense_when_warm, row_keys
-from .relaxed import relaxed_large
+from .relaxed import INTERIOR_FROM_VIOLATED, certifies_infeasible, relaxed_large
 
 DENSE_ROWS_BELOW = 64  # fewer rows than this: the QP is one dense problem with every row (no generation)
 # rows from which a layer keeps its active set for the next call: below, daqp needs a few iterations from
@@ -212,6 +213,7 @@ class CBFQP:
         start=None,
         keys=None,
         relax: bool = True,
+        unsafe: bool = False,
     ) -> QPResult:
         """The ladder on rows ``cons`` with reference, lo, hi (N, 2) (infinite bounds allowed); see the module.
 
@@ -220,6 +222,12 @@ class CBFQP:
         pairs, so it computes them once); else computed here when the memory needs them.
         ``relax=False``: stop after the exact rung, "failed" when the QP is infeasible (a caller with its own next
         rung, such as a larger QP, that would discard the relaxed answer).
+        ``unsafe``: the caller's hint that the QP is likely infeasible (some barrier is already below zero). A large
+        QP with a finite box, at most ``interior.MAX_VARIABLES`` inputs, whose start violates
+        ``relaxed.INTERIOR_FROM_VIOLATED`` rows per variable or more then tries its relaxed rung first, and skips
+        the exact rung when the relaxed answer's slacks prove that it cannot succeed
+        (``relaxed.certifies_infeasible``); otherwise the exact rung runs as it would have. The answer is the same
+        either way (a wrong hint costs the relaxed solve).
         """
         n, m = reference.shape[0], cons.c.shape[0]
         if start is None:
@@ -238,7 +246,7 @@ class CBFQP:
             if kept is not None and keys is not None:
                 keys = keys[kept]
             ranges = (low, high)
-        return self._generated(cons, weights, reference, lo, hi, start, memory, keys, hopeless, ranges, relax)
+        return self._generated(cons, weights, reference, lo, hi, start, memory, keys, hopeless, ranges, relax, unsafe)
 
     def _dense(self, cons, weights, reference, lo, hi, memory, keys, relax=True) -> QPResult:
         """Every row at once: the certificate and warm daqp (or the configured dense backend), then relaxed."""
@@ -265,17 +273,27 @@ class CBFQP:
         return QPResult(None, "failed", float("inf"))
 
     def _generated(
-        self, cons, weights, reference, lo, hi, start, memory, keys, hopeless=False, ranges=None, relax=True
-    ):
+        self, cons, weights, reference, lo, hi, start, memory, keys, hopeless=False, ranges=None, relax=True,
+        unsafe=False,
+    ):  # fmt: skip
         """Constraint generation from the violated rows (warm from the memory), then (with ``relax``) the relaxed
         rung on the ``tempered`` rows (``relaxed.relaxed_large``); when ``hopeless``, a row fails on the whole box,
-        the exact rung is skipped. ``ranges``: the rows' (low, high) over the box when the caller has them."""
+        the exact rung is skipped, and so it is when ``unsafe`` and the relaxed rung, tried first, certifies that
+        the exact one cannot succeed (``solve``). ``ranges``: the rows' (low, high) over the box when the caller
+        has them."""
         n = reference.shape[0]
         recalled = None
         if memory is not None:
             recalled = memory.recall(keys, n)
             memory.clear()  # refilled below by an exact daqp solve
         violated = cons.residual(start) < 0.0
+        count = int(np.count_nonzero(violated))
+        relaxed = None  # the relaxed rung's result when it ran first
+        boxed = bool(np.isfinite(lo).all() and np.isfinite(hi).all())
+        small = 2 * n <= MAX_VARIABLES  # the relaxed rung's interior point takes it: its cost stays bounded
+        if unsafe and relax and not hopeless and boxed and small and count >= INTERIOR_FROM_VIOLATED * 2 * n:
+            relaxed = self._relaxed(cons, weights, reference, lo, hi, ranges, count)
+            hopeless = relaxed.x is not None and certifies_infeasible(cons, relaxed.x, lo, hi)
         if not hopeless:
             tol = FEASIBILITY_TOL * (1 + np.abs(cons.c))  # per row, as the acceptance test scales it
             u, warm = generate(cons, weights, reference, lo, hi, start, violated.copy(), self.solver, tol, recalled)
@@ -285,12 +303,16 @@ class CBFQP:
                 return QPResult(u, "optimal", 0.0)
         if not relax:
             return QPResult(None, "failed", float("inf"))
+        return relaxed if relaxed is not None else self._relaxed(cons, weights, reference, lo, hi, ranges, count)
+
+    def _relaxed(self, cons, weights, reference, lo, hi, ranges, count) -> QPResult:
+        """The relaxed rung on the ``tempered`` rows that may bind (``relaxed.relaxed_large``); ``count``: the rows
+        the start violates."""
         relaxed, ranges = cons, ranges or (None, None)
         bind = None if ranges[0] is None else ranges[0] < 0.0  # the rows that may bind over the box
         if bind is not None and not bind.all():  # the cull kept every row uncopied (``CULL_COMPACT_BELOW``); the
             relaxed, ranges = cons.take(bind), (ranges[0][bind], ranges[1][bind])  # relaxed rung takes all at once
         rows, scaled = tempered(relaxed, lo, hi, *ranges)
-        count = int(np.count_nonzero(violated))
         # finite Newton first when the scaled rows are most of the violated ones (a coincident crowd: one step)
         u = relaxed_large(rows, weights, reference, lo, hi, self.relax_penalty, count, newton_first=2 * scaled >= count)
         if u is not None:

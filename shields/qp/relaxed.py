@@ -273,6 +273,25 @@ def relaxed_generation(cons: PairConstraints, weights, reference, lb, ub, penalt
     return None
 
 
+def certifies_infeasible(cons: PairConstraints, u: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> bool:
+    """Whether the slacks of inputs u (N, 2), y_m = max(0, -row_m(u)), prove that no input in the box lb <= u <= ub
+    (N, 2, finite) meets every row within the acceptance test's tolerance (Farkas' lemma over a box).
+
+    For every u' in the box, sum_m y_m row_m(u') = y . c + g . u' <= y . c + sum_k max(g_k lb_k, g_k ub_k) with
+    g = A^T y. When that bound is below -FEASIBILITY_TOL y . (1 + |c|), some row is below -FEASIBILITY_TOL (1 +
+    |c_m|) at every u' in the box: the exact rung (which accepts no more violation than that) cannot succeed. A QP
+    with a solution within that tolerance never passes, whatever u. The relaxed rung's answer gives such a y on
+    the unsafe 200-robot crowds (the bound -0.02 to -0.05 times y . (1 + |c|) on the 0.4 m grid's QPs)."""
+    if not (np.isfinite(lb).all() and np.isfinite(ub).all()):
+        return False
+    y = np.maximum(0.0, -cons.residual(u))
+    if not y.any():
+        return False
+    g = pair_transpose(cons.i, cons.j, cons.a, cons.b, y, u.shape[0])
+    bound = float(y @ cons.c) + float(np.maximum(g * lb, g * ub).sum())
+    return bound < -FEASIBILITY_TOL * float(y @ (1.0 + np.abs(cons.c)))
+
+
 def relaxed_large(cons: PairConstraints, weights, reference, lb, ub, penalty: float, violated: int, newton_first: bool):
     """The relaxed rung of a large QP: its optimum u (N, 2) by the first of its solvers that succeeds, or None.
 
