@@ -85,6 +85,12 @@ class BarrierRows:
     # obstacle rows. It names an obstacle row across calls (``qp.row_keys``) whatever rows are posed
     obstacle: np.ndarray | None = None
 
+    @property
+    def unsafe(self) -> bool:
+        """Whether some barrier is already below zero (an unsafe start: its QPs are likely infeasible, a hint for
+        ``qp.CBFQP.solve``)."""
+        return bool(self.h.shape[0] and self.h.min() < 0.0)
+
     def __len__(self) -> int:
         return self.h.shape[0]
 

@@ -185,9 +185,8 @@ class MassPointQP:
         rows' ``qp.row_keys`` when the caller has them."""
         problem = mass_point_problem(rows, u_nominal, self.config, states, alpha_values)
         keys = self.qp.keys_for(rows, states.shape[0]) if keys is None else keys
-        unsafe = bool(rows.h.shape[0] and rows.h.min() < 0.0)  # an unsafe start: the QP is likely infeasible
-        box = (problem.lo, problem.hi)
-        result = self.qp.solve(problem.cons, problem.reference, *box, problem.start, keys, unsafe=unsafe)
+        args = (problem.cons, problem.reference, problem.lo, problem.hi, problem.start, keys)
+        result = self.qp.solve(*args, unsafe=rows.unsafe)
         if result.x is None:
             return QPResult(u_nominal, "failed", result.max_slack)
         if problem.states is None:  # x is already the Cartesian acceleration

@@ -67,8 +67,7 @@ class UnicycleQP:
         lo, hi = bounds
         keys = self.qp.keys_for(rows, states.shape[0]) if keys is None else keys
         cons = unicycle_constraints(rows, states, alpha_values)
-        unsafe = bool(rows.h.shape[0] and rows.h.min() < 0.0)  # an unsafe start: the QP is likely infeasible
-        result = self.qp.solve(cons, u_reference, lo, hi, None, keys, unsafe=unsafe)
+        result = self.qp.solve(cons, u_reference, lo, hi, None, keys, unsafe=rows.unsafe)
         if result.x is None:
             return QPResult(braking_input(states, self.config, bounds), "failed", result.max_slack)
         return result
