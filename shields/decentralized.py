@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -85,56 +86,65 @@ def _row_sizes(c, mask):
 
 
 @jit
-def planar_qps(reference, G, c, mask, tol, size):
-    """``solve_planar_qps`` for the feasible robots: min |y - r|^2 s.t. G_k . y + c_k >= 0, robot r's rows accepted
-    within tol (1 + size[r]).
+def _planar_one(rx, ry, G, c, count, eps):
+    """One robot's planar QP  min |y - r|^2  s.t.  G_k . y + c_k >= 0  over its rows k < count, accepted within
+    eps: (y_x, y_y, feasible), y meaningless when infeasible.
 
     Incremental: take the rows in order; when the optimum so far violates row k, the new optimum
     lies on row k's line (the objective is strictly convex), so it is the clipped projection of r
     onto that line, within the earlier rows: one 1-D interval per row, O(K^2) per robot instead of
-    the enumeration's O(K^3). Returns y (N, 2) and feasible (N,); an infeasible robot's y is
-    meaningless (the caller replaces it with the enumeration's least-violating candidate).
-    """
+    the enumeration's O(K^3)."""
+    yx, yy = rx, ry
+    for k in range(count):
+        gx, gy = G[k, 0], G[k, 1]
+        if gx * yx + gy * yy + c[k] >= -eps:
+            continue
+        norm2 = gx * gx + gy * gy
+        if norm2 < 1e-300:  # 0 . y + c < 0: no input satisfies the row
+            return yx, yy, False
+        shift = (gx * rx + gy * ry + c[k]) / norm2
+        px, py = rx - shift * gx, ry - shift * gy  # r projected on the line
+        norm = math.sqrt(norm2)
+        dx, dy = -gy / norm, gx / norm  # along the line
+        lo, hi = -np.inf, np.inf
+        for m in range(k):
+            s = G[m, 0] * dx + G[m, 1] * dy
+            v = G[m, 0] * px + G[m, 1] * py + c[m]
+            if abs(s) < 1e-12:
+                if v < -eps:
+                    lo, hi = np.inf, -np.inf
+                    break
+            elif s > 0:
+                lo = max(lo, -v / s)
+            else:
+                hi = min(hi, -v / s)
+        if lo > hi + eps:
+            return yx, yy, False
+        t = min(max(0.0, lo), hi) if lo <= hi else 0.5 * (lo + hi)
+        yx, yy = px + t * dx, py + t * dy
+    return yx, yy, True
+
+
+@jit
+def planar_qps(reference, G, c, mask, tol, size):
+    """``solve_planar_qps`` for the feasible robots: min |y - r|^2 s.t. G_k . y + c_k >= 0, robot r's rows accepted
+    within tol (1 + size[r]), each robot by ``_planar_one`` over its masked rows in order. Returns y (N, 2) and
+    feasible (N,); an infeasible robot's y is meaningless (the caller replaces it with the enumeration's
+    least-violating candidate)."""
     n, k_max = c.shape
     y = reference.copy()
     feasible = np.ones(n, dtype=np.bool_)
+    rows, values = np.empty((k_max, 2)), np.empty(k_max)
     for r in range(n):
-        eps = tol * (1 + size[r])
-        yx, yy = reference[r, 0], reference[r, 1]
+        count = 0
         for k in range(k_max):
-            if not mask[r, k]:
-                continue
-            gx, gy = G[r, k, 0], G[r, k, 1]
-            if gx * yx + gy * yy + c[r, k] >= -eps:
-                continue
-            norm2 = gx * gx + gy * gy
-            if norm2 < 1e-300:  # 0 . y + c < 0: no input satisfies the row
-                feasible[r] = False
-                break
-            shift = (gx * reference[r, 0] + gy * reference[r, 1] + c[r, k]) / norm2
-            px, py = reference[r, 0] - shift * gx, reference[r, 1] - shift * gy  # r projected on the line
-            norm = math.sqrt(norm2)
-            dx, dy = -gy / norm, gx / norm  # along the line
-            lo, hi = -np.inf, np.inf
-            for m in range(k):
-                if not mask[r, m]:
-                    continue
-                s = G[r, m, 0] * dx + G[r, m, 1] * dy
-                v = G[r, m, 0] * px + G[r, m, 1] * py + c[r, m]
-                if abs(s) < 1e-12:
-                    if v < -eps:
-                        lo, hi = np.inf, -np.inf
-                        break
-                elif s > 0:
-                    lo = max(lo, -v / s)
-                else:
-                    hi = min(hi, -v / s)
-            if lo > hi + eps:
-                feasible[r] = False
-                break
-            t = min(max(0.0, lo), hi) if lo <= hi else 0.5 * (lo + hi)
-            yx, yy = px + t * dx, py + t * dy
-        y[r, 0], y[r, 1] = yx, yy
+            if mask[r, k]:
+                rows[count, 0], rows[count, 1], values[count] = G[r, k, 0], G[r, k, 1], c[r, k]
+                count += 1
+        yx, yy, ok = _planar_one(reference[r, 0], reference[r, 1], rows, values, count, tol * (1 + size[r]))
+        feasible[r] = ok
+        if ok:
+            y[r, 0], y[r, 1] = yx, yy
     return y, feasible
 
 
@@ -282,36 +292,125 @@ def _share_counts(i, j, a, b, c, keep, w, n_robots, lo, hi, box, binds):
 
 
 @jit
-def _share_fill(i, j, a, b, c, w, binds, scale, lo, hi, box, size, G, out, mask):
-    """``shares``' second pass into G (N, K, 2), out (N, K), mask (N, K), zeros on entry: robot i gets
-    w c + a . u_i >= 0 (all of c for an obstacle row, j < 0), robot j gets (1 - w) c + b . u_j >= 0, the
-    coefficients divided by ``scale``; each robot's rows in the numpy order: first those where it is i, then those
-    where it is j, each in row order. With a box its four rows take the last four slots, in y = scale u:
-    y_0 - scale_0 lo_0 >= 0, -y_0 + scale_0 hi_0 >= 0, then the same for y_1 (and count in ``size``)."""
-    n_robots, k = mask.shape
-    fill = np.zeros(n_robots, dtype=np.int64)
-    for r in range(i.shape[0]):
-        if binds[r, 0]:
-            q, s = i[r], fill[i[r]]
-            G[q, s, 0], G[q, s, 1] = a[r, 0] / scale[0], a[r, 1] / scale[1]
-            out[q, s] = (w[r] if j[r] >= 0 else 1.0) * c[r]
-            mask[q, s] = True
-            fill[q] += 1
-    for r in range(i.shape[0]):
-        if binds[r, 1]:
-            q, s = j[r], fill[j[r]]
-            G[q, s, 0], G[q, s, 1] = b[r, 0] / scale[0], b[r, 1] / scale[1]
-            out[q, s] = (1.0 - w[r]) * c[r]
-            mask[q, s] = True
-            fill[q] += 1
+def _share_entries(i, j, binds, count):
+    """``share_index``'s second pass: each robot's offset into the entries (N + 1,) and the entries (2 M', int32),
+    2 r + side for robot i's share of row r (side 0) or robot j's (side 1), in the numpy order: first the rows
+    where the robot is i, then those where it is j, each in row order."""
+    n_robots = count.shape[0]
+    start = np.zeros(n_robots + 1, dtype=np.int64)
+    for q in range(n_robots):
+        start[q + 1] = start[q] + count[q]
+    entries = np.empty(start[n_robots], dtype=np.int32)
+    fill = start[:-1].copy()
+    for side in range(2):
+        for r in range(i.shape[0]):
+            if binds[r, side]:
+                q = i[r] if side == 0 else j[r]
+                entries[fill[q]] = 2 * r + side
+                fill[q] += 1
+    return start, entries
+
+
+@jit
+def _gather(j, a, b, c, w, scale, start, entries, q, box, lo, hi, G, out):
+    """Robot q's share rows into G (K, 2) and out (K,), then (with a ``box``) its box's four rows in y = scale u:
+    y_0 - scale_0 lo_0 >= 0, -y_0 + scale_0 hi_0 >= 0, then the same for y_1. Returns how many rows.
+
+    An entry 2 r + side is robot i's share of row r, w c + a . u_i >= 0 (all of c for an obstacle row, j < 0), or
+    robot j's, (1 - w) c + b . u_j >= 0, the coefficients divided by ``scale``. (Written out here, not in a helper
+    per row: a compiled call per row with array arguments cost 90 ns in reference counting, 40x the row's work.)"""
+    count = 0
+    for e in range(start[q], start[q + 1]):
+        r, side = entries[e] >> 1, entries[e] & 1
+        if side == 0:
+            G[count, 0], G[count, 1], out[count] = a[r, 0] / scale[0], a[r, 1] / scale[1], c[r]
+            if j[r] >= 0:
+                out[count] *= w[r]
+        else:
+            G[count, 0], G[count, 1], out[count] = b[r, 0] / scale[0], b[r, 1] / scale[1], (1.0 - w[r]) * c[r]
+        count += 1
     if box:
-        k -= 4
-        for q in range(n_robots):
-            for d in range(2):
-                G[q, k + 2 * d, d], G[q, k + 2 * d + 1, d] = 1.0, -1.0  # y_d >= scale_d lo_d, -y_d >= -scale_d hi_d
-                out[q, k + 2 * d], out[q, k + 2 * d + 1] = -scale[d] * lo[q, d], scale[d] * hi[q, d]
-                size[q] = max(size[q], abs(out[q, k + 2 * d]), abs(out[q, k + 2 * d + 1]))
-                mask[q, k + 2 * d] = mask[q, k + 2 * d + 1] = True
+        for d in range(2):
+            for sign in (1.0, -1.0):
+                G[count, 0], G[count, 1] = (sign, 0.0) if d == 0 else (0.0, sign)
+                out[count] = -scale[d] * lo[q, d] if sign > 0 else scale[d] * hi[q, d]
+                count += 1
+    return count
+
+
+@jit
+def _violated_first(G, out, count, rx, ry, spare_G, spare_out):
+    """Robot's rows G (K, 2), out (K,) reordered in place for ``_planar_one``: those the reference (rx, ry) violates
+    first, the most violated of them at the front, then the others in their order (spare_G, spare_out: scratch of
+    the same size).
+
+    Any order gives the same optimum (to rounding), but the incremental solve's cost is a pass over the earlier rows
+    for each row it projects on: on the N = 1000 crossing's calm states (177 rows per robot, 33 violated at the
+    reference) the natural order made 790,000 such steps, this one 65,000 (session 17)."""
+    front, back, worst, at = 0, 0, 0.0, -1
+    for k in range(count):
+        gx, gy, ck = G[k, 0], G[k, 1], out[k]
+        v = gx * rx + gy * ry + ck
+        if v < 0.0:
+            if v < worst:
+                worst, at = v, front
+            G[front, 0], G[front, 1], out[front] = gx, gy, ck  # front <= k: nothing unread is overwritten
+            front += 1
+        else:
+            spare_G[back, 0], spare_G[back, 1], spare_out[back] = gx, gy, ck
+            back += 1
+    for k in range(back):
+        G[front + k, 0], G[front + k, 1], out[front + k] = spare_G[k, 0], spare_G[k, 1], spare_out[k]
+    if at > 0:
+        for d in range(2):
+            G[0, d], G[at, d] = G[at, d], G[0, d]
+        out[0], out[at] = out[at], out[0]
+
+
+@jit
+def _box_sizes(lo, hi, scale, size):
+    """Each robot's size (its tolerance's scale) grown to its box rows' |c| (in place)."""
+    for q in range(size.shape[0]):
+        for d in range(2):
+            size[q] = max(size[q], abs(scale[d] * lo[q, d]), abs(scale[d] * hi[q, d]))
+
+
+@jit
+def _planar_shares(reference, j, a, b, c, w, scale, start, entries, box, lo, hi, tol, size):
+    """``planar_qps`` on the rows of a ``ShareIndex``, each robot's gathered into a buffer in turn (``_gather``)
+    rather than into (N, K) arrays, the rows its reference violates first (``_violated_first``): the same optimum
+    as on the padded rows, to rounding."""
+    n = reference.shape[0]
+    k_max = 4 if box else 0
+    for q in range(n):
+        k_max = max(k_max, start[q + 1] - start[q] + (4 if box else 0))
+    rows, values = np.empty((max(k_max, 1), 2)), np.empty(max(k_max, 1))
+    spare_rows, spare_values = np.empty_like(rows), np.empty_like(values)
+    y = reference.copy()
+    feasible = np.ones(n, dtype=np.bool_)
+    for q in range(n):
+        count = _gather(j, a, b, c, w, scale, start, entries, q, box, lo, hi, rows, values)
+        _violated_first(rows, values, count, reference[q, 0], reference[q, 1], spare_rows, spare_values)
+        yx, yy, ok = _planar_one(reference[q, 0], reference[q, 1], rows, values, count, tol * (1 + size[q]))
+        feasible[q] = ok
+        if ok:
+            y[q, 0], y[q, 1] = yx, yy
+    return y, feasible
+
+
+@jit
+def _padded(j, a, b, c, w, scale, start, entries, robots, box, lo, hi):
+    """The share rows of ``robots`` as padded arrays: G (R, K, 2), c (R, K), mask (R, K)."""
+    k_max = 1
+    for p in range(robots.shape[0]):
+        q = robots[p]
+        k_max = max(k_max, start[q + 1] - start[q] + (4 if box else 0))
+    G, out = np.zeros((robots.shape[0], k_max, 2)), np.zeros((robots.shape[0], k_max))
+    mask = np.zeros((robots.shape[0], k_max), dtype=np.bool_)
+    for p in range(robots.shape[0]):
+        count = _gather(j, a, b, c, w, scale, start, entries, robots[p], box, lo, hi, G[p], out[p])
+        mask[p, :count] = True
+    return G, out, mask
 
 
 @jit
@@ -339,23 +438,65 @@ def capability_split(cons, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return _capability_split(cons.i, cons.j, cons.a, cons.b, cons.c, lo, hi)
 
 
-def shares(
+class ShareIndex(NamedTuple):
+    """Every robot's share rows (``share_index``), by reference into the pair rows rather than copied out.
+
+    Robot q's rows are ``entries[start[q]:start[q + 1]]``, each 2 r + side of pair row r (``_gather``), then,
+    when ``bounded``, its box's four rows (``_gather``). ``size`` (N,): its largest |c| over every row it was
+    given (those left out and the box's too), which its feasibility tolerance scales by."""
+
+    cons: PairConstraints
+    split: np.ndarray  # (M,) robot i's fraction of c
+    scale: np.ndarray  # (2,) the coefficients come divided by it (y = scale u)
+    start: np.ndarray  # (N + 1,)
+    entries: np.ndarray  # (S,) int32
+    size: np.ndarray  # (N,)
+    bounded: bool
+    lo: np.ndarray  # (N, 2) the box in u, read only when bounded
+    hi: np.ndarray
+
+    def padded(self, robots: np.ndarray | None = None):
+        """The rows of ``robots`` (default: all) as padded arrays (G (R, K, 2), c (R, K), mask (R, K)), the box's four
+        rows last."""
+        robots = np.arange(self.size.shape[0]) if robots is None else np.asarray(robots, dtype=np.int64)
+        cons = self.cons
+        args = (cons.j, cons.a, cons.b, cons.c, self.split, self.scale, self.start, self.entries)
+        return _padded(*args, robots, self.bounded, self.lo, self.hi)
+
+    def solve(self, reference, least_violating: bool = True):
+        """``solve_planar_qps`` on these rows: y (N, 2) and feasible (N,), the same optimum as on ``padded()`` (to
+        rounding: the rows go in another order, ``_planar_shares``)."""
+        cons = self.cons
+        args = (cons.j, cons.a, cons.b, cons.c, self.split, self.scale, self.start, self.entries)
+        y, feasible = _planar_shares(reference, *args, self.bounded, self.lo, self.hi, _TOL, self.size)
+        stuck = np.flatnonzero(~feasible)
+        if stuck.size and not least_violating:
+            y[stuck] = reference[stuck]
+        elif stuck.size:
+            G, c, mask = self.padded(stuck)
+            y[stuck], feasible[stuck] = planar_enumerate(reference[stuck], G, c, mask, _TOL)
+        return y, feasible
+
+
+def share_index(
     cons,
     n_robots: int,
     communication: np.ndarray | None = None,
     split: np.ndarray | None = None,
     scale: np.ndarray | None = None,
     box: tuple[np.ndarray, np.ndarray] | None = None,
-):
-    """Split pair rows into per-robot rows: (G (N, K, 2), c (N, K), mask (N, K), size (N,)).
+) -> ShareIndex:
+    """Split pair rows into per-robot rows, as a ``ShareIndex``.
 
     ``cons`` is a ``PairConstraints``; ``communication`` (M,) bool marks the rows both robots can
     see (robot pairs only; obstacle rows are always kept); ``split`` (M,) is robot i's fraction of c
     (default 1/2). ``scale`` (2,): the coefficients come divided by it (a change of variables y = scale u).
     ``box`` (lo, hi), each (N, 2) in u: the planar QP's own bounds (QP2's). A robot's rows that hold for every input in
     its box are then left out, which leaves its QP's feasible set and optimum as they are, and the box's four rows
-    come last (in y). ``size``: each robot's largest |c| over every row it was given (those left out and the box's
-    too), which ``solve_planar_qps`` scales its tolerance by, as it would over all of them.
+    come last (in y).
+
+    The rows are referenced, not copied: in the N = 1000 crossing's calm phase (177 rows per robot) the padded
+    (N, K) arrays were 6 MB of fresh pages per call, whose page faults cost more than the kernels (session 17).
     """
     robot = cons.j >= 0
     m = cons.c.shape[0]
@@ -366,10 +507,17 @@ def shares(
     lo, hi = (np.zeros((n_robots, 2)), np.zeros((n_robots, 2))) if box is None else box  # read only when bounded
     binds = np.empty((m, 2), dtype=bool)
     count, size = _share_counts(cons.i, cons.j, cons.a, cons.b, cons.c, keep, w, n_robots, lo, hi, bounded, binds)
-    k = max(int(count.max(initial=0)), 1) + (4 if bounded else 0)
-    G, out, mask = np.zeros((n_robots, k, 2)), np.zeros((n_robots, k)), np.zeros((n_robots, k), dtype=bool)
-    _share_fill(cons.i, cons.j, cons.a, cons.b, cons.c, w, binds, scale, lo, hi, bounded, size, G, out, mask)
-    return G, out, mask, size
+    start, entries = _share_entries(cons.i, cons.j, binds, count)
+    if bounded:
+        _box_sizes(lo, hi, scale, size)
+    return ShareIndex(cons, w, scale, start, entries, size, bounded, lo, hi)
+
+
+def shares(cons, n_robots: int, communication=None, split=None, scale=None, box=None):
+    """``share_index``'s rows as padded arrays: (G (N, K, 2), c (N, K), mask (N, K), size (N,)), each robot's rows
+    in the numpy order (those where it is i, then those where it is j), the box's four rows last."""
+    index = share_index(cons, n_robots, communication, split, scale, box)
+    return (*index.padded(), index.size)
 
 
 class Decentralized:
@@ -391,8 +539,7 @@ class Decentralized:
         n = states.shape[0]
         robot = rows.j >= 0
         seen = robot & (rows.distance <= cfg.communication_radius)  # the pairs both robots see
-        G, c, mask, size = shares(double_integrator_constraints(rows, alpha_h), n, seen)
-        u_qp1, ok1 = solve_planar_qps(u_nominal, G, c, mask, size=size)
+        u_qp1, ok1 = share_index(double_integrator_constraints(rows, alpha_h), n, seen).solve(u_nominal)
         t_qp1 = time.perf_counter()
         u_fl = feedback_linearize(states, u_qp1, cfg)
         t_fl = time.perf_counter()
@@ -400,19 +547,15 @@ class Decentralized:
         cons2 = unicycle_constraints(rows, states, alpha_h)
         scale = np.sqrt(np.asarray(cfg.H, dtype=float))  # y = sqrt(H) u turns H into the identity
         split = capability_split(cons2, lo, hi)
-        G, c, mask, size = shares(cons2, n, seen, split, scale, bounds)  # the box's 4 rows last
-        y, ok2 = solve_planar_qps(u_fl * scale, G, c, mask, False, size)  # rounds 2-3 re-solve ~ok2
+        qp2 = share_index(cons2, n, seen, split, scale, bounds)  # the box's 4 rows last
+        y, ok2 = qp2.solve(u_fl * scale, least_violating=False)  # rounds 2-3 re-solve ~ok2
         u = np.clip(y / scale, lo, hi)
         qp2_status = "optimal"
         if not ok2.all():
             # round 2 stops at its exact rung: when it is infeasible round 3 re-solves every robot it did
             u, qp2_status = self._second_round(cons2, seen, ~ok2, u, u_fl, states, bounds, relax=False)
             if qp2_status != "optimal":  # third round: the stuck robots and their neighbours together
-                linked = robot & seen
-                jr = np.maximum(cons2.j, 0)
-                near = ~ok2
-                near[jr[linked & ~ok2[cons2.i]]] = True
-                near[cons2.i[linked & ~ok2[jr]]] = True
+                near = _neighbourhood(cons2.i, cons2.j, seen, ~ok2)
                 u, qp2_status = self._second_round(cons2, seen, near, u, u_fl, states, bounds)
         unshielded = unshielded_input(states, u_nominal, cfg, bounds)
         qp1_status = "optimal" if ok1.all() else "relaxed"
@@ -440,6 +583,20 @@ class Decentralized:
             return u, "failed"
         u[stuck] = result.x[stuck]
         return u, "optimal" if result.status == "optimal" else "relaxed"
+
+
+@jit
+def _neighbourhood(i, j, seen, stuck):
+    """The ``stuck`` robots and every robot in a pair row with one of them that both see (N,) bool."""
+    near = stuck.copy()
+    for r in range(i.shape[0]):
+        p, q = i[r], j[r]
+        if q >= 0 and seen[r]:
+            if stuck[p]:
+                near[q] = True
+            if stuck[q]:
+                near[p] = True
+    return near
 
 
 @jit
@@ -476,10 +633,13 @@ def _joint_rows(i, j, a, b, c, seen, stuck, u):
 def _warm_up() -> None:
     i, j = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp)
     u, keep = np.ones((2, 2)), np.ones(2, dtype=np.bool_)
+    cons = PairConstraints(i, j, np.ones((2, 2)), -np.ones((2, 2)), -np.ones(2))
     for box in (None, (-u, u)):
-        G, c, mask, _ = shares(PairConstraints(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2)), 2, keep, None,
-                               None, box)  # fmt: skip
+        index = share_index(cons, 2, keep, None, None, box)
+        index.solve(u)  # the enumeration too: the rows are infeasible at 0 . u - 1 >= 0 for the obstacle row
+        G, c, mask = index.padded()
     planar_qps(u, G, c, mask, _TOL, _row_sizes(c, mask))
     planar_enumerate(u, G, c, mask, _TOL)
     _capability_split(i, j, np.ones((2, 2)), -np.ones((2, 2)), -np.ones(2), -u, u)
     _joint_rows(i, j, np.ones((2, 2)), -np.ones((2, 2)), np.ones(2), keep, keep, u)
+    _neighbourhood(i, j, keep, keep)

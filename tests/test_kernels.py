@@ -247,16 +247,15 @@ def test_shares_kernel_matches_numpy():
     least = c_ref + np.einsum("nkd,nd->nk", np.minimum(G_ref * lo[:, None], G_ref * hi[:, None]), np.ones((n, 2)))
     binds = mask_ref & (least < 0.0)
     assert 0 < binds.sum() < mask_ref.sum()  # both kinds occur
-    for q in range(n):
-        kept = np.flatnonzero(mask[q, :-4])
-        np.testing.assert_array_equal(kept, np.arange(binds[q].sum()))  # compacted, in the numpy order
-        np.testing.assert_array_equal(G[q, kept], G_ref[q, binds[q]] / scale)
-        np.testing.assert_array_equal(c[q, kept], c_ref[q, binds[q]])
-    np.testing.assert_array_equal(G[:, -4:], np.broadcast_to([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]],
-                                                             (n, 4, 2)))  # fmt: skip
+    box_G = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
     box_c = np.column_stack((-scale[0] * lo[:, 0], scale[0] * hi[:, 0], -scale[1] * lo[:, 1], scale[1] * hi[:, 1]))
-    np.testing.assert_array_equal(c[:, -4:], box_c)
-    assert mask[:, -4:].all()
+    for q in range(n):
+        kept = binds[q].sum()
+        np.testing.assert_array_equal(np.flatnonzero(mask[q]), np.arange(kept + 4))  # compacted, the box's rows last
+        np.testing.assert_array_equal(G[q, :kept], G_ref[q, binds[q]] / scale)  # in the numpy order
+        np.testing.assert_array_equal(c[q, :kept], c_ref[q, binds[q]])
+        np.testing.assert_array_equal(G[q, kept : kept + 4], box_G)
+        np.testing.assert_array_equal(c[q, kept : kept + 4], box_c[q])
     every = np.maximum(np.where(mask_ref, np.abs(c_ref), 0.0).max(axis=1), np.abs(box_c).max(axis=1))
     np.testing.assert_array_equal(size, every)
 
@@ -288,6 +287,69 @@ def test_rows_left_out_over_the_box_leave_each_planar_qp_as_it_was():
     assert 10 < ok.sum() < n - 10
     np.testing.assert_allclose(y[ok], y_all[ok], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(y[~ok], ref[~ok])
+
+
+def test_the_share_index_solves_each_planar_qp_as_the_padded_rows_do():
+    """``ShareIndex.solve`` (each robot's rows gathered in turn, those its reference violates first) against
+    ``solve_planar_qps`` on the same rows padded (``ShareIndex.padded``): the same feasibility, the same optimum to
+    rounding, and for the infeasible robots the same least-violating candidate (QP1's form, no box) or the
+    reference (QP2's, with the box)."""
+    from shields.decentralized import share_index, solve_planar_qps
+
+    rng = np.random.default_rng(21)
+    m, n = 2400, 200
+    cons = _random_pair_rows(rng, m, n)
+    cons = PairConstraints(cons.i, cons.j, cons.a, cons.b, cons.c + rng.uniform(0.0, 3.0, m))
+    seen, split = rng.random(m) < 0.8, rng.random(m)
+    lo, hi = -rng.uniform(0.2, 1.0, (n, 2)), rng.uniform(0.2, 1.0, (n, 2))
+    ref = rng.normal(size=(n, 2)) * 2.0
+    for scale, box, least in ((None, None, True), (np.sqrt([1.0, 0.3]), (lo, hi), False)):
+        index = share_index(cons, n, seen, split, scale, box)
+        G, c, mask = index.padded()
+        y, ok = index.solve(ref, least_violating=least)
+        y_pad, ok_pad = solve_planar_qps(ref, G, c, mask, least, index.size)
+        np.testing.assert_array_equal(ok, ok_pad)
+        assert 10 < ok.sum() < n - 10  # both kinds of robot
+        np.testing.assert_allclose(y[ok], y_pad[ok], rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(y[~ok], y_pad[~ok])
+
+
+def test_violated_rows_go_first_and_the_most_violated_leads():
+    """``_violated_first`` permutes a robot's rows: those its reference violates first, the most violated at the
+    front, the others after them in their order."""
+    from shields.decentralized import _violated_first
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        k = int(rng.integers(1, 30))
+        G, c, r = rng.normal(size=(40, 2)), rng.normal(size=40), rng.normal(size=2)
+        before_G, before_c = G[:k].copy(), c[:k].copy()
+        value = before_G @ r + before_c
+        _violated_first(G, c, k, r[0], r[1], np.empty((40, 2)), np.empty(40))
+        order = [int(np.flatnonzero((before_G == G[p]).all(axis=1) & (before_c == c[p]))[0]) for p in range(k)]
+        assert sorted(order) == list(range(k))  # a permutation
+        bad = int((value < 0).sum())
+        assert (value[order[:bad]] < 0).all() and (value[order[bad:]] >= 0).all()
+        assert order[bad:] == sorted(order[bad:])
+        if bad:
+            assert value[order[0]] == value.min()
+
+
+def test_round_three_robots_kernel_matches_numpy():
+    """``_neighbourhood``: round 3's robots, the stuck ones and every robot in a pair row with one of them that both
+    see (obstacle rows and unseen pairs bring no one)."""
+    from shields.decentralized import _neighbourhood
+
+    rng = np.random.default_rng(9)
+    m, n = 800, 60
+    cons = _random_pair_rows(rng, m, n)
+    seen, stuck = rng.random(m) < 0.8, rng.random(n) < 0.15
+    linked, jr = (cons.j >= 0) & seen, np.maximum(cons.j, 0)
+    every = stuck.copy()
+    every[jr[linked & stuck[cons.i]]] = True
+    every[cons.i[linked & stuck[jr]]] = True
+    np.testing.assert_array_equal(_neighbourhood(cons.i, cons.j, seen, stuck), every)
+    assert stuck.sum() < every.sum() < n
 
 
 def test_second_round_rows_kernel_matches_numpy():
