@@ -511,13 +511,15 @@ def tables(crossing, sweep, slow, orca, seeds=()) -> str:
         dec, obs, orc = s["decentralized"]["median"], s["decentralized, obstacles"]["median"], s["orca"]["median"]
         body.append(
             [r["n"], f"{r['states']} over {r['span']:g} s", _ms(dec), _ms(s["decentralized"]["p99"]), _ms(obs),
-             _ms(orc), _ms(s["orca"]["p99"]), f"{dec / orc:.2f}" if np.isfinite(orc) else "-", f"{obs / dec:.2f}",
+             _ms(s["decentralized, obstacles"]["p99"]), _ms(s["decentralized, obstacles"]["max"]), _ms(orc),
+             _ms(s["orca"]["p99"]), f"{dec / orc:.2f}" if np.isfinite(orc) else "-", f"{obs / dec:.2f}",
              _met(np.isfinite(orc) and dec <= orc), _met(obs <= 2 * dec)]
         )  # fmt: skip
     lines.append(
         markdown_table(
             ["N", "states (from rest)", "decentralized median [ms]", "p99 [ms]",
-             f"with {orca[0]['obstacles'] if orca else 0:,} obstacles [ms]", "ORCA doStep median [ms]", "p99 [ms]",
+             f"with {orca[0]['obstacles'] if orca else 0:,} obstacles [ms]", "p99 [ms]", "max [ms]",
+             "ORCA doStep median [ms]", "p99 [ms]",
              "decentralized / ORCA", "obstacles / none", "<= ORCA", "obstacles <= 2x"],
             body,
         )
@@ -537,7 +539,9 @@ def tables(crossing, sweep, slow, orca, seeds=()) -> str:
         "Crossing: jittered 0.8 m grid, robots at rest, goal = point reflection through the centre, "
         "u = (goal - p) - 1.5 v (`benchmarks/command_scale.py`). ORCA: RVO2 with 10 neighbours within 5 m, "
         "2 s horizons, radius D_s / 2, max speed v_max, preferred velocity v + T_s u_nominal; obstacles "
-        "(0.05 m discs) are given to the shield only. Medians of alternated calls; the machine is shared.",
+        "(0.05 m discs, placed at random 0.3 m or more from every robot's centre, afresh for each state: moving robots "
+        "that close to one start unsafe) are given to the shield only. Medians of alternated calls; the machine is "
+        "shared.",
     ]
     return "\n".join(lines)
 

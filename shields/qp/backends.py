@@ -61,8 +61,14 @@ def piqp_pairs(i, j, a, b, c, w, r, lo, hi, penalty: float | None = None) -> np.
     G = csc_matrix((data, rows, cols), shape=(m, size))
     diagonal, q = w, -w * r
     if penalty is not None:
-        diagonal = np.concatenate((w, np.full(m, penalty)))
-        q = np.concatenate((q, np.zeros(m)))
+        # the cost divided by sqrt(rho): the same optimum, the inputs' weights w / sqrt(rho) and the slacks'
+        # sqrt(rho) on either side of 1. On a decentralized round 3 among 2,000 obstacles (1,000 robots, 18,588 slack
+        # rows, rho = 1e6) piqp took 261 iterations on the cost as it stands (past its default cap of 250: the rung
+        # failed, and finite Newton took 46 s) and 33 on this one, to the same objective; divided by rho, 31, but
+        # with its inputs' weights at 1e-6 piqp's answers came 4e-7 (relative) above the optimum (session 17)
+        scale = 1.0 / np.sqrt(penalty)
+        diagonal = np.concatenate((w * scale, np.full(m, penalty * scale)))
+        q = np.concatenate((q * scale, np.zeros(m)))
         lo, hi = np.concatenate((lo, np.zeros(m))), np.concatenate((hi, np.full(m, np.inf)))
     index = np.arange(size + 1, dtype=np.int32)
     P = csc_matrix((np.asarray(diagonal, dtype=float), index[:-1], index), shape=(size, size))
