@@ -615,6 +615,7 @@ def summary_rows(found: dict) -> list[list[str]]:
         rows.append([f"decentralized vs ORCA doStep, N = {r['n']}, {span}", "<= 1x",
                      f"{dec / orc:.2f}x ({_ms(dec)} vs {_ms(orc)} ms)" if np.isfinite(orc) else "ORCA not installed",
                      _met(np.isfinite(orc) and dec <= orc)])  # fmt: skip
-        rows.append([f"decentralized with {r['obstacles']:,} obstacles vs none, N = {r['n']}", "<= 2x",
-                     f"{obs / dec:.2f}x", _met(obs <= 2 * dec)])  # fmt: skip
+        tail = r["stats"]["decentralized, obstacles"]["p99"]
+        rows.append([f"decentralized with {r['obstacles']:,} obstacles vs none, N = {r['n']} (medians)", "<= 2x",
+                     f"{obs / dec:.2f}x (p99 with obstacles {_ms(tail)} ms)", _met(obs <= 2 * dec)])  # fmt: skip
     return rows
