@@ -177,3 +177,25 @@ def test_round_two_stops_at_its_exact_rung_and_round_three_gives_the_same_inputs
         states = dynamics.step(states, u, config.dt)
     assert round_two.count("relaxed") >= 10  # round 2's joint QP had no exact optimum in these calls
     assert asked.count(False) == len(round_two)  # our round 2 asked for its exact rung alone, every time
+
+
+def test_a_large_overlapping_crowd_relaxes_instead_of_braking():
+    """600 robots on a 0.28 m grid (D_s = 0.3 m: every neighbour pair overlaps), moving: nearly every QP2 share is
+    infeasible, rounds 2 and 3 fail exactly, and round 3's relaxed rung is one slack QP over the whole crowd (too
+    large for the interior point), solved by generation through piqp. With that QP's cost as it stood (rho = 1e6)
+    piqp ran out of iterations and the crowd braked (34 s, "failed"); it must relax, within the box, finite."""
+    from benchmarks.command_scale import pd
+
+    n = 600
+    rng = np.random.default_rng(3)
+    side = int(np.ceil(np.sqrt(n)))
+    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), axis=-1).reshape(-1, 2)[:n] * 0.28
+    states = np.column_stack([cells - cells.mean(axis=0) + rng.normal(0.0, 0.03, (n, 2)), rng.uniform(-1, 1, n),
+                              rng.uniform(-np.pi, np.pi, n)])  # fmt: skip
+    goals = rng.uniform(-10.0, 10.0, (n, 2))
+    config = ShieldConfig(mode="decentralized", warm_start=False)
+    u, info = CascadedCBFShield(config).filter(states, pd(states, goals, config.a_max))
+    assert info["infeasible_robots"].sum() > n // 2
+    assert info["qp2_status"] == "relaxed"
+    lo, hi = input_bounds(states, config)
+    assert np.isfinite(u).all() and np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
