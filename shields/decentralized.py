@@ -12,15 +12,15 @@ act, so its row (c + a . u_i >= 0) is all the robot's. A robot
 only sees robots within ``communication_radius``; beyond ``CascadedCBFShield.interaction_radius``
 no row can bind, so a radius at least that large loses nothing.
 
-Each robot's QP has two variables, so all N of them are solved at once, exactly, by enumeration:
-the optimum of  min |y - r|^2  s.t.  g_k . y + c_k >= 0  in the plane is the reference itself,
-its projection onto one constraint line, or the crossing of two lines; the feasible candidate
-closest to r is the optimum. QP2's weight H is made the identity by scaling y = sqrt(H) u, and
-its box becomes four more half-planes; a robot's QP2 rows that hold for every input in its box are left
-out (in the N = 1000 crossing's jam, two thirds of them), which changes neither its QP's feasible set nor
-its optimum. Rows are added by constraint generation (start from the rows the reference violates, add
-those the solution violates) so the candidate sets stay small.
-A robot whose QP1 is infeasible takes its least-violating candidate. The robots whose QP2 share is
+Each robot's QP has two variables, so all N of them are solved in one compiled pass, exactly: each robot's
+share rows are referenced through an index into the pair rows (``share_index``), gathered into a buffer, the
+rows its reference violates first, and solved incrementally (``_planar_one``: when the optimum so far violates a
+row, the new one is the projection of the reference onto that row's line, clipped by the earlier rows). QP2's
+weight H is made the identity by scaling y = sqrt(H) u, and its box becomes four more half-planes; a robot's
+QP2 rows that hold for every input in its box are left out (in the N = 1000 crossing's jam, two thirds of
+them), which changes neither its QP's feasible set nor its optimum.
+A robot whose QP1 is infeasible takes its least-violating candidate, by enumeration (``planar_enumerate``: the
+reference, its projections onto the lines and the lines' crossings). The robots whose QP2 share is
 infeasible re-solve in a second round against their neighbours' first-round inputs
 (``Decentralized._second_round``), all together through the ladder of ``shields.qp``.
 """
