@@ -86,9 +86,9 @@ def _row_sizes(c, mask):
 
 
 @jit
-def _planar_one(rx, ry, G, c, count, eps):
-    """One robot's planar QP  min |y - r|^2  s.t.  G_k . y + c_k >= 0  over its rows k < count, accepted within
-    eps: (y_x, y_y, feasible), y meaningless when infeasible.
+def _planar_one(rx, ry, G, c, count, eps, y, feasible, q):
+    """Robot q's planar QP  min |y - r|^2  s.t.  G_k . y + c_k >= 0  over its rows k < count, accepted within
+    eps: writes feasible[q], and y[q] when it is feasible (an infeasible robot's y is left as it was).
 
     Incremental: take the rows in order; when the optimum so far violates row k, the new optimum
     lies on row k's line (the objective is strictly convex), so it is the clipped projection of r
@@ -101,7 +101,8 @@ def _planar_one(rx, ry, G, c, count, eps):
             continue
         norm2 = gx * gx + gy * gy
         if norm2 < 1e-300:  # 0 . y + c < 0: no input satisfies the row
-            return yx, yy, False
+            feasible[q] = False
+            return
         shift = (gx * rx + gy * ry + c[k]) / norm2
         px, py = rx - shift * gx, ry - shift * gy  # r projected on the line
         norm = math.sqrt(norm2)
@@ -119,10 +120,12 @@ def _planar_one(rx, ry, G, c, count, eps):
             else:
                 hi = min(hi, -v / s)
         if lo > hi + eps:
-            return yx, yy, False
+            feasible[q] = False
+            return
         t = min(max(0.0, lo), hi) if lo <= hi else 0.5 * (lo + hi)
         yx, yy = px + t * dx, py + t * dy
-    return yx, yy, True
+    feasible[q] = True
+    y[q, 0], y[q, 1] = yx, yy
 
 
 @jit
@@ -133,7 +136,7 @@ def planar_qps(reference, G, c, mask, tol, size):
     least-violating candidate)."""
     n, k_max = c.shape
     y = reference.copy()
-    feasible = np.ones(n, dtype=np.bool_)
+    feasible = np.empty(n, dtype=np.bool_)  # _planar_one writes every robot
     rows, values = np.empty((k_max, 2)), np.empty(k_max)
     for r in range(n):
         count = 0
@@ -141,10 +144,7 @@ def planar_qps(reference, G, c, mask, tol, size):
             if mask[r, k]:
                 rows[count, 0], rows[count, 1], values[count] = G[r, k, 0], G[r, k, 1], c[r, k]
                 count += 1
-        yx, yy, ok = _planar_one(reference[r, 0], reference[r, 1], rows, values, count, tol * (1 + size[r]))
-        feasible[r] = ok
-        if ok:
-            y[r, 0], y[r, 1] = yx, yy
+        _planar_one(reference[r, 0], reference[r, 1], rows, values, count, tol * (1 + size[r]), y, feasible, r)
     return y, feasible
 
 
@@ -387,14 +387,11 @@ def _planar_shares(reference, j, a, b, c, w, scale, start, entries, box, lo, hi,
     rows, values = np.empty((max(k_max, 1), 2)), np.empty(max(k_max, 1))
     spare_rows, spare_values = np.empty_like(rows), np.empty_like(values)
     y = reference.copy()
-    feasible = np.ones(n, dtype=np.bool_)
+    feasible = np.empty(n, dtype=np.bool_)  # _planar_one writes every robot
     for q in range(n):
         count = _gather(j, a, b, c, w, scale, start, entries, q, box, lo, hi, rows, values)
         _violated_first(rows, values, count, reference[q, 0], reference[q, 1], spare_rows, spare_values)
-        yx, yy, ok = _planar_one(reference[q, 0], reference[q, 1], rows, values, count, tol * (1 + size[q]))
-        feasible[q] = ok
-        if ok:
-            y[q, 0], y[q, 1] = yx, yy
+        _planar_one(reference[q, 0], reference[q, 1], rows, values, count, tol * (1 + size[q]), y, feasible, q)
     return y, feasible
 
 
