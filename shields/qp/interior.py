@@ -188,6 +188,24 @@ def _gap(t, z, live, step, dt, dz):
 
 
 @jit
+def _bound_multipliers(residual, z, live, m):
+    """Raise the bound multipliers z of the start by the inputs' dual residual (nv,) (W (x - r) - A^T z_rows): a
+    positive one onto the lower bound's, a negative one onto the upper bound's, when that bound is finite.
+
+    With every row's multiplier at sqrt(rho), A^T z is large where a robot is in many rows (1.3e5 on the 200 robots
+    dropped at random into a 3.5 m square), and the first 25 steps of the start without this were 0.2-7% of the
+    Newton step, blocked by the bounds' multipliers. With it, the unsafe 200-robot crowds' six relaxed QPs took
+    34/27/46/31/54/46 iterations instead of 37/28/53/32/66/58 (session 18), to the same optimum within the stopping
+    tolerance."""
+    nv = residual.shape[0]
+    for v in range(nv):
+        if residual[v] > 0.0 and live[m + v]:
+            z[m + v] += residual[v]
+        elif residual[v] < 0.0 and live[m + nv + v]:
+            z[m + nv + v] -= residual[v]
+
+
+@jit
 def _mehrotra(i, j, a, b, c, w, r, lo, hi, penalty, tolerance, iterations):
     """Mehrotra's predictor-corrector on the relaxed QP in local indices (flat inputs x, two per robot, box lo <= x
     <= hi with infinite sides): (x, True) on convergence, else (x, False) after ``iterations``, on a system that is
@@ -205,8 +223,8 @@ def _mehrotra(i, j, a, b, c, w, r, lo, hi, penalty, tolerance, iterations):
         sign[m + nv + v], var[m + nv + v], live[m + nv + v], bound[m + nv + v] = -1.0, v, np.isfinite(hi[v]), hi[v]
     root = np.sqrt(penalty)
     # the start: inside the box (the clipped reference moved off the bounds), the slack that makes every row hold,
-    # the rows' slack variables 0.1 past their value and every multiplier sqrt(rho): of a dozen starts measured on
-    # the issue-14 crowds, the fewest iterations (24-36)
+    # the rows' slack variables 0.1 past their value and every multiplier sqrt(rho), a bound's raised by what
+    # leaves the inputs' dual residual W (x - r) - A^T z - z_lo + z_hi at zero (``_bound_multipliers``)
     x = r.copy()
     for v in range(nv):
         margin = 0.01 * (hi[v] - lo[v]) if live[m + v] and live[m + nv + v] else 1.0
@@ -222,6 +240,7 @@ def _mehrotra(i, j, a, b, c, w, r, lo, hi, penalty, tolerance, iterations):
             t[e] = max(t[e], 0.0) + 0.1
         elif live[e]:
             t[e] = sign[e] * (x[var[e]] - bound[e])
+    _bound_multipliers(w * (x - r) - pair_transpose(i, j, a, b, z[:m], nv // 2).ravel(), z, live, m)
     count = np.count_nonzero(live)
     scale_primal = 1.0 + max(np.abs(c).max() if m else 0.0, np.abs(np.where(live[m : m + nv], lo, 0.0)).max())
     scale_primal += np.abs(np.where(live[m + nv :], hi, 0.0)).max()
