@@ -8,7 +8,8 @@ control loop), robotarium (vs the Robotarium unicycle barrier certificate, N = 6
 command_scale (issue 14: the grid crossing under the unbounded PD, the command-magnitude sweep, slow single calls,
 decentralized against ORCA),
 env_throughput (vs MPE2 simple_spread), vmas (vector_env vs VMAS navigation, 256 x 6), vector_api
-(gym.make_vec's vector entry point vs SyncVectorEnv and the SB3 vector_env, 16 and 256 x 6). Then
+(gym.make_vec's vector entry point vs SyncVectorEnv and the SB3 vector_env, 16 and 256 x 6), allocator (the N = 1000
+crossing in fresh processes, glibc's malloc as it comes against its trimming held off: ``benchmarks.allocator``). Then
 summary.md: the issue's targets beside the measured ratios. Tables go to stdout, progress to stderr.
 Reference tools are optional (``pip install robotarium-python-simulator mpe2`` and ``vmas``);
 a missing one is skipped and said so in its table.
@@ -22,6 +23,7 @@ import time
 from pathlib import Path
 
 from . import (
+    allocator,
     command_scale,
     env_throughput,
     profile_shield,
@@ -49,6 +51,7 @@ SUITES = (
     "env_throughput",
     "vmas",
     "vector_api",
+    "allocator",
 )
 
 
@@ -213,6 +216,9 @@ def main(argv: list[str] | None = None) -> None:
     if "vector_api" in only:
         title = "Gymnasium's vector API: vector entry point vs SyncVectorEnv and the SB3 vector_env"
         write("vector_api.md", title, vector_api.table(vector_api.run(quick)), quick)
+    if "allocator" in only:
+        title = "Fresh-process control loops: glibc's malloc as it comes against its trimming held off"
+        write("allocator.md", title, allocator.table(allocator.run(quick)), quick)
     if found and SUMMARY_SUITES <= only:
         write("summary.md", "Targets of issues 5, 7 and 14 and this run's figures", summary(found), quick)
     elif found:  # a partial run would overwrite the other suites' rows: print its rows, keep the file

@@ -109,3 +109,48 @@ def test_a_partial_run_keeps_summary_md(monkeypatch, capsys):
     run.main(["--quick", "--only", "env_throughput"])
     assert written == ["env_throughput.md"]
     assert "3.50x (3,500 vs 1,000 steps/s)" in capsys.readouterr().out
+
+
+def test_the_allocator_suite_times_the_same_loop_in_both_environments(monkeypatch):
+    """``benchmarks.allocator`` runs a child process per environment: each reports one time and one fault count per
+    call of the seeded crossing, the tuned child gets ``GLIBC_TUNABLES`` and the plain one does not inherit it, and
+    the table has a row for each."""
+    from benchmarks import allocator
+
+    if not allocator.available():
+        pytest.skip("not a glibc Linux")
+    seen = []
+    spawn = allocator._spawn
+
+    def spy(scene, tuned):
+        seen.append(tuned)
+        return spawn(scene, tuned)
+
+    monkeypatch.setenv("GLIBC_TUNABLES", allocator.TUNED)  # must not leak into the plain child
+    monkeypatch.setattr(allocator, "_spawn", spy)
+    monkeypatch.setattr(allocator, "QUICK_SCENES", (("cascaded", "unbounded PD", 20, allocator.SKIP_CALLS + 5),))
+    got = allocator.run(quick=True)
+    assert seen == [False, True]
+    for tuned in (False, True):
+        found = got[0]["found"][tuned]
+        assert len(found["times"]) == len(found["faults"]) == 5
+        assert all(t > 0 for t in found["times"]) and all(f >= 0 for f in found["faults"])
+    text = allocator.table(got)
+    assert "as it comes" in text and "`TUNED`" in text and "N = 20" in text
+
+
+def test_a_child_of_the_allocator_suite_sees_only_its_own_tunables(monkeypatch):
+    """The plain child runs without ``GLIBC_TUNABLES`` even when the parent has it; the tuned one with ``TUNED``."""
+    from benchmarks import allocator
+
+    captured = []
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.check=0")
+
+    def fake(args, env, **kwargs):
+        captured.append(env.get("GLIBC_TUNABLES"))
+        return type("Done", (), {"stdout": '{"times": [1.0], "faults": [0]}\n'})()
+
+    monkeypatch.setattr(allocator.subprocess, "run", fake)
+    for tuned in (False, True):
+        assert allocator._spawn(("cascaded", "unbounded PD", 5, 1), tuned) == {"times": [1.0], "faults": [0]}
+    assert captured == [None, allocator.TUNED]
