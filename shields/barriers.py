@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ._compile import jit, registers_warm_up
+from .workspace import Workspace
 
 _EPS_DISTANCE = 1e-9  # [m] below this two centres count as coincident
 _FALLBACK_NORMAL = np.array([1.0, 0.0])  # separation direction used for coincident centres
@@ -401,21 +402,20 @@ def unicycle_row(nx, ny, x, y, v, gain):
 
 
 @jit
-def unicycle_coefficients(i, j, normal, states, gain):
-    """The (a, b) of ``unicycle_constraints``: gain [n . e_k, v_k n . e_k_perp], b negated."""
-    m, n = i.shape[0], states.shape[0]
-    a = np.empty((m, 2))
-    b = np.empty((m, 2))
+def unicycle_coefficients(i, j, normal, states, gain, unit_speed, a, b):
+    """The (a, b) of ``unicycle_constraints``, written into a and b (M, 2): gain [n . e_k, v_k n . e_k_perp], b
+    negated; with ``unit_speed`` every v_k taken as 1 (QP1's heading-frame rows, ``mass_point``)."""
+    n = states.shape[0]
     cos, sin = np.empty(n), np.empty(n)  # one cos and sin per robot, not per row
     for k in range(n):
         cos[k], sin[k] = math.cos(states[k, 3]), math.sin(states[k, 3])
-    for r in range(m):
+    for r in range(i.shape[0]):
         nx, ny = normal[r, 0], normal[r, 1]
         p, q = i[r], max(j[r], 0)
-        a0, a1 = unicycle_row(nx, ny, cos[p], sin[p], states[p, 2], gain)
-        b0, b1 = unicycle_row(nx, ny, cos[q], sin[q], states[q, 2], gain)
+        vp, vq = (1.0, 1.0) if unit_speed else (states[p, 2], states[q, 2])
+        a0, a1 = unicycle_row(nx, ny, cos[p], sin[p], vp, gain)
+        b0, b1 = unicycle_row(nx, ny, cos[q], sin[q], vq, gain)
         a[r, 0], a[r, 1], b[r, 0], b[r, 1] = a0, a1, -b0, -b1
-    return a, b
 
 
 class PairConstraints(NamedTuple):
@@ -480,19 +480,38 @@ class PairConstraints(NamedTuple):
         return csc_matrix((values, (row_idx, col_idx)), shape=(rows.shape[0], 2 * robots.shape[0]))
 
 
-def double_integrator_constraints(rows: BarrierRows, alpha_values: np.ndarray) -> PairConstraints:
-    """Rows of QP1: drift + alpha(h) + gain n . (u_i - u_j) >= 0 on Cartesian accelerations."""
-    coeff = rows.gain * rows.normal
-    return PairConstraints(rows.i, rows.j, coeff, -coeff, rows.drift + alpha_values)
+def _rows_arrays(work: Workspace | None, prefix: str, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Arrays a, b (M, 2) and c (M,) for a layer's rows: fresh, or the ``work``space's under ``prefix``."""
+    if work is None:
+        return np.empty((m, 2)), np.empty((m, 2)), np.empty(m)
+    return work.take(prefix + ".a", (m, 2)), work.take(prefix + ".b", (m, 2)), work.take(prefix + ".c", (m,))
 
 
-def unicycle_constraints(rows: BarrierRows, states: np.ndarray, alpha_values: np.ndarray) -> PairConstraints:
+def double_integrator_constraints(
+    rows: BarrierRows, alpha_values: np.ndarray, work: Workspace | None = None
+) -> PairConstraints:
+    """Rows of QP1: drift + alpha(h) + gain n . (u_i - u_j) >= 0 on Cartesian accelerations. With ``work`` the
+    arrays are that workspace's (valid until its owner's next call)."""
+    a, b, c = _rows_arrays(work, "double_integrator", len(rows.i))
+    np.multiply(rows.gain, rows.normal, out=a)
+    np.negative(a, out=b)
+    np.add(rows.drift, alpha_values, out=c)
+    return PairConstraints(rows.i, rows.j, a, b, c)
+
+
+def unicycle_constraints(
+    rows: BarrierRows, states: np.ndarray, alpha_values: np.ndarray, work: Workspace | None = None, unit_speed=False
+) -> PairConstraints:
     """Rows of QP2 on unicycle inputs [a, omega], via p_ddot = a e + v omega e_perp of (11).
 
-    Robot k's coefficients in a row with normal n are gain * [n . e_k, v_k n . e_k_perp].
+    Robot k's coefficients in a row with normal n are gain * [n . e_k, v_k n . e_k_perp]; with ``unit_speed``
+    gain * [n . e_k, n . e_k_perp] (QP1's rows on heading-frame accelerations, ``mass_point``). With ``work`` the
+    arrays are that workspace's (valid until its owner's next call).
     """
-    a, b = unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain)
-    return PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_values)
+    a, b, c = _rows_arrays(work, "unicycle_unit" if unit_speed else "unicycle", len(rows.i))
+    unicycle_coefficients(rows.i, rows.j, rows.normal, states, rows.gain, unit_speed, a, b)
+    np.add(rows.drift, alpha_values, out=c)
+    return PairConstraints(rows.i, rows.j, a, b, c)
 
 
 def double_integrator_matrix(rows: BarrierRows, n_robots: int) -> np.ndarray:

@@ -40,6 +40,7 @@ from .linearization import feedback_linearize
 from .passes import Pass
 from .qp import CBFQP
 from .unicycle import braking_input, unshielded_input
+from .workspace import Workspace
 
 _TOL = 1e-9  # row violation accepted in the planar QPs
 
@@ -527,8 +528,9 @@ class Decentralized:
     def __init__(self, config: ShieldConfig) -> None:
         self.config = config
         self._joint = CBFQP(config.H, config.solver, config.relax_penalty)  # rounds 2-3, cold every time
+        self.work = Workspace()  # the rows' arrays of QP1 and QP2, reused from call to call
 
-    def reset(self) -> None:  # nothing is kept between calls
+    def reset(self) -> None:  # nothing that shapes an answer is kept between calls (the workspace: scratch only)
         return None
 
     def solve(self, states, u_nominal, rows, alpha_h, bounds) -> Pass:
@@ -536,12 +538,12 @@ class Decentralized:
         n = states.shape[0]
         robot = rows.j >= 0
         seen = robot & (rows.distance <= cfg.communication_radius)  # the pairs both robots see
-        u_qp1, ok1 = share_index(double_integrator_constraints(rows, alpha_h), n, seen).solve(u_nominal)
+        u_qp1, ok1 = share_index(double_integrator_constraints(rows, alpha_h, self.work), n, seen).solve(u_nominal)
         t_qp1 = time.perf_counter()
         u_fl = feedback_linearize(states, u_qp1, cfg)
         t_fl = time.perf_counter()
         lo, hi = bounds
-        cons2 = unicycle_constraints(rows, states, alpha_h)
+        cons2 = unicycle_constraints(rows, states, alpha_h, self.work)
         scale = np.sqrt(np.asarray(cfg.H, dtype=float))  # y = sqrt(H) u turns H into the identity
         split = capability_split(cons2, lo, hi)
         qp2 = share_index(cons2, n, seen, split, scale, bounds)  # the box's 4 rows last

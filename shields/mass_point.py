@@ -24,9 +24,10 @@ from typing import NamedTuple
 import numpy as np
 
 from ._compile import jit, registers_warm_up
-from .barriers import BarrierRows, PairConstraints, double_integrator_constraints, unicycle_row
+from .barriers import BarrierRows, PairConstraints, double_integrator_constraints, unicycle_constraints
 from .config import ShieldConfig
 from .qp import CBFQP, QPResult
+from .workspace import Workspace
 
 
 def reachable_half_widths(states: np.ndarray, config: ShieldConfig) -> np.ndarray:
@@ -76,30 +77,20 @@ def to_world_frame(states: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 @jit
-def _heading_frame_problem(i, j, normal, states, gain, u, a_max, omega_max):
-    """QP1 "reachable" in one pass: the rows' heading-frame coefficients (a, b) = gain [n . e_k, n . e_k_perp]
-    (b negated; ``barriers.unicycle_coefficients`` at unit speed), the nominal u in each robot's heading frame
-    y (N, 2) (``to_heading_frame``), the rectangle's half-widths (N, 2) (``reachable_half_widths``) and y
-    clipped into it (N, 2)."""
-    m, n = i.shape[0], states.shape[0]
-    cos, sin = np.empty(n), np.empty(n)
+def _heading_frame_problem(states, u, a_max, omega_max):
+    """QP1 "reachable"'s robots in one pass: the nominal u in each robot's heading frame y (N, 2)
+    (``to_heading_frame``), the rectangle's half-widths (N, 2) (``reachable_half_widths``) and y clipped into it
+    (N, 2). Its rows' heading-frame coefficients gain [n . e_k, n . e_k_perp] are ``unicycle_constraints`` at
+    unit speed."""
+    n = states.shape[0]
     y, half, start = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
     for k in range(n):
         c, s = math.cos(states[k, 3]), math.sin(states[k, 3])
-        cos[k], sin[k] = c, s
         y[k, 0], y[k, 1] = _rotated(c, -s, u[k, 0], u[k, 1])
         half[k, 0], half[k, 1] = a_max, _lateral_half(states[k, 2], a_max, omega_max)
         for d in range(2):
             start[k, d] = min(max(y[k, d], -half[k, d]), half[k, d])
-    a = np.empty((m, 2))
-    b = np.empty((m, 2))
-    for r in range(m):
-        nx, ny = normal[r, 0], normal[r, 1]
-        p, q = i[r], max(j[r], 0)
-        a0, a1 = unicycle_row(nx, ny, cos[p], sin[p], 1.0, gain)
-        b0, b1 = unicycle_row(nx, ny, cos[q], sin[q], 1.0, gain)
-        a[r, 0], a[r, 1], b[r, 0], b[r, 1] = a0, a1, -b0, -b1
-    return a, b, y, half, start
+    return y, half, start
 
 
 def scale_into(y: np.ndarray, half: np.ndarray) -> np.ndarray:
@@ -139,27 +130,28 @@ def mass_point_problem(
     config: ShieldConfig,
     states: np.ndarray | None = None,
     alpha_values: np.ndarray | None = None,
+    work: Workspace | None = None,
 ) -> MassPointProblem:
     """QP1 (16) of ``rows`` for the nominal (N, 2) under ``config.qp1_bounds`` (module docstring).
 
     ``alpha_values`` (M,): each row's input-free term besides the drift (the shield passes the sampled-data
-    term of ``shields.sampled``); None = the continuous-time alpha(h).
+    term of ``shields.sampled``); None = the continuous-time alpha(h). ``work``: the layer's ``Workspace``, which
+    then holds the rows' arrays (until its next call).
     """
     alpha_h = config.alpha_fn(rows.h) if alpha_values is None else alpha_values
     if config.qp1_bounds == "none":
         lo, hi = _unbounded(u_nominal.shape[0])
-        return MassPointProblem(double_integrator_constraints(rows, alpha_h), u_nominal, lo, hi, None, u_nominal)
+        cons = double_integrator_constraints(rows, alpha_h, work)
+        return MassPointProblem(cons, u_nominal, lo, hi, None, u_nominal)
     if states is None:
         raise ValueError(f"qp1_bounds={config.qp1_bounds!r} needs the robots' states")
     if config.qp1_bounds == "scaled":
         half = reachable_half_widths(states, config)
         lo, hi = _unbounded(u_nominal.shape[0])
         reference = to_world_frame(states, scale_into(to_heading_frame(states, u_nominal), half))
-        return MassPointProblem(double_integrator_constraints(rows, alpha_h), reference, lo, hi, None, reference)
-    a, b, y, half, start = _heading_frame_problem(
-        rows.i, rows.j, rows.normal, states, rows.gain, u_nominal, config.a_max, config.omega_max
-    )
-    cons = PairConstraints(rows.i, rows.j, a, b, rows.drift + alpha_h)
+        return MassPointProblem(double_integrator_constraints(rows, alpha_h, work), reference, lo, hi, None, reference)
+    y, half, start = _heading_frame_problem(states, u_nominal, config.a_max, config.omega_max)
+    cons = unicycle_constraints(rows, states, alpha_h, work, unit_speed=True)
     return MassPointProblem(cons, y, -half, half, states, start)
 
 
@@ -176,6 +168,7 @@ class MassPointQP:
         remember = config.warm_start if warm_start is None else warm_start
         bounded = config.qp1_bounds == "reachable"  # the only variant with a finite box to cull rows against
         self.qp = CBFQP((1.0, 1.0), config.solver, config.relax_penalty, remember, cull=bounded)
+        self.work = Workspace()  # the rows' arrays, reused from call to call
 
     def reset(self) -> None:
         self.qp.reset()
@@ -183,7 +176,7 @@ class MassPointQP:
     def solve(self, rows: BarrierRows, states, u_nominal, alpha_values, keys=None) -> QPResult:
         """QP1 on ``rows`` for the nominal (N, 2); ``alpha_values`` as in ``mass_point_problem``; ``keys``: the
         rows' ``qp.row_keys`` when the caller has them."""
-        problem = mass_point_problem(rows, u_nominal, self.config, states, alpha_values)
+        problem = mass_point_problem(rows, u_nominal, self.config, states, alpha_values, self.work)
         keys = self.qp.keys_for(rows, states.shape[0]) if keys is None else keys
         args = (problem.cons, problem.reference, problem.lo, problem.hi, problem.start, keys)
         result = self.qp.solve(*args, unsafe=rows.unsafe)
@@ -204,7 +197,6 @@ def mass_point_qp(rows: BarrierRows, u_nominal, config: ShieldConfig, states=Non
 @registers_warm_up
 def _warm_up() -> None:
     states = np.array([[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, 0.02, 3.0]])
-    i, j, normal = np.array([0, 0], dtype=np.intp), np.array([1, -1], dtype=np.intp), np.ones((2, 2))
-    _heading_frame_problem(i, j, normal, states, 0.8, np.ones((2, 2)), 1.0, 6.0)
+    _heading_frame_problem(states, np.ones((2, 2)), 1.0, 6.0)
     to_world_frame(states, to_heading_frame(states, np.ones((2, 2))))
     _half_widths(states, 1.0, 6.0)

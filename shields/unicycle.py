@@ -9,6 +9,7 @@ from .barriers import BarrierRows, unicycle_constraints
 from .config import ShieldConfig
 from .linearization import _feedback_linearize
 from .qp import CBFQP, QPResult
+from .workspace import Workspace
 
 
 def input_bounds(states: np.ndarray, config: ShieldConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -56,6 +57,7 @@ class UnicycleQP:
         self.config = config
         remember = config.warm_start if warm_start is None else warm_start
         self.qp = CBFQP(config.H, config.solver, config.relax_penalty, remember, cull=True)
+        self.work = Workspace()  # the rows' arrays, reused from call to call
 
     def reset(self) -> None:
         self.qp.reset()
@@ -66,7 +68,7 @@ class UnicycleQP:
         the rows' ``qp.row_keys`` when the caller has them."""
         lo, hi = bounds
         keys = self.qp.keys_for(rows, states.shape[0]) if keys is None else keys
-        cons = unicycle_constraints(rows, states, alpha_values)
+        cons = unicycle_constraints(rows, states, alpha_values, self.work)
         result = self.qp.solve(cons, u_reference, lo, hi, None, keys, unsafe=rows.unsafe)
         if result.x is None:
             return QPResult(braking_input(states, self.config, bounds), "failed", result.max_slack)
