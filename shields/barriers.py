@@ -500,7 +500,11 @@ def double_integrator_constraints(
 
 
 def unicycle_constraints(
-    rows: BarrierRows, states: np.ndarray, alpha_values: np.ndarray, work: Workspace | None = None, unit_speed=False
+    rows: BarrierRows,
+    states: np.ndarray,
+    alpha_values: np.ndarray,
+    work: Workspace | None = None,
+    unit_speed: bool = False,
 ) -> PairConstraints:
     """Rows of QP2 on unicycle inputs [a, omega], via p_ddot = a e + v omega e_perp of (11).
 

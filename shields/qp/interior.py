@@ -195,7 +195,7 @@ def _bound_multipliers(residual, z, live, m):
     With every row's multiplier at sqrt(rho), A^T z is large where a robot is in many rows (1.3e5 on the 200 robots
     dropped at random into a 3.5 m square), and the first 25 steps of the start without this were 0.2-7% of the
     Newton step, blocked by the bounds' multipliers. With it, the unsafe 200-robot crowds' six relaxed QPs took
-    34/27/46/31/54/46 iterations instead of 37/28/53/32/66/58 (session 18), to the same optimum within the stopping
+    34/27/45/29/59/47 iterations instead of 37/28/53/32/66/58 (session 18), to the same optimum within the stopping
     tolerance."""
     nv = residual.shape[0]
     for v in range(nv):
