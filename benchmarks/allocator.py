@@ -3,9 +3,10 @@
 A shield call at N = 1000 allocates and frees several megabytes of arrays (the candidate rows, the layers' rows,
 the shares). glibc gives freed memory at the top of its heap back to the kernel once more than its trim threshold
 is free there. That threshold starts at 128 KB and rises to twice the largest ``mmap``-ed block the process has
-freed (a block of up to 32 MB), so in a fresh process every call grows the heap again, and each new page costs a
-page fault: 1,000-3,000 faults a call on the N = 1000 crossing from rest. Once the process has freed a block of
-several megabytes (the jam of a crossing does, or any large numpy temporary) the calls take none.
+freed (a block of up to 32 MB), so in a fresh process every call grew the heap again, and each new page cost a
+page fault: 1,000-3,000 faults a call on the N = 1000 crossing from rest, until the layers kept their rows' arrays
+(``shields.workspace``, session 18). What still faults is mostly the decentralized jam's (its joint rounds) and
+piqp's own allocations in a centralized jam.
 
 The shield does not change malloc's settings (they are the process's, not a library's). A deployment can:
 ``GLIBC_TUNABLES=glibc.malloc.trim_threshold=268435456:glibc.malloc.mmap_threshold=33554432`` in the control
