@@ -32,6 +32,10 @@ from dataclasses import replace
 
 import numpy as np
 
+from safe_swarm_env import dynamics
+from shields import CascadedCBFShield, ShieldConfig
+
+from .command_scale import _stats, crossing_scene, pd
 from .common import markdown_table, progress
 
 TUNED = "glibc.malloc.trim_threshold=268435456:glibc.malloc.mmap_threshold=33554432"
@@ -48,11 +52,6 @@ def available() -> bool:
 
 def child(mode: str, command: str, n: int, calls: int) -> dict:
     """``calls`` shield calls of the crossing from rest in this process: each call's time [s] and page faults."""
-    from safe_swarm_env import dynamics
-    from shields import CascadedCBFShield, ShieldConfig
-
-    from .command_scale import crossing_scene, pd
-
     config = ShieldConfig()
     shield = CascadedCBFShield(replace(config, mode=mode))
     limit = None if command == "unbounded PD" else config.a_max
@@ -95,11 +94,6 @@ def run(quick: bool = False, rounds: int | None = None) -> list[dict]:
                     found[tuned][key] += got[key][SKIP_CALLS:]
         out.append({"scene": scene, "rounds": rounds, "found": found})
     return out
-
-
-def _stats(values) -> dict[str, float]:
-    v = np.asarray(values, dtype=float)
-    return {k: float(np.percentile(v, q)) for k, q in (("median", 50), ("p90", 90), ("p99", 99))}
 
 
 def table(results: list[dict]) -> str:
