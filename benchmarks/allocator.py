@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -52,6 +51,8 @@ def available() -> bool:
 
 def child(mode: str, command: str, n: int, calls: int) -> dict:
     """``calls`` shield calls of the crossing from rest in this process: each call's time [s] and page faults."""
+    import resource  # POSIX only: imported here so that ``benchmarks.run`` imports this module anywhere
+
     config = ShieldConfig()
     shield = CascadedCBFShield(replace(config, mode=mode))
     limit = None if command == "unbounded PD" else config.a_max
